@@ -1,0 +1,121 @@
+"""Our on-disk model format: ``weights.safetensors`` + ``config.json`` in one directory.
+
+``config.json`` holds the architecture (a :class:`ModelConfig`, normalisation statistics
+included) so that :func:`load_model` can rebuild the network without any other input.
+Loading is strict: every missing, unexpected or mis-shaped tensor is reported at once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+
+from .config import ConfigError, ModelConfig, from_dict, to_dict
+
+WEIGHTS_NAME = "weights.safetensors"
+CONFIG_NAME = "config.json"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, corrupt or does not match the model."""
+
+
+def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """Raise :class:`CheckpointError` listing every missing, unexpected and mis-shaped key."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    mismatched = sorted(
+        f"{k}: model {tuple(own[k].shape)} vs {source} {tuple(state[k].shape)}"
+        for k in set(own) & set(state)
+        if tuple(own[k].shape) != tuple(state[k].shape)
+    )
+    if missing or unexpected or mismatched:
+        lines = [f"{source} does not match the model:"]
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
+            if items:
+                lines.append(f"  {title} ({len(items)}): " + "; ".join(items))
+        raise CheckpointError("\n".join(lines))
+
+
+def load_state_dict_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
+    check_state_dict(model, state, source)
+    model.load_state_dict(dict(state), strict=True)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temporary file in the same folder, then rename: a kill never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_model(model: nn.Module, directory: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """Write ``model`` (which must carry ``.config``) in our format to ``directory``."""
+    from safetensors.torch import save
+
+    cfg = getattr(model, "config", None)
+    if not isinstance(cfg, ModelConfig):
+        raise CheckpointError("model has no ModelConfig in .config; build it with create_model()")
+    directory = Path(directory)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    atomic_write_bytes(directory / WEIGHTS_NAME, save(tensors))
+    meta = {"format_version": FORMAT_VERSION, "model": to_dict(cfg), **(extra or {})}
+    atomic_write_bytes(directory / CONFIG_NAME, (json.dumps(meta, indent=2) + "\n").encode())
+    return directory
+
+
+def read_config(directory: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
+    directory = Path(directory)
+    path = directory / CONFIG_NAME
+    if not path.is_file():
+        raise CheckpointError(f"{directory}: no {CONFIG_NAME}; expected a directory written by "
+                              "`stereomamba convert` or training (weights.safetensors + config.json)")
+    try:
+        meta = json.loads(path.read_text())
+        cfg = from_dict(ModelConfig, meta["model"])
+    except (json.JSONDecodeError, KeyError, ConfigError) as e:
+        raise CheckpointError(f"{path}: not a valid stereomamba config ({e})") from None
+    return cfg, meta
+
+
+def read_weights(path: str | Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"weights file not found: {path}")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: corrupt or not a safetensors file ({e})") from None
+
+
+def load_model(directory: str | Path, map_location: str | torch.device = "cpu") -> nn.Module:
+    """Rebuild a model saved by :func:`save_model` and load its weights strictly."""
+    from .registry import build_from_config
+
+    directory = Path(directory)
+    cfg, _ = read_config(directory)
+    model = build_from_config(cfg)
+    state = read_weights(directory / WEIGHTS_NAME)
+    load_state_dict_strict(model, state, source=str(directory / WEIGHTS_NAME))
+    return model.to(map_location).eval()

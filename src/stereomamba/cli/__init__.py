@@ -1,0 +1,1 @@
+"""The ``stereomamba`` command line: one module per subcommand."""

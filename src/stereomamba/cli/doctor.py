@@ -1,0 +1,57 @@
+"""``stereomamba doctor``: what this installation will run on."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def report() -> dict[str, object]:
+    import numpy
+    import torch
+
+    import stereomamba
+
+    info: dict[str, object] = {
+        "stereomamba": stereomamba.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+        "cuda_available": torch.cuda.is_available(),
+        "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else platform.processor() or "cpu",
+        "torch_threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "(unset)"),
+    }
+    try:
+        import cv2
+
+        info["opencv"] = cv2.__version__
+    except ImportError:
+        info["opencv"] = "missing"
+    try:
+        from stereomamba.ops import backend_report
+
+        info.update(backend_report())
+    except ImportError:
+        info["scan_backend"] = "unavailable (ops not built)"
+    return info
+
+
+def run(args: argparse.Namespace) -> int:
+    info = report()
+    if args.json:
+        import json
+
+        print(json.dumps(info, indent=2))
+    else:
+        width = max(map(len, info))
+        for k, v in info.items():
+            print(f"{k:<{width}}  {v}")
+    return 0

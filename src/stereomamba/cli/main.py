@@ -1,0 +1,102 @@
+"""Entry point of the ``stereomamba`` console command.
+
+Each subcommand lives in ``stereomamba/cli/<name>.py`` and defines ``configure(parser)`` and
+``run(args) -> int``. Modules are imported only when their subcommand runs, so ``--help``
+and ``doctor`` stay fast. A subcommand whose module does not exist yet says so and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# name -> (one-line help, example)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "predict": ("predict disparity (and depth, point clouds) for pairs, folders or video",
+                "stereomamba predict left.png right.png --model default --out pred/"),
+    "evaluate": ("evaluate a model on a dataset under a named protocol",
+                 "stereomamba evaluate --model default --dataset middlebury --root DIR --out eval/"),
+    "train": ("train or fine-tune from a YAML config",
+              "stereomamba train configs/tiny-synthetic.yaml --out runs/tiny"),
+    "benchmark": ("measure latency / FPS / peak memory of models side by side",
+                  "stereomamba benchmark --model stereomamba-tiny --model sgbm --size 256x512"),
+    "export": ("export a model to ONNX", "stereomamba export --model default --format onnx --size 256x512 -o m.onnx"),
+    "convert": ("convert the authors' checkpoints to our format",
+                "stereomamba convert --from-official ckpt.pth --layout release -o weights/"),
+    "data": ("dataset tools: SCARED / StereoMIS preparation, synthetic pairs, list generation",
+             "stereomamba data scared-prepare RAW OUT"),
+    "demo": ("run the bundled model on a procedural stereo pair", "stereomamba demo --out demo_output"),
+    "models": ("list registered models with parameters and input constraints", "stereomamba models"),
+    "doctor": ("print versions, device, threads and the active scan backend", "stereomamba doctor"),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a wrong argument as one line and exits 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _load(name: str):  # type: ignore[no-untyped-def]
+    try:
+        return importlib.import_module(f"stereomamba.cli.{name}")
+    except ModuleNotFoundError as e:
+        if e.name == f"stereomamba.cli.{name}":
+            return None
+        raise
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    from stereomamba import __version__
+
+    parser = _Parser(prog="stereomamba", description="StereoMamba stereo disparity toolkit.",
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"stereomamba {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, (help_text, example) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=f"{help_text}.\n\nexample:\n  {example}",
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        # only the chosen subcommand's module is imported (keeps start-up fast)
+        if only == name:
+            module = _load(name)
+            if module is not None:
+                module.configure(p)
+            else:
+                p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chosen = next((a for a in argv if a in COMMANDS), None)
+    parser = build_parser(only=chosen)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = _load(args.command)
+    if module is None:
+        sys.stderr.write(f"stereomamba {args.command}: not implemented yet in this version\n")
+        return 2
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted\n")
+        return 130
+    except (ValueError, KeyError, FileNotFoundError, RuntimeError) as e:
+        # user-facing errors: one clear line, no traceback (set STEREOMAMBA_DEBUG=1 for one)
+        import os
+
+        if os.environ.get("STEREOMAMBA_DEBUG"):
+            raise
+        msg = str(e).strip("'\"") if isinstance(e, KeyError) else str(e)
+        sys.stderr.write(f"stereomamba {args.command}: error: {msg}\n")
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

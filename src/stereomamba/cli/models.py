@@ -1,0 +1,29 @@
+"""``stereomamba models``: the registry as a table."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("pattern", nargs="?", default="*", help="glob over model names (default: all)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from stereomamba.registry import create_model, get_entry, list_models
+
+    names = list_models(args.pattern)
+    if not names:
+        print("no registered models" + ("" if args.pattern == "*" else f" match {args.pattern!r}"))
+        return 0
+    rows = [("name", "parameters", "input", "max_disp", "weights", "description")]
+    for name in names:
+        entry = get_entry(name)
+        n_params = sum(p.numel() for p in create_model(name).parameters())
+        rows.append((name, f"{n_params:,}", f"any HxW (padded to x{entry.size_multiple})",
+                     str(entry.default_config.max_disp), "bundled" if entry.pretrained_dir else "-",
+                     entry.description))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[-1])
+    return 0

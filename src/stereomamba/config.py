@@ -1,0 +1,289 @@
+"""Typed configuration that reaches every module.
+
+Every setting lives in a dataclass; YAML files and ``--set a.b=c`` overrides are
+applied onto those dataclasses strictly: an unknown key raises :class:`ConfigError`
+naming it (the authors' code silently ignored most of its config; ours never does).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class ConfigError(ValueError):
+    """A configuration key or value that does not fit the schema."""
+
+
+@dataclass
+class ModelConfig:
+    """Architecture hyper-parameters. ``architecture`` selects the builder; the rest are its knobs.
+
+    Fields that an architecture does not use are ignored by it but still validated here, so a
+    typo is always caught.
+    """
+
+    architecture: str = "stereomamba"
+    max_disp: int = 192
+    # normalisation statistics belong to the weights (RGB, images in [0, 1])
+    mean: tuple[float, float, float] = IMAGENET_MEAN
+    std: tuple[float, float, float] = IMAGENET_STD
+    # VMamba backbone
+    patch_size: int = 4
+    depths: tuple[int, ...] = (2, 2, 9, 2)
+    dims: tuple[int, ...] = (96, 192, 384, 768)
+    d_state: int = 16
+    ssm_ratio: float = 2.0
+    mlp_ratio: float = 4.0
+    drop_path_rate: float = 0.1
+    # feature fusion: "mff" (paper), "mff-release" (2026 code), "proj" (ablation without MFF)
+    fusion: str = "mff"
+    fusion_channels: int = 384
+    # cross-attention branch (Mamba-2 style)
+    cross_attention: bool = True
+    cross_d_model: int = 128
+    cross_d_state: int = 64
+    cross_headdim: int = 16
+    cross_expand: int = 2
+    cross_d_conv: int = 4
+    cross_chunk_size: int = 256
+    # reproduces the released code's bug: the right view skips the causal conv1d + SiLU
+    right_view_skips_conv: bool = False
+    # cost volume / aggregation
+    num_groups: int = 48
+    concat_channels: int = 0
+    agg_channels: int = 32
+    num_hourglasses: int = 3
+    # how the model pads inputs to its size multiple: "replicate" or "zeros"
+    pad_mode: str = "replicate"
+
+
+@dataclass
+class DataConfig:
+    dataset: str = "synthetic"
+    root: str = ""
+    train_split: str = "train"
+    val_split: str = "val"
+    crop_size: tuple[int, int] = (256, 512)
+    batch_size: int = 2
+    val_batch_size: int = 1
+    num_workers: int = 0
+    color_augment: bool = True
+    asymmetric_augment: bool = True
+    # procedural data: how many pairs make an epoch / the validation set
+    synthetic_train_size: int = 2000
+    synthetic_val_size: int = 16
+    synthetic_max_disp: float = 96.0
+    val_size: tuple[int, int] = (256, 512)
+
+
+@dataclass
+class OptimConfig:
+    name: str = "adamw"
+    lr: float = 2e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-4
+    grad_clip: float = 0.0
+
+
+@dataclass
+class ScheduleConfig:
+    name: str = "onecycle"  # "onecycle" or "constant"
+    epochs: int = 40
+    max_steps: int = 0  # > 0 overrides epochs
+    pct_start: float = 0.3
+
+
+@dataclass
+class LossConfig:
+    weights: tuple[float, ...] = (0.5, 0.5, 0.7, 1.0)
+
+
+@dataclass
+class TrainConfig:
+    seed: int = 0
+    amp: str = "none"  # "none", "bf16" or "fp16" (CUDA autocast; bf16 also on CPU)
+    log_every: int = 10
+    val_every: int = 500
+    save_every: int = 500
+    deterministic: bool = True
+    on_nonfinite: str = "stop"  # "stop" or "skip"
+    init_weights: str = ""  # our checkpoint dir or converted official weights, loaded strictly
+
+
+@dataclass
+class EvalConfig:
+    protocol: str = "disparity"
+    max_disp: float = 192.0
+    min_gt_fraction: float = 0.1
+
+
+@dataclass
+class ExperimentConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+# ---------------------------------------------------------------------------------------------
+# conversion between dataclasses and plain data
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict (tuples become lists) suitable for YAML / JSON."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(cfg)
+
+
+def _coerce(value: Any, annotation: Any, where: str) -> Any:
+    """Check/convert ``value`` to the field's annotated type, failing with the key's path."""
+    origin = typing.get_origin(annotation)
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+        return from_dict(annotation, value, prefix=where + ".")
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for arg in typing.get_args(annotation):
+            if arg is type(None) and value is None:
+                return None
+            try:
+                return _coerce(value, arg, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(f"{where}: {value!r} fits none of {annotation}")
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true/false, got {value!r}")
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, str):
+            # YAML 1.1 reads "1e-3" (no dot) as a string; accept any float literal
+            try:
+                return float(value)
+            except ValueError:
+                raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
+    """Build dataclass ``cls`` from ``data``; unknown keys raise, naming the full dotted key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"unknown config key(s): {', '.join(prefix + k for k in unknown)} "
+            f"(valid under '{prefix.rstrip('.') or '<root>'}': {', '.join(sorted(names))})"
+        )
+    kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def replace(cfg: T, **changes: Any) -> T:
+    """``dataclasses.replace`` with the same strict validation as YAML loading."""
+    merged = to_dict(cfg)
+    merged.update(changes)
+    return from_dict(type(cfg), merged)
+
+
+# ---------------------------------------------------------------------------------------------
+# YAML and dotted overrides
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"model.max_disp=96"`` -> ``("model.max_disp", 96)``; the value is parsed as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not of the form key=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"override {text!r} has an empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: value is not valid YAML ({e})") from None
+    return key, value
+
+
+def apply_overrides(cfg: T, overrides: list[str] | dict[str, Any]) -> T:
+    """Apply dotted overrides (``["model.max_disp=96", ...]`` or a dict) strictly."""
+    items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides)
+    data = to_dict(cfg)
+    for key, value in items:
+        node = data
+        parts = key.split(".")
+        for i, part in enumerate(parts[:-1]):
+            if part not in node or not isinstance(node[part], dict):
+                raise ConfigError(f"unknown config key: {'.'.join(parts[: i + 1])} (in override {key})")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ConfigError(
+                f"unknown config key: {key} (valid here: {', '.join(sorted(node))})"
+            )
+        node[parts[-1]] = value
+    return from_dict(type(cfg), data)
+
+
+def load_yaml(path: str | Path, cls: type[T] = ExperimentConfig) -> T:  # type: ignore[assignment]
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    try:
+        return from_dict(cls, data)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def save_yaml(cfg: Any, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))

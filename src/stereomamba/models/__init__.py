@@ -1,0 +1,1 @@
+"""Model definitions; importing this package registers every model in the registry."""
