@@ -1,0 +1,97 @@
+"""Converters from the authors' state dicts to our models.
+
+``from_official_state_dict(state_dict, layout, **overrides)`` builds our model for ``layout``
+and loads the converted weights strictly. Each layout module supplies a function
+``convert_<layout>(state_dict) -> (model_name, our_state_dict, dropped_keys)``; the mapping of
+every official key is explicit, and :func:`strict_map` fails naming every key that is left
+unmapped, missing or mis-shaped.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+
+import torch
+import torch.nn as nn
+
+from ..checkpoint import CheckpointError, load_state_dict_strict
+
+# layout name -> "module:function"; the function returns (registry name, converted state, dropped keys)
+LAYOUTS: dict[str, str] = {
+    "paper": "stereomamba.models.stereomamba:convert_paper",
+    "release": "stereomamba.models.stereomamba:convert_release",
+    "gwcnet-g": "stereomamba.models.gwcnet:convert_gwcnet_g",
+    "gwcnet-gc": "stereomamba.models.gwcnet:convert_gwcnet_gc",
+}
+
+
+def strip_prefixes(state: Mapping[str, torch.Tensor], prefixes: tuple[str, ...] = ("module.",)) -> dict[str, torch.Tensor]:
+    """Remove DataParallel / wrapper prefixes (``module.``) from every key that has one."""
+    out = {}
+    for k, v in state.items():
+        for p in prefixes:
+            if k.startswith(p):
+                k = k[len(p):]
+                break
+        out[k] = v
+    return out
+
+
+def unwrap_checkpoint(obj: object) -> dict[str, torch.Tensor]:
+    """Accept a bare state dict or the usual ``{"model": ...}`` / ``{"state_dict": ...}`` wrappers."""
+    if isinstance(obj, Mapping):
+        for key in ("model", "state_dict", "model_state_dict", "net"):
+            inner = obj.get(key)
+            if isinstance(inner, Mapping) and inner and all(isinstance(v, torch.Tensor) for v in inner.values()):
+                return dict(inner)
+        if obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+            return dict(obj)  # type: ignore[arg-type]
+    raise CheckpointError("not a state dict: expected a mapping of tensor names to tensors "
+                          "(optionally under 'model' or 'state_dict')")
+
+
+def strict_map(
+    official: Mapping[str, torch.Tensor],
+    rename: Callable[[str], str | None],
+    dropped: Callable[[str], bool] = lambda k: False,
+) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """Rename every official key with ``rename`` (None = not recognised) unless ``dropped`` says so.
+
+    Returns our state dict and the list of keys deliberately dropped. Unrecognised keys raise.
+    """
+    ours: dict[str, torch.Tensor] = {}
+    dropped_keys: list[str] = []
+    unknown: list[str] = []
+    for key, value in official.items():
+        if dropped(key):
+            dropped_keys.append(key)
+            continue
+        new = rename(key)
+        if new is None:
+            unknown.append(key)
+            continue
+        if new in ours:
+            raise CheckpointError(f"official keys map twice onto {new!r} (second: {key!r})")
+        ours[new] = value
+    if unknown:
+        raise CheckpointError(f"{len(unknown)} official key(s) not recognised by this layout: " + ", ".join(unknown))
+    return ours, dropped_keys
+
+
+def _converter(layout: str):  # type: ignore[no-untyped-def]
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; choose one of: {', '.join(LAYOUTS)}")
+    module, func = LAYOUTS[layout].split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def from_official_state_dict(state_dict: Mapping[str, torch.Tensor], layout: str, **overrides) -> nn.Module:  # type: ignore[no-untyped-def]
+    """Our model for ``layout`` with the official weights loaded strictly; ``overrides`` go to its config."""
+    from ..registry import create_model
+
+    state = strip_prefixes(unwrap_checkpoint(state_dict))
+    name, ours, _dropped = _converter(layout)(state)
+    model = create_model(name, **overrides)
+    load_state_dict_strict(model, ours, source=f"converted official '{layout}' state dict")
+    return model
