@@ -86,6 +86,9 @@ class DataConfig:
     synthetic_val_size: int = 16
     synthetic_max_disp: float = 96.0
     val_size: tuple[int, int] = (256, 512)
+    # the validation pairs stay the same whatever train.seed is, so runs stay comparable
+    synthetic_val_seed: int = 1000003
+    val_max_pairs: int = 0  # > 0 validates on only the first N pairs (long real-data val sets)
 
 
 @dataclass
@@ -120,6 +123,15 @@ class TrainConfig:
     deterministic: bool = True
     on_nonfinite: str = "stop"  # "stop" or "skip"
     init_weights: str = ""  # our checkpoint dir or converted official weights, loaded strictly
+    device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"
+    time_budget_s: float = 0.0  # > 0: stop cleanly (checkpoint saved) after this much wall time
+    stop_after_steps: int = 0  # > 0: stop (checkpoint saved) after this many steps in this invocation
+    keep_checkpoints: int = 0  # > 0: keep only the newest N step checkpoints (latest/best are kept)
+    freeze_bn: bool = False  # BatchNorm in eval mode while training (per-sample independent)
+    sync_bn: bool = False  # convert BatchNorm to SyncBatchNorm under DDP (CUDA only)
+    val_at_start: bool = True  # validate before the first step (the learning curve's origin)
+    val_images: int = 1  # validation PNGs written per validation
+    progress: bool = True  # tqdm progress bar on rank 0
 
 
 @dataclass
@@ -138,6 +150,9 @@ class ExperimentConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    # registry entry whose default ModelConfig the YAML's `model:` section overrides ("" = use
+    # `model:` as a complete config; see stereomamba.engine.experiment)
+    model_name: str = ""
 
 
 # ---------------------------------------------------------------------------------------------
