@@ -1,0 +1,259 @@
+"""Cost volumes, the GwcNet 3D aggregation head and soft-argmin disparity regression.
+
+Shared by StereoMamba (group-wise volume only) and GwcNet (-g: group-wise, -gc: group-wise +
+concatenation). Submodule names follow the official ``disparity_head`` / GwcNet keys (``dres0``,
+``dres1``, ``dres2``.., ``classif0``..) so converting official weights is a prefix rename.
+
+Regression: each classifier gives logits of shape (B, 1, D/4, H/4, W/4); they are upsampled
+trilinearly (align_corners=False) to (max_disp, H, W), soft-maxed over disparity and reduced to
+``sum_k k * p_k``. In eval mode this is done in row tiles with the separable form of the
+interpolation, so the full max_disp x H x W volume never exists at once (at 1024x1280 it would be
+1 GB in float32 per image).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# Largest number of upsampled volume elements one eval tile may hold (16 MiB in float32).
+DEFAULT_TILE_ELEMENTS = 1 << 22
+
+
+# ---------------------------------------------------------------------------------------------
+# cost volumes
+
+
+def _check_feature_pair(left: torch.Tensor, right: torch.Tensor, levels: int, what: str) -> None:
+    if left.ndim != 4 or right.ndim != 4:
+        raise ValueError(f"{what}: features must be B x C x H x W, got left {tuple(left.shape)} "
+                         f"and right {tuple(right.shape)}")
+    if left.shape != right.shape:
+        raise ValueError(f"{what}: left {tuple(left.shape)} and right {tuple(right.shape)} features differ in shape")
+    if left.dtype != right.dtype or left.device != right.device:
+        raise ValueError(f"{what}: left ({left.dtype}, {left.device}) and right ({right.dtype}, {right.device}) "
+                         "features differ in dtype or device")
+    if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
+        raise ValueError(f"{what}: levels must be a positive integer, got {levels!r}")
+
+
+def build_gwc_volume(left: torch.Tensor, right: torch.Tensor, levels: int, num_groups: int) -> torch.Tensor:
+    """Group-wise correlation volume (B, G, levels, H, W).
+
+    ``V[b, g, d, y, x]`` is the mean over the channels of group ``g`` of
+    ``left[b, :, y, x] * right[b, :, y, x - d]``, and 0 where ``x < d``.
+    A loop over disparities: it is faster and far lighter than one broadcast product.
+    """
+    _check_feature_pair(left, right, levels, "build_gwc_volume")
+    b, c, h, w = left.shape
+    if isinstance(num_groups, bool) or not isinstance(num_groups, int) or num_groups < 1 or c % num_groups:
+        raise ValueError(f"build_gwc_volume: {c} feature channels cannot be split into {num_groups!r} groups")
+    per_group = c // num_groups
+    volume = left.new_zeros((b, num_groups, levels, h, w))
+    for d in range(min(levels, w)):
+        product = left[..., d:] * right[..., : w - d]
+        volume[:, :, d, :, d:] = product.view(b, num_groups, per_group, h, w - d).mean(dim=2)
+    return volume
+
+
+def build_concat_volume(left: torch.Tensor, right: torch.Tensor, levels: int) -> torch.Tensor:
+    """Concatenation volume (B, 2C, levels, H, W): ``[left(x), right(x - d)]``, 0 where ``x < d``."""
+    _check_feature_pair(left, right, levels, "build_concat_volume")
+    b, c, h, w = left.shape
+    volume = left.new_zeros((b, 2 * c, levels, h, w))
+    for d in range(min(levels, w)):
+        volume[:, :c, d, :, d:] = left[..., d:]
+        volume[:, c:, d, :, d:] = right[..., : w - d]
+    return volume
+
+
+# ---------------------------------------------------------------------------------------------
+# building blocks (official nesting: Sequential(conv, bn) so keys read "<name>.0.weight")
+
+
+def convbn3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
+             padding: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False),
+        nn.BatchNorm3d(out_channels),
+    )
+
+
+def deconvbn3d(in_channels: int, out_channels: int) -> nn.Sequential:
+    """Stride-2 transposed conv that exactly doubles each (even) size, + BN."""
+    return nn.Sequential(
+        nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
+        nn.BatchNorm3d(out_channels),
+    )
+
+
+class Hourglass(nn.Module):
+    """Encoder-decoder over (D, H, W) at 1/1, 1/2, 1/4 of the input size, with 1x1x1 skips."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        c = channels
+        self.conv1 = nn.Sequential(convbn3d(c, 2 * c, stride=2), nn.ReLU(inplace=True))
+        self.conv2 = nn.Sequential(convbn3d(2 * c, 2 * c), nn.ReLU(inplace=True))
+        self.conv3 = nn.Sequential(convbn3d(2 * c, 4 * c, stride=2), nn.ReLU(inplace=True))
+        self.conv4 = nn.Sequential(convbn3d(4 * c, 4 * c), nn.ReLU(inplace=True))
+        self.conv5 = deconvbn3d(4 * c, 2 * c)
+        self.conv6 = deconvbn3d(2 * c, c)
+        self.redir1 = convbn3d(c, c, kernel_size=1, padding=0)
+        self.redir2 = convbn3d(2 * c, 2 * c, kernel_size=1, padding=0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv2 = self.conv2(self.conv1(x))
+        conv4 = self.conv4(self.conv3(conv2))
+        conv5 = F.relu(self.conv5(conv4) + self.redir2(conv2))
+        return F.relu(self.conv6(conv5) + self.redir1(x))
+
+
+def classifier(channels: int) -> nn.Sequential:
+    return nn.Sequential(convbn3d(channels, channels), nn.ReLU(inplace=True),
+                         nn.Conv3d(channels, 1, 3, padding=1, bias=False))
+
+
+def init_gwc_weights(module: nn.Module) -> None:
+    """GwcNet's init: conv weights N(0, sqrt(2 / (prod(kernel) * out_channels))), BN 1 / 0.
+
+    Transposed convs are neither ``nn.Conv2d`` nor ``nn.Conv3d`` and keep PyTorch's default, as
+    in the official code.
+    """
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.Conv3d)):
+            fan = math.prod(m.kernel_size) * m.out_channels
+            nn.init.normal_(m.weight, 0.0, math.sqrt(2.0 / fan))
+        elif isinstance(m, (nn.BatchNorm2d, nn.BatchNorm3d)):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
+# ---------------------------------------------------------------------------------------------
+# regression
+
+
+def _check_logits(logits: torch.Tensor, max_disp: int, out_size: Sequence[int]) -> tuple[int, int]:
+    if logits.ndim != 5 or logits.shape[1] != 1:
+        raise ValueError(f"disparity regression: logits must be B x 1 x D x H x W, got {tuple(logits.shape)}")
+    if len(out_size) != 2 or any(isinstance(s, bool) or int(s) != s or s < 1 for s in out_size):
+        raise ValueError(f"disparity regression: out_size must be (H, W) positive integers, got {out_size!r}")
+    if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp < 1:
+        raise ValueError(f"disparity regression: max_disp must be a positive integer, got {max_disp!r}")
+    return int(out_size[0]), int(out_size[1])
+
+
+def regress_disparity(logits: torch.Tensor, max_disp: int, out_size: Sequence[int]) -> torch.Tensor:
+    """Plain form: trilinear upsample to (max_disp, H, W), softmax over disparity, soft-argmin -> (B, H, W)."""
+    h, w = _check_logits(logits, max_disp, out_size)
+    volume = F.interpolate(logits, size=(max_disp, h, w), mode="trilinear", align_corners=False).squeeze(1)
+    prob = torch.softmax(volume, dim=1)
+    levels = torch.arange(max_disp, dtype=prob.dtype, device=prob.device).view(1, max_disp, 1, 1)
+    return (prob * levels).sum(dim=1)
+
+
+def linear_interp_matrix(n_in: int, n_out: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(n_out, n_in) matrix of 1-D linear interpolation with PyTorch's align_corners=False rule.
+
+    Source coordinate ``(i + 0.5) * n_in / n_out - 0.5``, clamped at 0; the upper neighbour is
+    clamped at the last sample. Trilinear interpolation is the product of three such matrices.
+    """
+    scale = n_in / n_out
+    dst = torch.arange(n_out, dtype=torch.float64)
+    src = ((dst + 0.5) * scale - 0.5).clamp(min=0.0)
+    lower = src.floor().long().clamp(max=n_in - 1)
+    upper = (lower + 1).clamp(max=n_in - 1)
+    frac = (src - lower.double()).clamp(0.0, 1.0)
+    matrix = torch.zeros(n_out, n_in, dtype=torch.float64)
+    rows = torch.arange(n_out)
+    matrix.index_put_((rows, lower), 1.0 - frac, accumulate=True)
+    matrix.index_put_((rows, upper), frac, accumulate=True)
+    return matrix.to(dtype=dtype, device=device)
+
+
+def regress_disparity_tiled(logits: torch.Tensor, max_disp: int, out_size: Sequence[int],
+                            max_tile_elements: int = DEFAULT_TILE_ELEMENTS) -> torch.Tensor:
+    """Same result as :func:`regress_disparity`, holding at most ``max_tile_elements`` of the volume.
+
+    Works in bands of output rows: interpolate along H (only the band's rows), W, then D, which
+    is the separable form of trilinear interpolation, then softmax and soft-argmin on the band.
+    """
+    h_out, w_out = _check_logits(logits, max_disp, out_size)
+    if max_tile_elements < 1:
+        raise ValueError(f"max_tile_elements must be positive, got {max_tile_elements}")
+    b, _, d_in, h_in, w_in = logits.shape
+    dt, dev = logits.dtype, logits.device
+    mat_d = linear_interp_matrix(d_in, max_disp, dt, dev)  # (D, d)
+    mat_h = linear_interp_matrix(h_in, h_out, dt, dev)  # (H, h)
+    mat_w = linear_interp_matrix(w_in, w_out, dt, dev)  # (W, w)
+    levels = torch.arange(max_disp, dtype=dt, device=dev).view(max_disp, 1)
+    rows_per_tile = max(1, max_tile_elements // (max_disp * w_out))
+    out = logits.new_empty((b, h_out, w_out))
+    for i in range(b):
+        cost = logits[i, 0]  # (d, h, w)
+        for y0 in range(0, h_out, rows_per_tile):
+            y1 = min(h_out, y0 + rows_per_tile)
+            band = torch.matmul(mat_h[y0:y1], cost)  # (d, rows, w)
+            band = torch.matmul(band, mat_w.t())  # (d, rows, W)
+            band = torch.matmul(mat_d, band.reshape(d_in, -1))  # (D, rows * W)
+            prob = torch.softmax(band, dim=0)
+            out[i, y0:y1] = (prob * levels).sum(dim=0).view(y1 - y0, w_out)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the head
+
+
+class GwcAggregation(nn.Module):
+    """dres0 -> dres1 (+residual) -> ``num_hourglasses`` hourglasses in series -> classifiers.
+
+    ``forward(volume, out_size)``: ``volume`` is (B, in_channels, max_disp // 4, H/4, W/4) with
+    H/4 and W/4 divisible by 4 (two stride-2 levels). Train mode returns ``num_hourglasses + 1``
+    disparity maps (B, H, W), one per classifier; eval mode computes only the last classifier
+    and returns its map, regressed tile by tile.
+    """
+
+    def __init__(self, in_channels: int, max_disp: int, channels: int = 32, num_hourglasses: int = 3,
+                 max_tile_elements: int = DEFAULT_TILE_ELEMENTS) -> None:
+        super().__init__()
+        if num_hourglasses < 1:
+            raise ValueError(f"num_hourglasses must be at least 1, got {num_hourglasses}")
+        self.in_channels = in_channels
+        self.max_disp = max_disp
+        self.num_hourglasses = num_hourglasses
+        self.max_tile_elements = max_tile_elements
+        c = channels
+        self.dres0 = nn.Sequential(convbn3d(in_channels, c), nn.ReLU(inplace=True),
+                                   convbn3d(c, c), nn.ReLU(inplace=True))
+        self.dres1 = nn.Sequential(convbn3d(c, c), nn.ReLU(inplace=True), convbn3d(c, c))
+        for i in range(num_hourglasses):
+            self.add_module(f"dres{i + 2}", Hourglass(c))
+        for i in range(num_hourglasses + 1):
+            self.add_module(f"classif{i}", classifier(c))
+        init_gwc_weights(self)
+
+    def _check_volume(self, volume: torch.Tensor) -> None:
+        if volume.ndim != 5 or volume.shape[1] != self.in_channels:
+            raise ValueError(f"GwcAggregation: volume must be B x {self.in_channels} x D x H x W, "
+                             f"got {tuple(volume.shape)}")
+        if any(s % 4 for s in volume.shape[2:]):
+            raise ValueError(f"GwcAggregation: D, H, W of the volume {tuple(volume.shape[2:])} must be "
+                             "divisible by 4 (two stride-2 hourglass levels)")
+
+    def forward(self, volume: torch.Tensor, out_size: Sequence[int]) -> list[torch.Tensor] | torch.Tensor:
+        self._check_volume(volume)
+        cost = self.dres0(volume)
+        cost = self.dres1(cost) + cost
+        stages = [cost]
+        for i in range(self.num_hourglasses):
+            stages.append(getattr(self, f"dres{i + 2}")(stages[-1]))
+        if not self.training:
+            logits = getattr(self, f"classif{self.num_hourglasses}")(stages[-1])
+            return regress_disparity_tiled(logits, self.max_disp, out_size, self.max_tile_elements)
+        return [regress_disparity(getattr(self, f"classif{i}")(s), self.max_disp, out_size)
+                for i, s in enumerate(stages)]

@@ -1,0 +1,149 @@
+"""Cost volumes against a direct per-pixel loop, the tiled regression against the plain one, and
+the head's layout against the official ``disparity_head`` keys."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from reference_recipe import read_tsv
+from stereomamba.models.aggregation import (
+    GwcAggregation,
+    build_concat_volume,
+    build_gwc_volume,
+    linear_interp_matrix,
+    regress_disparity,
+    regress_disparity_tiled,
+)
+
+
+def _gwc_by_hand(left: torch.Tensor, right: torch.Tensor, levels: int, groups: int) -> torch.Tensor:
+    b, c, h, w = left.shape
+    per = c // groups
+    out = torch.zeros(b, groups, levels, h, w, dtype=left.dtype)
+    for d in range(levels):
+        for x in range(d, w):
+            for g in range(groups):
+                chans = slice(g * per, (g + 1) * per)
+                out[:, g, d, :, x] = (left[:, chans, :, x] * right[:, chans, :, x - d]).sum(1) / per
+    return out
+
+
+def _concat_by_hand(left: torch.Tensor, right: torch.Tensor, levels: int) -> torch.Tensor:
+    b, c, h, w = left.shape
+    out = torch.zeros(b, 2 * c, levels, h, w, dtype=left.dtype)
+    for d in range(levels):
+        for x in range(d, w):
+            out[:, :c, d, :, x] = left[:, :, :, x]
+            out[:, c:, d, :, x] = right[:, :, :, x - d]
+    return out
+
+
+@pytest.mark.parametrize("levels", [1, 5, 12])  # 12 > W: levels beyond the width stay zero
+def test_gwc_volume_matches_hand_loop(levels: int) -> None:
+    left = torch.randn(2, 12, 3, 9, dtype=torch.float64)
+    right = torch.randn(2, 12, 3, 9, dtype=torch.float64)
+    got = build_gwc_volume(left, right, levels, 4)
+    assert got.shape == (2, 4, levels, 3, 9)
+    torch.testing.assert_close(got, _gwc_by_hand(left, right, levels, 4), rtol=1e-12, atol=1e-12)
+
+
+def test_gwc_volume_peaks_at_true_shift() -> None:
+    # right(x - s) == left(x) with unit-norm features: by Cauchy-Schwarz d = s correlates best
+    feat = F.normalize(torch.randn(1, 8, 4, 40), dim=1)
+    shift = 3
+    left, right = feat[..., :-shift], feat[..., shift:]
+    volume = build_gwc_volume(left, right, 8, 1)
+    assert (volume[0, 0, :, :, 8:].argmax(dim=0) == shift).all()
+
+
+def test_concat_volume_matches_hand_loop() -> None:
+    left = torch.randn(1, 3, 2, 7)
+    right = torch.randn(1, 3, 2, 7)
+    got = build_concat_volume(left, right, 4)
+    assert got.shape == (1, 6, 4, 2, 7)
+    torch.testing.assert_close(got, _concat_by_hand(left, right, 4), rtol=0, atol=0)
+
+
+def test_volume_errors_name_the_problem() -> None:
+    a = torch.zeros(1, 12, 4, 8)
+    with pytest.raises(ValueError, match="cannot be split into 5 groups"):
+        build_gwc_volume(a, a, 4, 5)
+    with pytest.raises(ValueError, match="differ in shape"):
+        build_gwc_volume(a, torch.zeros(1, 12, 4, 9), 4, 4)
+    with pytest.raises(ValueError, match="B x C x H x W"):
+        build_concat_volume(a[0], a[0], 4)
+    with pytest.raises(ValueError, match="levels must be a positive integer"):
+        build_concat_volume(a, a, 0)
+
+
+@pytest.mark.parametrize("n_in,n_out", [(4, 16), (5, 7), (48, 192), (3, 3), (1, 4)])
+def test_interp_matrix_matches_pytorch_linear(n_in: int, n_out: int) -> None:
+    x = torch.randn(2, 3, n_in, dtype=torch.float64)
+    expected = F.interpolate(x, size=n_out, mode="linear", align_corners=False)
+    got = x @ linear_interp_matrix(n_in, n_out, torch.float64, x.device).t()
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("tile", [1, 48 * 24 * 3, 10**9])  # below one row, a few rows, everything
+def test_tiled_regression_equals_plain(tile: int) -> None:
+    logits = 3 * torch.randn(2, 1, 12, 5, 6, dtype=torch.float64)
+    plain = regress_disparity(logits, 48, (20, 24))
+    tiled = regress_disparity_tiled(logits, 48, (20, 24), max_tile_elements=tile)
+    torch.testing.assert_close(tiled, plain, rtol=0, atol=1e-10)
+    f32 = regress_disparity_tiled(logits.float(), 48, (20, 24), max_tile_elements=tile)
+    torch.testing.assert_close(f32.double(), plain, rtol=0, atol=2e-4)
+
+
+def test_regression_of_a_sharp_peak_is_its_level() -> None:
+    # a logit spike at coarse level 5 (others -1000): fine levels 21 and 22 sample 1/8 of the way
+    # from level 5 (logit -125), every other level is >= 3/8 away, so soft-argmin is 21.5
+    logits = torch.full((1, 1, 12, 2, 2), -1e3, dtype=torch.float64)
+    logits[:, :, 5] = 0.0
+    out = regress_disparity_tiled(logits, 48, (8, 8))
+    plain = regress_disparity(logits, 48, (8, 8))
+    torch.testing.assert_close(out, plain)
+    torch.testing.assert_close(out, torch.full_like(out, 21.5), atol=1e-6, rtol=0)
+
+
+def test_head_keys_are_official_disparity_head_keys(reference_io) -> None:
+    head = GwcAggregation(48, 192)
+    official = {k[len("disparity_head."):]: s for k, s in read_tsv(reference_io / "state_dict_A_a39a3ee.tsv")
+                if k.startswith("disparity_head.")}
+    ours = {k: tuple(v.shape) for k, v in head.state_dict().items()}
+    assert ours == official
+    assert sum(p.numel() for p in head.parameters()) == 3_575_552  # architecture.md 1.7
+
+
+def test_head_train_and_eval_outputs() -> None:
+    head = GwcAggregation(8, 32, channels=4, num_hourglasses=2)
+    volume = torch.randn(2, 8, 8, 4, 8)
+    head.train()
+    maps = head(volume, (16, 32))
+    assert isinstance(maps, list) and len(maps) == 3
+    assert all(m.shape == (2, 16, 32) for m in maps)
+    head.eval()
+    with torch.no_grad():
+        final = head(volume, (16, 32))
+        # eval = the last classifier through the plain regression, with running statistics
+        logits = head.classif2(head.dres3(head.dres2(head.dres1(head.dres0(volume)) + head.dres0(volume))))
+    assert final.shape == (2, 16, 32)
+    torch.testing.assert_close(final, regress_disparity(logits, 32, (16, 32)), rtol=0, atol=1e-4)
+    assert ((final >= 0) & (final <= 31)).all()
+
+
+def test_head_rejects_bad_volume() -> None:
+    head = GwcAggregation(8, 32, channels=4, num_hourglasses=1)
+    with pytest.raises(ValueError, match="B x 8 x D x H x W"):
+        head(torch.zeros(1, 7, 8, 4, 4), (16, 16))
+    with pytest.raises(ValueError, match="divisible by 4"):
+        head(torch.zeros(1, 8, 8, 6, 4), (24, 16))
+
+
+def test_head_init_follows_gwcnet() -> None:
+    head = GwcAggregation(48, 192)
+    w = head.dres0[0][0].weight
+    assert abs(w.std().item() - (2 / (27 * 32)) ** 0.5) < 2e-3
+    bn = head.dres0[0][1]
+    assert torch.equal(bn.weight, torch.ones(32)) and torch.equal(bn.bias, torch.zeros(32))
