@@ -50,6 +50,12 @@ class ModelConfig:
     # feature fusion: "mff" (paper), "mff-release" (2026 code), "proj" (ablation without MFF)
     fusion: str = "mff"
     fusion_channels: int = 384
+    # "mff-release": width of each upsampled branch, and whether f[1] and f[2] share ONE
+    # transposed conv (authors' layout B) or have their own (their earlier layout B0)
+    fusion_branch_channels: int = 128
+    fusion_shared_upsample: bool = True
+    # BatchNorm after the fusion conv and the cross-branch conv (2026 code); applied per view
+    feature_batchnorm: bool = False
     # cross-attention branch (Mamba-2 style)
     cross_attention: bool = True
     cross_d_model: int = 128
@@ -58,6 +64,9 @@ class ModelConfig:
     cross_expand: int = 2
     cross_d_conv: int = 4
     cross_chunk_size: int = 256
+    # > 0: cross-branch tokens from a Conv(3 -> cross_d_model, k=p, s=p) of the image (paper);
+    # 0: the fused features themselves are the tokens (2026 code; cross_d_model == fusion_channels)
+    cross_patch_size: int = 4
     # reproduces the released code's bug: the right view skips the causal conv1d + SiLU
     right_view_skips_conv: bool = False
     # cost volume / aggregation
