@@ -1,0 +1,33 @@
+"""Depth from disparity and depth error, as the SCARED paper protocol uses them.
+
+depth = fx * B / (d + doffs), with fx in pixels and B in the unit the depth is wanted in (mm for
+SCARED). Pixels with non-positive ``d + doffs`` have no depth and get 0, the same "fill with 0"
+policy as :mod:`stereomamba.metrics.disparity`: a hole in the prediction therefore costs its full
+ground-truth depth in the MAE.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def depth_from_disparity(disp: np.ndarray, fx: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
+    """Depth map (0 where there is no positive disparity)."""
+    if fx <= 0 or baseline <= 0:
+        raise ValueError(f"depth needs a positive focal length and baseline, got fx={fx}, baseline={baseline}")
+    disp = np.asarray(disp, dtype=np.float64)
+    denom = disp + doffs
+    with np.errstate(invalid="ignore"):
+        positive = np.isfinite(denom) & (denom > 0)
+    depth = np.zeros_like(denom)
+    depth[positive] = fx * baseline / denom[positive]
+    return depth
+
+
+def depth_mae(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray) -> float:
+    """Mean absolute depth error over ``valid`` (NaN when nothing is valid)."""
+    if pred_depth.shape != gt_depth.shape:
+        raise ValueError(f"predicted depth shape {pred_depth.shape} differs from ground truth {gt_depth.shape}")
+    if not valid.any():
+        return float("nan")
+    return float(np.abs(pred_depth[valid] - gt_depth[valid]).mean())

@@ -1,0 +1,130 @@
+"""Named evaluation protocols: per-frame metrics and their aggregation (data-and-protocols.md §4).
+
+Every number this package prints comes from one of :data:`PROTOCOLS`, and its summary records
+which one. Per-frame functions return a flat ``{metric: value}`` dict (or ``None`` for a frame
+the protocol skips); :func:`summarize` averages them per group and overall.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Iterable, Sequence
+
+import numpy as np
+
+from .depth import depth_from_disparity, depth_mae
+from .disparity import as_float_map, disparity_metrics, fill_invalid_predictions
+from .photometric import (
+    psnr,
+    psnr_paper,
+    quantize_even,
+    reconstruct_left,
+    ssim,
+    ssim_global_paper,
+    synthesize_right_paper,
+    to_signed,
+)
+
+PROTOCOLS = ("disparity", "scared-paper", "photometric", "photometric-paper")
+LpipsFn = Callable[[np.ndarray, np.ndarray], float]
+
+
+def disparity_frame(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None,
+                    max_disp: float = 192.0) -> dict[str, float]:
+    """EPE / Bad-1,2,3,5 / D1 on ``0 < gt < max_disp`` (and ``mask``)."""
+    return disparity_metrics(pred, gt, max_disp=max_disp, mask=mask)
+
+
+def scared_paper_frame(pred: np.ndarray, gt: np.ndarray, fx: float, baseline: float,
+                       max_disp: float = 192.0, min_gt_fraction: float = 0.1) -> dict[str, float] | None:
+    """One SCARED frame under the paper protocol, or None when under ``min_gt_fraction`` has GT.
+
+    Depth = fx * B / d for prediction and GT; depth MAE over every pixel with gt > 0 (no upper
+    bound); disparity metrics over 0 < gt < max_disp.
+    """
+    gt_map = as_float_map(gt, "ground truth")
+    pred_map = fill_invalid_predictions(as_float_map(pred, "prediction"))
+    with np.errstate(invalid="ignore"):
+        has_gt = np.isfinite(gt_map) & (gt_map > 0)
+    fraction = float(has_gt.mean())
+    if fraction < min_gt_fraction:
+        return None
+    out = disparity_metrics(pred_map, gt_map, max_disp=max_disp)
+    out["depth_mae"] = depth_mae(depth_from_disparity(pred_map, fx, baseline),
+                                 depth_from_disparity(np.where(has_gt, gt_map, 0.0), fx, baseline), has_gt)
+    out["gt_fraction"] = fraction
+    return out
+
+
+def photometric_frame(left: np.ndarray, right: np.ndarray, pred: np.ndarray,
+                      lpips_fn: LpipsFn | None = None) -> dict[str, float]:
+    """Standard: left_hat = right(x - d), masked SSIM (windowed) and PSNR on [0, 1] images."""
+    disp = fill_invalid_predictions(as_float_map(pred, "prediction"))
+    left_hat, inside = reconstruct_left(right, disp)
+    left = np.asarray(left, dtype=np.float64)
+    out = {"ssim": ssim(left_hat, left, mask=inside), "psnr": psnr(left_hat, left, mask=inside),
+           "valid_fraction": float(inside.mean())}
+    if lpips_fn is not None:
+        # LPIPS cannot take a mask: unreconstructable pixels are copied from the target instead
+        filled = np.where(inside[..., None], left_hat, left)
+        out["lpips"] = lpips_fn(to_signed(filled), to_signed(left))
+    return out
+
+
+def photometric_paper_frame(left: np.ndarray, right: np.ndarray, pred: np.ndarray, quantize: bool = False,
+                            lpips_fn: LpipsFn | None = None) -> dict[str, float]:
+    """The authors' protocol: right_hat = left(x + d), no mask, [-1, 1] images, global SSIM."""
+    disp = fill_invalid_predictions(as_float_map(pred, "prediction"))
+    if quantize:
+        disp = quantize_even(disp)
+    right_hat = to_signed(synthesize_right_paper(left, disp))
+    target = to_signed(right)
+    out = {"ssim": ssim_global_paper(right_hat, target), "psnr": psnr_paper(right_hat, target)}
+    if lpips_fn is not None:
+        out["lpips"] = lpips_fn(right_hat[..., ::-1], target[..., ::-1])  # their LPIPS-VGG was fed BGR
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# grouping and aggregation
+
+_KEYFRAME = re.compile(r"dataset_?(\d+)[/\\]keyframe_?(\d+)")
+
+
+def group_of(name: str) -> str:
+    """The group a frame is averaged in: ``dataset_N/keyframe_M`` when the name contains one
+    (SCARED), else the folder part of the name ('' for a flat list)."""
+    found = _KEYFRAME.search(name)
+    if found:
+        return f"dataset_{found.group(1)}/keyframe_{found.group(2)}"
+    return name.replace("\\", "/").rpartition("/")[0]
+
+
+def _mean(values: Iterable[float]) -> float:
+    finite = [v for v in values if v is not None and not math.isnan(v)]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
+def summarize(rows: Sequence[dict[str, object]], metrics: Sequence[str],
+              overall: str = "images") -> dict[str, object]:
+    """Per-group and overall means of ``metrics`` over ``rows`` (each with 'group').
+
+    ``overall="images"`` averages every frame equally; ``overall="groups"`` is the unweighted mean
+    of the group means (the SCARED paper protocol). NaN entries (no valid pixel) are left out.
+    """
+    if overall not in ("images", "groups"):
+        raise ValueError(f"overall must be 'images' or 'groups', got {overall!r}")
+    groups: dict[str, list[dict[str, object]]] = {}
+    for row in rows:
+        groups.setdefault(str(row.get("group", "")), []).append(row)
+    per_group = {
+        g: {"frames": len(members), **{m: _mean(float(r[m]) for r in members if m in r) for m in metrics}}
+        for g, members in sorted(groups.items())
+    }
+    if overall == "images":
+        total = {m: _mean(float(r[m]) for r in rows if m in r) for m in metrics}
+    else:
+        total = {m: _mean(float(v[m]) for v in per_group.values()) for m in metrics}
+    return {"overall": {"frames": len(rows), "groups": len(per_group), **total},
+            "overall_mean_over": overall, "groups": per_group}
