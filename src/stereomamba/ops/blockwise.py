@@ -1,0 +1,98 @@
+"""Run a recurrence block by block and differentiate it by recomputing one block at a time.
+
+Autograd through a whole scan keeps several float32 values per (token, channel, state) element,
+which is the memory wall for d_state 16 (see shared/spec/cpu-measurements.md). Here the forward
+pass keeps only the inputs and the recurrent state at each block boundary; the backward pass
+walks the blocks in reverse, re-runs one block under autograd, and hands the gradient of its
+incoming state to the block before it. Peak memory is one block's graph plus O(L) inputs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+
+# step(state_in or None, seq_blocks, static) -> (out_block, state_out)
+StepFn = Callable[[torch.Tensor | None, list[torch.Tensor], list[torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]
+
+
+class _Blockwise(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, step, seq_dims, out_dim, block_len, n_seq, *tensors):  # type: ignore[override]
+        seq, static = list(tensors[:n_seq]), list(tensors[n_seq:])
+        length = seq[0].shape[seq_dims[0]]
+        starts = list(range(0, length, block_len))
+        outs, boundaries = [], []
+        state: torch.Tensor | None = None
+        for start in starts:
+            boundaries.append(state)
+            blocks = [t.narrow(dim, start, min(block_len, length - start)) for t, dim in zip(seq, seq_dims)]
+            out, state = step(state, blocks, static)
+            outs.append(out)
+        ctx.step, ctx.seq_dims, ctx.out_dim, ctx.block_len, ctx.n_seq = step, seq_dims, out_dim, block_len, n_seq
+        ctx.starts, ctx.length = starts, length
+        ctx.has_state = [s is not None for s in boundaries]
+        ctx.save_for_backward(*tensors, *[s for s in boundaries if s is not None])
+        return torch.cat(outs, dim=out_dim) if len(outs) > 1 else outs[0]
+
+    @staticmethod
+    def backward(ctx, grad_out):  # type: ignore[override]
+        saved = ctx.saved_tensors
+        n_in = len(saved) - sum(ctx.has_state)
+        tensors, states_iter = saved[:n_in], iter(saved[n_in:])
+        boundaries = [next(states_iter) if has else None for has in ctx.has_state]
+        seq, static = tensors[: ctx.n_seq], tensors[ctx.n_seq :]
+        static_req = [s.detach().requires_grad_(s.requires_grad) for s in static]
+        static_grads: list[torch.Tensor | None] = [None] * len(static)
+        seq_grads: list[list[torch.Tensor]] = [[] for _ in seq]
+        grad_state: torch.Tensor | None = None
+        for idx in reversed(range(len(ctx.starts))):
+            start = ctx.starts[idx]
+            size = min(ctx.block_len, ctx.length - start)
+            blocks = [
+                t.narrow(dim, start, size).detach().requires_grad_(t.requires_grad)
+                for t, dim in zip(seq, ctx.seq_dims)
+            ]
+            state_in = boundaries[idx]
+            if state_in is not None:
+                state_in = state_in.detach().requires_grad_(True)
+            with torch.enable_grad():
+                out, state_out = ctx.step(state_in, blocks, static_req)
+            outputs, grads = [out], [grad_out.narrow(ctx.out_dim, start, size)]
+            if grad_state is not None:
+                outputs.append(state_out)
+                grads.append(grad_state)
+            wrt = [x for x in [state_in, *blocks, *static_req] if x is not None and x.requires_grad]
+            got = iter(torch.autograd.grad(outputs, wrt, grads, allow_unused=True))
+            grad_state = next(got) if state_in is not None else None
+            for i, blk in enumerate(blocks):
+                g = next(got) if blk.requires_grad else None
+                seq_grads[i].append(torch.zeros_like(blk) if g is None else g)
+            for i, s in enumerate(static_req):
+                if s.requires_grad:
+                    g = next(got)
+                    if g is not None:
+                        static_grads[i] = g if static_grads[i] is None else static_grads[i] + g
+        out_seq: list[torch.Tensor | None] = []
+        for i, t in enumerate(seq):
+            out_seq.append(torch.cat(seq_grads[i][::-1], dim=ctx.seq_dims[i]) if t.requires_grad else None)
+        return (None, None, None, None, None, *out_seq, *static_grads)
+
+
+def run_blockwise(
+    step: StepFn,
+    seq: Sequence[torch.Tensor],
+    seq_dims: Sequence[int],
+    static: Sequence[torch.Tensor],
+    out_dim: int,
+    block_len: int,
+) -> torch.Tensor:
+    """Apply ``step`` over consecutive blocks of the sequence tensors, carrying its state.
+
+    ``seq[i]`` is split along ``seq_dims[i]``; ``static`` tensors are passed whole to every
+    block; block outputs are concatenated along ``out_dim``.
+    """
+    if block_len < 1:
+        raise ValueError(f"block_len must be >= 1, got {block_len}")
+    return _Blockwise.apply(step, tuple(seq_dims), out_dim, block_len, len(seq), *seq, *static)
