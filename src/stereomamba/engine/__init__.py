@@ -1,1 +1,6 @@
-"""stereomamba.engine"""
+"""Training engine: ``Trainer`` (new / resume / fit), experiment loading, checkpoints of a run."""
+
+from .experiment import build_model, load_experiment, resolve_experiment
+from .trainer import NonFiniteLossError, Trainer, train
+
+__all__ = ["NonFiniteLossError", "Trainer", "build_model", "load_experiment", "resolve_experiment", "train"]

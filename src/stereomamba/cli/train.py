@@ -1,0 +1,41 @@
+"""``stereomamba train CONFIG.yaml [--set key=value ...] [--out DIR] [--resume DIR]``.
+
+Works the same under ``python -m stereomamba train`` and ``torchrun --nproc_per_node N -m stereomamba
+train`` (DistributedDataParallel; the config's ``data.batch_size`` is the global batch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", nargs="?", help="experiment YAML (e.g. configs/tiny-synthetic.yaml); "
+                        "optional with --resume, where the run's stored config.yaml is used")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config value, e.g. --set schedule.max_steps=100 (repeatable)")
+    parser.add_argument("--out", help="new run directory (must not exist or be empty); "
+                        "default runs/<config name>")
+    parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR exactly from its latest checkpoint")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..engine import Trainer, load_experiment
+
+    if args.resume:
+        if args.out and Path(args.out) != Path(args.resume):
+            raise ValueError("--out and --resume name different directories; a resumed run stays in its own")
+        trainer = Trainer.resume(args.resume, overrides=args.overrides, config_path=args.config)
+    else:
+        if not args.config:
+            raise ValueError("give a config YAML (e.g. configs/tiny-synthetic.yaml) or --resume DIR")
+        cfg = load_experiment(args.config, args.overrides)
+        out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
+        trainer = Trainer.new(cfg, out)
+    summary = trainer.fit()
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(summary))
+    return 0

@@ -1,0 +1,162 @@
+"""Training data in a form that makes runs exactly reproducible.
+
+Two decisions carry the guarantees of the engine:
+
+* The order of samples is a function of ``(seed, epoch)`` only, and the global batch of step ``s`` is
+  the ``s``-th slice of that order. Resuming at step ``s`` therefore needs no saved iterator, and under
+  DDP rank ``r`` takes the ``r``-th part of the same global batch a single process would take.
+* Every random augmentation of a sample draws from a generator seeded by ``(seed, epoch, index)``,
+  so it does not depend on the worker, the rank or what ran before it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from ..config import ExperimentConfig
+
+
+class EpochOrder:
+    """The shuffled sample order of each epoch, and how a global batch is split over ranks."""
+
+    def __init__(self, num_samples: int, global_batch: int, world_size: int, seed: int) -> None:
+        if global_batch < 1:
+            raise ValueError(f"data.batch_size must be >= 1, got {global_batch}")
+        if global_batch % world_size:
+            raise ValueError(f"data.batch_size {global_batch} (the global batch) is not divisible by the "
+                             f"{world_size} processes")
+        if num_samples < global_batch:
+            raise ValueError(f"the training set has {num_samples} samples, fewer than one global batch "
+                             f"(data.batch_size {global_batch})")
+        self.num_samples = num_samples
+        self.global_batch = global_batch
+        self.local_batch = global_batch // world_size
+        self.world_size = world_size
+        self.seed = seed
+
+    @property
+    def steps_per_epoch(self) -> int:
+        # incomplete last batches are dropped: every step sees a full global batch
+        return self.num_samples // self.global_batch
+
+    def permutation(self, epoch: int) -> np.ndarray:
+        return np.random.default_rng([self.seed, epoch]).permutation(self.num_samples)
+
+    def local_batches(self, epoch: int, rank: int, start_step: int = 0) -> list[list[int]]:
+        """Sample indices of this rank for each step of ``epoch`` from ``start_step`` on."""
+        order = self.permutation(epoch)
+        out = []
+        for k in range(start_step, self.steps_per_epoch):
+            glob = order[k * self.global_batch:(k + 1) * self.global_batch]
+            out.append(glob[rank * self.local_batch:(rank + 1) * self.local_batch].tolist())
+        return out
+
+
+class _FixedBatches(Sampler[list[tuple[int, int]]]):
+    def __init__(self, batches: list[list[int]], epoch: int) -> None:
+        self.batches = batches
+        self.epoch = epoch
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        for b in self.batches:
+            yield [(i, self.epoch) for i in b]
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+
+def _random_crop(sample: dict[str, Any], size: tuple[int, int], rng: np.random.Generator) -> dict[str, Any]:
+    h, w = sample["left"].shape[-2:]
+    ch, cw = size
+    if h < ch or w < cw:
+        raise ValueError(f"sample {sample.get('name', '?')!r} is {h}x{w}, smaller than data.crop_size "
+                         f"{ch}x{cw}")
+    y = int(rng.integers(0, h - ch + 1))
+    x = int(rng.integers(0, w - cw + 1))
+    out = dict(sample)
+    for key in ("left", "right", "disparity", "valid"):
+        out[key] = sample[key][..., y:y + ch, x:x + cw]
+    return out
+
+
+def _photometric(img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    # brightness, contrast, gamma and a per-channel gain: the jitter GwcNet-style recipes use
+    brightness = rng.uniform(0.8, 1.2)
+    contrast = rng.uniform(0.8, 1.2)
+    gamma = rng.uniform(0.8, 1.2)
+    gain = torch.from_numpy(rng.uniform(0.95, 1.05, size=(3, 1, 1)).astype(np.float32))
+    mean = img.mean()
+    out = ((img - mean) * contrast + mean) * brightness * gain
+    return out.clamp(0.0, 1.0) ** gamma
+
+
+class TrainView(Dataset):
+    """Crops, augments and normalises samples of a stereo dataset, reproducibly per (epoch, index)."""
+
+    def __init__(self, dataset: Dataset, cfg: ExperimentConfig, seed: int, augment: bool = True) -> None:
+        self.dataset = dataset
+        self.crop_size = tuple(cfg.data.crop_size)
+        self.color_augment = cfg.data.color_augment and augment
+        self.asymmetric = cfg.data.asymmetric_augment
+        self.crop = augment
+        self.mean = torch.tensor(cfg.model.mean, dtype=torch.float32).view(3, 1, 1)
+        self.std = torch.tensor(cfg.model.std, dtype=torch.float32).view(3, 1, 1)
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, key: tuple[int, int] | int) -> dict[str, Any]:
+        index, epoch = key if isinstance(key, tuple) else (key, 0)
+        sample = self.dataset[index]
+        rng = np.random.default_rng([self.seed, epoch, index])
+        if self.crop:
+            sample = _random_crop(sample, self.crop_size, rng)  # type: ignore[arg-type]
+        left = torch.as_tensor(sample["left"], dtype=torch.float32)
+        right = torch.as_tensor(sample["right"], dtype=torch.float32)
+        if self.color_augment:
+            # separate streams per view; a symmetric jitter gives the right view the left's stream
+            left = _photometric(left, np.random.default_rng([self.seed, epoch, index, 1]))
+            right_stream = 2 if self.asymmetric else 1
+            right = _photometric(right, np.random.default_rng([self.seed, epoch, index, right_stream]))
+        disparity = torch.as_tensor(sample["disparity"], dtype=torch.float32)
+        valid = torch.as_tensor(sample["valid"], dtype=torch.bool)
+        return {
+            "left": (left - self.mean) / self.std,
+            "right": (right - self.mean) / self.std,
+            # invalid pixels become 0, which the loss and the metrics ignore
+            "disparity": torch.where(valid, disparity, torch.zeros_like(disparity)),
+            "raw_left": torch.as_tensor(sample["left"], dtype=torch.float32),
+            "name": str(sample.get("name", index)),
+        }
+
+
+def make_loader(view: TrainView, batches: list[list[int]], epoch: int, num_workers: int,
+                pin_memory: bool = False) -> DataLoader:
+    # a private generator: creating the loader must not consume the global RNG (exact resume)
+    return DataLoader(view, batch_sampler=_FixedBatches(batches, epoch), num_workers=num_workers,
+                      pin_memory=pin_memory, generator=torch.Generator().manual_seed(view.seed))
+
+
+def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
+    """(train, validation) datasets of the configured kind, in the ``stereomamba.data`` dict format."""
+    d = cfg.data
+    if d.dataset == "synthetic":
+        from ..data.synthetic import SyntheticStereo
+
+        train = SyntheticStereo(height=d.crop_size[0], width=d.crop_size[1], length=d.synthetic_train_size,
+                                seed=cfg.train.seed, max_disp=d.synthetic_max_disp)
+        val = SyntheticStereo(height=d.val_size[0], width=d.val_size[1], length=d.synthetic_val_size,
+                              seed=d.synthetic_val_seed, max_disp=d.synthetic_max_disp)
+        return train, val
+    from ..data import build_dataset
+
+    if not d.root:
+        raise ValueError(f"data.root is empty; dataset {d.dataset!r} needs the folder that holds it")
+    return (build_dataset(d.dataset, d.root, split=d.train_split),
+            build_dataset(d.dataset, d.root, split=d.val_split))

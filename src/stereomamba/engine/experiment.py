@@ -1,0 +1,89 @@
+"""Loading an experiment config and building its model.
+
+A YAML may name a registry entry with ``model_name``; its ``model:`` section (and ``--set model.*``
+overrides) then change fields of that entry's default :class:`ModelConfig`. Without ``model_name`` the
+``model:`` section is applied onto the plain :class:`ModelConfig` defaults and the model is built by
+architecture. Either way every key is validated strictly and the resolved config (every field
+written out) reproduces the same model when loaded again.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch.nn as nn
+import yaml
+
+from ..config import ConfigError, ExperimentConfig, from_dict, parse_override, to_dict
+from ..registry import build_from_config, get_entry
+
+
+def _read_yaml_mapping(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    # only the nesting is built here; from_dict below rejects any unknown key
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {key}: {part} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def resolve_experiment(data: dict[str, Any], overrides: list[str] | None = None) -> ExperimentConfig:
+    """Resolve a raw config mapping plus ``key=value`` overrides into a full ExperimentConfig."""
+    data = _deep_merge({}, data)
+    for key, value in map(parse_override, overrides or []):
+        _set_dotted(data, key, value)
+    name = data.get("model_name", "")
+    if not isinstance(name, str):
+        raise ConfigError(f"model_name: expected a string, got {name!r}")
+    base = ExperimentConfig()
+    if name:
+        try:
+            entry = get_entry(name)
+        except KeyError as e:
+            raise ConfigError(f"model_name: {e.args[0]}") from None
+        base.model = entry.default_config
+    return from_dict(ExperimentConfig, _deep_merge(to_dict(base), data))
+
+
+def load_experiment(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
+    path = Path(path)
+    try:
+        return resolve_experiment(_read_yaml_mapping(path), overrides)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def build_model(cfg: ExperimentConfig) -> nn.Module:
+    """The network of ``cfg`` with fresh weights (``model.config`` set to ``cfg.model``)."""
+    if cfg.model_name:
+        entry = get_entry(cfg.model_name)
+        model = entry.builder(cfg.model)
+        model.config = cfg.model  # type: ignore[assignment]
+        return model
+    return build_from_config(cfg.model)

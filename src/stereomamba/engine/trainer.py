@@ -1,0 +1,463 @@
+"""The training loop: AdamW + OneCycle, weighted multi-output smooth-L1, DDP, exact resume.
+
+Run layout (rank 0 writes everything)::
+
+    RUN/config.yaml          resolved ExperimentConfig (every field)
+    RUN/version.json         package version, git commit, torch, world size (+ one entry per resume)
+    RUN/metrics.jsonl        one JSON object per log / validation step
+    RUN/tensorboard/         events, when tensorboard is installed
+    RUN/val/step_XXXXXX_<i>.png
+    RUN/checkpoints/step_XXXXXX/{weights.safetensors, config.json, state.pt}
+    RUN/checkpoints/latest, RUN/checkpoints/best   (text files naming a step folder)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import signal
+import time
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+from tqdm.auto import tqdm
+
+from ..checkpoint import read_config, read_weights
+from ..config import ConfigError, ExperimentConfig, load_yaml, save_yaml, to_dict
+from . import distributed as dist_utils
+from .data import EpochOrder, TrainView, build_datasets, make_loader
+from .experiment import build_model, load_experiment
+from .optim import build_optimizer, build_scheduler, total_steps
+from .records import MetricsLog, write_version
+from .state import capture_rng, load_state, prune, read_pointer, restore_rng, save_checkpoint, step_dir_name
+from .state import write_pointer as _write_pointer
+from .visualize import write_validation_png
+
+# settings that only shape one invocation; a resumed run may change them without breaking exactness
+SESSION_KEYS = frozenset({"train.time_budget_s", "train.stop_after_steps", "train.progress", "data.num_workers",
+                          "train.keep_checkpoints", "train.device"})
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or infinite and ``train.on_nonfinite`` is ``stop``."""
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(a: ExperimentConfig, b: ExperimentConfig) -> list[str]:
+    fa, fb = _flatten(to_dict(a)), _flatten(to_dict(b))
+    return sorted(k for k in fa if fa[k] != fb.get(k))
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _set_deterministic(enabled: bool) -> None:
+    if enabled:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        # warn_only: a few CUDA kernels (e.g. 3D-conv backward) have no deterministic variant
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+        torch.backends.cudnn.deterministic = True
+
+
+def _check_amp(amp: str, device: torch.device) -> None:
+    if amp not in ("none", "bf16", "fp16"):
+        raise ValueError(f"train.amp must be 'none', 'bf16' or 'fp16', got {amp!r}")
+    if amp == "fp16" and device.type != "cuda":
+        raise ValueError("train.amp=fp16 needs CUDA; use bf16 on CPU")
+
+
+def _check_choices(cfg: ExperimentConfig) -> None:
+    t = cfg.train
+    if t.on_nonfinite not in ("stop", "skip"):
+        raise ValueError(f"train.on_nonfinite must be 'stop' or 'skip', got {t.on_nonfinite!r}")
+    for name in ("log_every", "val_every", "save_every"):
+        if getattr(t, name) < 0:
+            raise ValueError(f"train.{name} must be >= 0 (0 = only at the end), got {getattr(t, name)}")
+    if cfg.optim.grad_clip < 0:
+        raise ValueError(f"optim.grad_clip must be >= 0 (0 = off), got {cfg.optim.grad_clip}")
+
+
+def load_init_weights(model: nn.Module, directory: str) -> None:
+    """Strictly load weights from a folder in our format (a checkpoint, or `stereomamba convert` output)."""
+    folder = Path(directory)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"train.init_weights: {folder} is not a folder; expected our format "
+                                "(weights.safetensors + config.json, e.g. from `stereomamba convert`)")
+    saved_cfg, _ = read_config(folder)
+    own_cfg = model.config  # type: ignore[attr-defined]
+    if saved_cfg.architecture != own_cfg.architecture:
+        raise ValueError(f"train.init_weights: {folder} holds a {saved_cfg.architecture!r} model but the "
+                         f"config trains {own_cfg.architecture!r}")
+    from ..checkpoint import load_state_dict_strict
+
+    load_state_dict_strict(model, read_weights(folder / "weights.safetensors"), source=str(folder))
+
+
+class Trainer:
+    """One training run in ``run_dir``; build with :meth:`new` or :meth:`resume`, then call :meth:`fit`."""
+
+    def __init__(self, cfg: ExperimentConfig, run_dir: Path, resume_from: Path | None = None) -> None:
+        _check_choices(cfg)
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.checkpoints = self.run_dir / "checkpoints"
+        self.ctx = dist_utils.setup(cfg.train.device)
+        try:
+            self._prepare_run_dir(resume_from)
+            self._build(resume_from)
+        except BaseException:
+            dist_utils.teardown(self.ctx)
+            raise
+
+    # -- construction -------------------------------------------------------------------------------------
+
+    @classmethod
+    def new(cls, cfg: ExperimentConfig, run_dir: str | Path) -> Trainer:
+        return cls(cfg, Path(run_dir))
+
+    @classmethod
+    def resume(cls, run_dir: str | Path, overrides: list[str] | None = None,
+               config_path: str | Path | None = None) -> Trainer:
+        """Continue ``run_dir`` from its ``latest`` checkpoint with its stored config.
+
+        ``overrides`` and a given ``config_path`` may only change :data:`SESSION_KEYS`; anything else
+        would make the continuation differ from an uninterrupted run, so it is refused.
+        """
+        run_dir = Path(run_dir)
+        stored_path = run_dir / "config.yaml"
+        if not stored_path.is_file():
+            raise FileNotFoundError(f"--resume {run_dir}: no config.yaml; not a run directory")
+        latest = read_pointer(run_dir / "checkpoints", "latest")
+        if latest is None:
+            raise FileNotFoundError(f"--resume {run_dir}: no checkpoints/latest; nothing to resume from")
+        stored = load_yaml(stored_path, ExperimentConfig)
+        wanted = load_experiment(config_path, overrides) if config_path else None
+        if wanted is None:
+            from ..config import apply_overrides
+
+            wanted = apply_overrides(stored, overrides or [])
+        changed = [k for k in config_differences(stored, wanted) if k not in SESSION_KEYS]
+        if changed:
+            raise ConfigError(f"--resume {run_dir}: the config differs from the stored run in "
+                              f"{', '.join(changed)}; only {', '.join(sorted(SESSION_KEYS))} may change "
+                              "when resuming (start a new run, e.g. with train.init_weights, otherwise)")
+        return cls(wanted, run_dir, resume_from=latest)
+
+    def _prepare_run_dir(self, resume_from: Path | None) -> None:
+        error = None
+        if self.ctx.is_main:
+            try:
+                if resume_from is None:
+                    if self.run_dir.exists() and (not self.run_dir.is_dir() or any(self.run_dir.iterdir())):
+                        raise FileExistsError(
+                            f"run directory {self.run_dir} already exists and is not empty; choose another "
+                            f"--out, or continue it with --resume {self.run_dir}")
+                    (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+                    (self.run_dir / "val").mkdir(exist_ok=True)
+                    save_yaml(self.cfg, self.run_dir / "config.yaml")
+                    write_version(self.run_dir, self.ctx.world_size)
+                else:
+                    save_yaml(self.cfg, self.run_dir / "config.yaml")  # only session keys can differ
+                    write_version(self.run_dir, self.ctx.world_size, resumed_from=resume_from.name)
+            except (OSError, ValueError) as e:
+                error = f"{type(e).__name__}: {e}"
+        error = dist_utils.broadcast_object(self.ctx, error)
+        if error:
+            raise FileExistsError(error.split(": ", 1)[1]) if error.startswith("FileExistsError") \
+                else RuntimeError(error)
+
+    def _build(self, resume_from: Path | None) -> None:
+        cfg, ctx = self.cfg, self.ctx
+        _set_deterministic(cfg.train.deterministic)
+        _check_amp(cfg.train.amp, ctx.device)
+        _seed_everything(cfg.train.seed)  # same initial weights on every rank
+        model = build_model(cfg)
+        if cfg.train.init_weights and resume_from is None:
+            load_init_weights(model, cfg.train.init_weights)
+        if cfg.train.sync_bn and ctx.distributed:
+            if ctx.device.type != "cuda":
+                raise ValueError("train.sync_bn needs CUDA (PyTorch's SyncBatchNorm has no CPU kernel); on CPU "
+                                 "use train.freeze_bn for per-sample independent BatchNorm")
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        self.raw_model = model.to(ctx.device)
+        self.optimizer = build_optimizer(self.raw_model, cfg)
+        self.model: nn.Module = self.raw_model
+        if ctx.distributed:
+            ids = [ctx.local_rank] if ctx.device.type == "cuda" else None
+            self.model = nn.parallel.DistributedDataParallel(self.raw_model, device_ids=ids)
+
+        train_set, val_set = build_datasets(cfg)
+        self.train_view = TrainView(train_set, cfg, seed=cfg.train.seed, augment=True)
+        self.val_view = TrainView(val_set, cfg, seed=cfg.train.seed, augment=False)
+        self.order = EpochOrder(len(self.train_view), cfg.data.batch_size, ctx.world_size, cfg.train.seed)
+        self.total_steps = total_steps(cfg, self.order.steps_per_epoch)
+        self.scheduler = build_scheduler(self.optimizer, cfg, self.total_steps)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=cfg.train.amp == "fp16")
+        self.step = 0
+        self.best_val_epe = math.inf
+        self.last_saved_step = -1
+        self.log = MetricsLog(self.run_dir, tensorboard=ctx.is_main) if ctx.is_main else None
+        # each rank its own stream for in-model randomness (drop-path); rank 0 keeps the seed's stream
+        _seed_everything(cfg.train.seed + 7919 * ctx.rank)
+        if resume_from is not None:
+            self._load(resume_from)
+
+    def _load(self, folder: Path) -> None:
+        from ..checkpoint import load_state_dict_strict
+
+        state = load_state(folder)
+        load_state_dict_strict(self.raw_model, read_weights(folder / "weights.safetensors"), source=str(folder))
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.step = int(state["step"])
+        self.best_val_epe = float(state["best_val_epe"])
+        self.last_saved_step = self.step
+        rng = state["rng"]
+        if len(rng) == self.ctx.world_size:
+            restore_rng(rng[self.ctx.rank])
+        elif self.ctx.is_main:
+            tqdm.write(f"note: {folder} was written by {len(rng)} processes, this run has "
+                       f"{self.ctx.world_size}; RNG streams are re-seeded (weights and data order continue)")
+        if self.log is not None:
+            self.log.truncate_after(self.step)
+
+    # -- one step -----------------------------------------------------------------------------------------
+
+    def _autocast(self):  # type: ignore[no-untyped-def]
+        amp = self.cfg.train.amp
+        if amp == "none":
+            return nullcontext()
+        dtype = torch.bfloat16 if amp == "bf16" else torch.float16
+        return torch.autocast(self.ctx.device.type, dtype=dtype)
+
+    def _set_train_mode(self) -> None:
+        self.model.train()
+        if self.cfg.train.freeze_bn:
+            for m in self.model.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+
+    def train_step(self, batch: dict[str, Any]) -> float | None:
+        """One optimiser step; returns the local loss, or None when a non-finite loss was skipped."""
+        from ..models.loss import disparity_loss
+
+        dev = self.ctx.device
+        left, right = batch["left"].to(dev, non_blocking=True), batch["right"].to(dev, non_blocking=True)
+        gt = batch["disparity"].to(dev, non_blocking=True)
+        self._set_train_mode()
+        with self._autocast():
+            preds = self.model(left, right)
+        if isinstance(preds, torch.Tensor):
+            preds = [preds]
+        loss = disparity_loss([p.float() for p in preds], gt, self.cfg.model.max_disp, list(self.cfg.loss.weights))
+        nonfinite = dist_utils.any_rank(self.ctx, not bool(torch.isfinite(loss.detach())))
+        if nonfinite:
+            if self.cfg.train.on_nonfinite == "stop":
+                raise NonFiniteLossError(
+                    f"non-finite loss ({loss.item()}) at step {self.step + 1}; the last good checkpoint is "
+                    f"{self.checkpoints / 'latest'}. Lower optim.lr, set optim.grad_clip, or set "
+                    "train.on_nonfinite=skip")
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scheduler.step()  # the schedule keeps its length: a skipped step is still a step
+            return None
+        self.scaler.scale(loss).backward()
+        if self.cfg.optim.grad_clip > 0:
+            self.scaler.unscale_(self.optimizer)
+            nn.utils.clip_grad_norm_(self.raw_model.parameters(), self.cfg.optim.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        return float(loss.detach())
+
+    # -- validation ---------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Mean per-image EPE and bad-3 (% of valid pixels off by > 3 px) over the validation set.
+
+        Valid pixels have ``0 < gt < model.max_disp``. Ranks split the set and sum their results.
+        """
+        model = _unwrap(self.model)
+        model.eval()
+        n = len(self.val_view)
+        if self.cfg.data.val_max_pairs > 0:
+            n = min(n, self.cfg.data.val_max_pairs)
+        mine = list(range(self.ctx.rank, n, self.ctx.world_size))
+        epe_sum = bad_sum = images = 0.0
+        bs = max(1, self.cfg.data.val_batch_size)
+        for start in range(0, len(mine), bs):
+            items = [self.val_view[i] for i in mine[start:start + bs]]
+            left = torch.stack([it["left"] for it in items]).to(self.ctx.device)
+            right = torch.stack([it["right"] for it in items]).to(self.ctx.device)
+            with self._autocast():
+                pred = model(left, right)
+            pred = pred.float().cpu()
+            for j, it in enumerate(items):
+                gt = it["disparity"]
+                mask = (gt > 0) & (gt < self.cfg.model.max_disp)
+                if not mask.any():
+                    continue
+                err = (pred[j] - gt).abs()[mask]
+                epe_sum += float(err.mean())
+                bad_sum += float((err > 3).float().mean()) * 100
+                images += 1
+                k = mine[start + j]
+                if self.ctx.is_main and start + j < self.cfg.train.val_images:
+                    write_validation_png(self.run_dir / "val" / f"{step_dir_name(self.step)}_{k}.png",
+                                         it["raw_left"], pred[j], gt)
+        epe_sum, bad_sum, images = dist_utils.all_sum(self.ctx, [epe_sum, bad_sum, images])
+        if images == 0:
+            raise RuntimeError("validation set has no pixel with valid ground truth below model.max_disp")
+        return {"val_epe": epe_sum / images, "val_bad3": bad_sum / images}
+
+    # -- checkpoints --------------------------------------------------------------------------------------
+
+    def save(self, mark_best: bool = False) -> None:
+        """Checkpoint the current step (collective: every rank must call it)."""
+        rngs = dist_utils.gather_objects(self.ctx, capture_rng())
+        if self.ctx.is_main:
+            state = {
+                "step": self.step,
+                "epoch": self.step // self.order.steps_per_epoch,
+                "best_val_epe": self.best_val_epe,
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict(),
+                "rng": rngs,
+                "world_size": self.ctx.world_size,
+            }
+            extra = {"step": self.step, "experiment": to_dict(self.cfg)}
+            if self.last_saved_step != self.step:
+                folder = save_checkpoint(self.checkpoints, self.step, self.raw_model, state, extra)
+            else:
+                folder = self.checkpoints / step_dir_name(self.step)
+            _write_pointer(self.checkpoints, "latest", folder.name)
+            if mark_best:
+                _write_pointer(self.checkpoints, "best", folder.name)
+            prune(self.checkpoints, self.cfg.train.keep_checkpoints)
+        self.last_saved_step = self.step
+        dist_utils.barrier(self.ctx)
+
+    # -- the loop -----------------------------------------------------------------------------------------
+
+    def _validate_and_record(self, record: dict[str, Any]) -> bool:
+        metrics = self.validate()
+        record.update(metrics)
+        improved = metrics["val_epe"] < self.best_val_epe
+        if improved:
+            self.best_val_epe = metrics["val_epe"]
+        return improved
+
+    def _due(self, every: int) -> bool:
+        return every > 0 and self.step % every == 0
+
+    def fit(self) -> dict[str, Any]:
+        """Train until the schedule ends or a budget stops it; returns a short summary."""
+        t, ctx = self.cfg.train, self.ctx
+        started = time.monotonic()
+        start_step = self.step
+        stop_requested = {"flag": False}
+        previous_handler = None
+        if ctx.is_main and hasattr(signal, "SIGTERM"):
+            try:
+                previous_handler = signal.signal(signal.SIGTERM, lambda *_: stop_requested.update(flag=True))
+            except ValueError:  # not the main thread
+                previous_handler = None
+        bar = tqdm(total=self.total_steps, initial=self.step, disable=not (ctx.is_main and t.progress),
+                   dynamic_ncols=True, desc="train")
+        last_val: float | None = None
+        reason = "finished"
+        try:
+            if self.step == 0 and t.val_at_start:
+                record = self._record(None)
+                self._validate_and_record(record)
+                last_val = record["val_epe"]
+                if self.log is not None:
+                    self.log.write(record)
+            window_loss, window_n, window_steps, window_t = 0.0, 0, 0, time.monotonic()
+            while self.step < self.total_steps:
+                epoch, within = divmod(self.step, self.order.steps_per_epoch)
+                batches = self.order.local_batches(epoch, ctx.rank, start_step=within)
+                loader = make_loader(self.train_view, batches, epoch, self.cfg.data.num_workers,
+                                     pin_memory=ctx.device.type == "cuda")
+                for batch in loader:
+                    loss = self.train_step(batch)
+                    self.step += 1
+                    window_steps += 1
+                    bar.update(1)
+                    if loss is not None:
+                        window_loss += loss
+                        window_n += 1
+                    done = self.step >= self.total_steps
+                    over_budget = t.time_budget_s > 0 and time.monotonic() - started >= t.time_budget_s
+                    enough = t.stop_after_steps > 0 and self.step - start_step >= t.stop_after_steps
+                    stop = dist_utils.any_rank(ctx, stop_requested["flag"] or over_budget or enough)
+                    record: dict[str, Any] = {}
+                    if self._due(t.log_every) or done or stop:
+                        total, count = dist_utils.all_sum(ctx, [window_loss, float(window_n)])
+                        now = time.monotonic()
+                        record = self._record(total / count if count else None)
+                        record["it_s"] = window_steps / (now - window_t) if now > window_t else None
+                        window_loss, window_n, window_steps, window_t = 0.0, 0, 0, now
+                    improved = False
+                    if self._due(t.val_every) or done:
+                        record = record or self._record(loss)
+                        improved = self._validate_and_record(record)
+                        last_val = record["val_epe"]
+                    if record and self.log is not None:
+                        self.log.write(record)
+                        bar.set_postfix(loss=f"{record['loss']:.3f}" if record.get("loss") is not None else "-",
+                                        epe=f"{last_val:.3f}" if last_val is not None else "-",
+                                        lr=f"{record['lr']:.2e}")
+                    if self._due(t.save_every) or done or stop or improved:
+                        self.save(mark_best=improved)
+                    if stop and not done:
+                        reason = "stopped (budget or signal)"
+                        return self._summary(reason, started)
+                    if done:
+                        break
+            return self._summary(reason, started)
+        finally:
+            bar.close()
+            if self.log is not None:
+                self.log.close()
+            if previous_handler is not None:
+                signal.signal(signal.SIGTERM, previous_handler)
+            dist_utils.teardown(ctx)
+
+    def _record(self, loss: float | None) -> dict[str, Any]:
+        return {"step": self.step, "epoch": self.step // self.order.steps_per_epoch, "loss": loss,
+                "lr": self.scheduler.get_last_lr()[0]}
+
+    def _summary(self, reason: str, started: float) -> dict[str, Any]:
+        return {"run_dir": str(self.run_dir), "step": self.step, "total_steps": self.total_steps,
+                "best_val_epe": self.best_val_epe, "wall_s": time.monotonic() - started, "reason": reason}
+
+
+def train(cfg: ExperimentConfig, run_dir: str | Path) -> dict[str, Any]:
+    """Start a new run in ``run_dir`` (which must not exist or be empty) and train it."""
+    return Trainer.new(cfg, run_dir).fit()
