@@ -91,7 +91,9 @@ def from_official_state_dict(state_dict: Mapping[str, torch.Tensor], layout: str
     from ..registry import create_model
 
     state = strip_prefixes(unwrap_checkpoint(state_dict))
-    name, ours, _dropped = _converter(layout)(state)
-    model = create_model(name, **overrides)
+    name, ours, _dropped, *implied = _converter(layout)(state)
+    # a converter may return a 4th element: config values its layout implies (e.g. a quirk
+    # switch); the caller's overrides win
+    model = create_model(name, **{**(implied[0] if implied else {}), **overrides})
     load_state_dict_strict(model, ours, source=f"converted official '{layout}' state dict")
     return model
