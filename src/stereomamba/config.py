@@ -76,6 +76,18 @@ class ModelConfig:
     num_hourglasses: int = 3
     # how the model pads inputs to its size multiple: "replicate" or "zeros"
     pad_mode: str = "replicate"
+    # "sgbm" baseline (OpenCV StereoSGBM; set these to ../shared/data/SOURCES.md's values to reproduce
+    # its figures). P1/P2 of 0 mean the usual 8*3*bs^2 / 32*3*bs^2; numDisparities = max_disp (x16).
+    sgbm_mode: str = "sgbm_3way"  # "sgbm", "sgbm_3way", "hh" or "hh4"
+    sgbm_block_size: int = 5
+    sgbm_min_disparity: int = 0
+    sgbm_p1: int = 0
+    sgbm_p2: int = 0
+    sgbm_uniqueness_ratio: int = 10
+    sgbm_speckle_window_size: int = 100
+    sgbm_speckle_range: int = 2
+    sgbm_disp12_max_diff: int = 1
+    sgbm_pre_filter_cap: int = 63
 
 
 @dataclass

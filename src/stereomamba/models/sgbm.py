@@ -1,0 +1,90 @@
+"""The classical baseline: OpenCV StereoSGBM wrapped as a parameter-free ``nn.Module``.
+
+It takes the same normalised B x 3 x H x W tensors as every registered model (so ``--model sgbm``
+works in predict / evaluate / benchmark), undoes the normalisation with ``config.mean/std``,
+converts each view to uint8 grayscale and runs ``cv2.StereoSGBM``. Pixels SGBM cannot match
+(occlusions, the left border, uniqueness or speckle rejects) are returned as 0, the value every
+metric in :mod:`stereomamba.metrics` treats as "no answer" and counts as an error.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+import torch.nn as nn
+
+from ..config import ModelConfig
+from ..registry import ModelEntry, register_model
+
+_MODES = {
+    "sgbm": cv2.StereoSGBM_MODE_SGBM,
+    "sgbm_3way": cv2.StereoSGBM_MODE_SGBM_3WAY,
+    "hh": cv2.StereoSGBM_MODE_HH,
+    "hh4": cv2.StereoSGBM_MODE_HH4,
+}
+
+
+def _num_disparities(max_disp: int) -> int:
+    # OpenCV requires a positive multiple of 16; round up so the requested range is covered
+    return max(16, -(-int(max_disp) // 16) * 16)
+
+
+def build_matcher(cfg: ModelConfig) -> cv2.StereoSGBM:
+    """A StereoSGBM object from the ``sgbm_*`` fields of ``cfg`` (validated)."""
+    if cfg.sgbm_mode not in _MODES:
+        raise ValueError(f"sgbm_mode must be one of {sorted(_MODES)}, got {cfg.sgbm_mode!r}")
+    bs = cfg.sgbm_block_size
+    if bs < 1 or bs % 2 == 0:
+        raise ValueError(f"sgbm_block_size must be a positive odd number, got {bs}")
+    p1 = cfg.sgbm_p1 or 8 * 3 * bs * bs
+    p2 = cfg.sgbm_p2 or 32 * 3 * bs * bs
+    if p2 <= p1:
+        raise ValueError(f"StereoSGBM needs P2 > P1, got P1={p1}, P2={p2}")
+    return cv2.StereoSGBM_create(
+        minDisparity=cfg.sgbm_min_disparity, numDisparities=_num_disparities(cfg.max_disp), blockSize=bs,
+        P1=p1, P2=p2, disp12MaxDiff=cfg.sgbm_disp12_max_diff, preFilterCap=cfg.sgbm_pre_filter_cap,
+        uniquenessRatio=cfg.sgbm_uniqueness_ratio, speckleWindowSize=cfg.sgbm_speckle_window_size,
+        speckleRange=cfg.sgbm_speckle_range, mode=_MODES[cfg.sgbm_mode])
+
+
+class SGBM(nn.Module):
+    """StereoSGBM with the ``nn.Module`` interface of our networks (eval only, no parameters)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.config = cfg
+        self.matcher = build_matcher(cfg)
+        self.register_buffer("_mean", torch.tensor(cfg.mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("_std", torch.tensor(cfg.std).view(1, 3, 1, 1), persistent=False)
+
+    def _to_gray_uint8(self, images: torch.Tensor) -> np.ndarray:
+        rgb = (images.float() * self._std.to(images.device) + self._mean.to(images.device)).clamp(0, 1)
+        rgb8 = (rgb * 255.0 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        return np.stack([cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in rgb8])
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        if self.training:
+            raise RuntimeError("sgbm is a classical matcher with nothing to train; call .eval() first")
+        if left.ndim != 4 or left.shape[1] != 3 or left.shape != right.shape:
+            raise ValueError(f"sgbm expects two B x 3 x H x W tensors of one shape, got "
+                             f"{tuple(left.shape)} and {tuple(right.shape)}")
+        grays_left, grays_right = self._to_gray_uint8(left), self._to_gray_uint8(right)
+        out = []
+        for gl, gr in zip(grays_left, grays_right):
+            raw = self.matcher.compute(gl, gr)  # int16, 16 x disparity, (minDisparity - 1) * 16 = invalid
+            disp = raw.astype(np.float32) / 16.0
+            disp[raw < self.config.sgbm_min_disparity * 16] = 0.0
+            disp[disp < 0] = 0.0
+            out.append(torch.from_numpy(disp))
+        return torch.stack(out).to(left.device)
+
+
+def _build(cfg: ModelConfig) -> nn.Module:
+    return SGBM(cfg)
+
+
+register_model(ModelEntry(
+    name="sgbm", builder=_build, default_config=ModelConfig(architecture="sgbm"),
+    description="OpenCV StereoSGBM baseline (3-way, 192 disparities; holes returned as 0)",
+    size_multiple=1, tags=("baseline", "classical")))

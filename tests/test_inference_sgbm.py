@@ -1,0 +1,62 @@
+"""The sgbm baseline through the registry: geometry, holes, config, train-mode refusal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from inference_pairs import positive_shift_pair
+from stereomamba.registry import create_model, list_models
+
+
+def _normalised(img: np.ndarray, model) -> torch.Tensor:
+    t = torch.from_numpy(img).permute(2, 0, 1)[None]
+    mean = torch.tensor(model.config.mean).view(1, 3, 1, 1)
+    std = torch.tensor(model.config.std).view(1, 3, 1, 1)
+    return (t - mean) / std
+
+
+def test_sgbm_is_registered_without_parameters():
+    assert "sgbm" in list_models()
+    model = create_model("sgbm")
+    assert model.config.architecture == "sgbm" and model.config.max_disp == 192
+    assert len(model.state_dict()) == 0 and sum(p.numel() for p in model.parameters()) == 0
+
+
+def test_sgbm_recovers_a_constant_shift_and_marks_holes_zero():
+    left, right = positive_shift_pair(48, 288, 7)
+    model = create_model("sgbm").eval()
+    disp = model(_normalised(left, model), _normalised(right, model))
+    assert disp.shape == (1, 48, 288) and disp.dtype == torch.float32
+    d = disp[0].numpy()
+    # OpenCV cannot match the first numDisparities columns: they are holes, returned as 0
+    assert (d[:, :192] == 0).all()
+    matched = d[:, 192:][d[:, 192:] > 0]
+    assert matched.size > 0.9 * d[:, 192:].size
+    np.testing.assert_allclose(np.median(matched), 7.0)
+    assert np.mean(np.abs(matched - 7.0) < 0.5) > 0.95
+    assert (d >= 0).all()
+
+
+def test_sgbm_config_fields_reach_opencv_and_are_validated():
+    model = create_model("sgbm", max_disp=40, sgbm_block_size=7, sgbm_uniqueness_ratio=5)
+    assert model.matcher.getNumDisparities() == 48  # rounded up to OpenCV's multiple of 16
+    assert model.matcher.getBlockSize() == 7 and model.matcher.getP1() == 8 * 3 * 49
+    assert model.matcher.getP2() == 32 * 3 * 49 and model.matcher.getUniquenessRatio() == 5
+    with pytest.raises(ValueError, match="odd"):
+        create_model("sgbm", sgbm_block_size=4)
+    with pytest.raises(ValueError, match="sgbm_mode"):
+        create_model("sgbm", sgbm_mode="fast")
+
+
+def test_sgbm_batches_and_refuses_train_mode():
+    left, right = positive_shift_pair(32, 224, 5)
+    model = create_model("sgbm", max_disp=16).eval()
+    lt, rt = _normalised(left, model), _normalised(right, model)
+    both = model(torch.cat([lt, rt.flip(-1)]), torch.cat([rt, lt.flip(-1)]))
+    assert both.shape == (2, 32, 224)
+    np.testing.assert_array_equal(both[0].numpy(), model(lt, rt)[0].numpy())
+    model.train()
+    with pytest.raises(RuntimeError, match="nothing to train"):
+        model(lt, rt)
