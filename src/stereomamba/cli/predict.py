@@ -1,0 +1,173 @@
+"""``stereomamba predict``: disparity (and depth, point clouds, a colour video) for pairs, folders or video."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """--model/--weights and the run settings shared by predict and evaluate."""
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--model", help="registered model name (see `stereomamba models`), e.g. sgbm")
+    which.add_argument("--weights", help="model directory in our format (weights.safetensors + config.json)")
+    parser.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a model config field, e.g. sgbm_block_size=7 (repeatable)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 or auto (default)")
+    parser.add_argument("--dtype", default="float32", help="float32, bf16 or fp16 (autocast)")
+    parser.add_argument("--max-disp", type=int, default=None,
+                        help="disparity range of the cost volume at network resolution (memory)")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="run the network on images resized by this factor (memory); disparity is mapped back")
+
+
+def build_predictor(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from stereomamba.config import parse_override
+    from stereomamba.inference.predictor import Predictor, load_model_for_inference
+
+    overrides = dict(parse_override(item) for item in args.model_set)
+    model = load_model_for_inference(args.model, args.weights, max_disp=args.max_disp, overrides=overrides)
+    return Predictor(model, device=args.device, dtype=args.dtype, scale=args.scale)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("left", nargs="?", help="left image (with RIGHT)")
+    parser.add_argument("right", nargs="?", help="right image")
+    parser.add_argument("--left-dir", help="folder of left images (matched to --right-dir by file name)")
+    parser.add_argument("--right-dir", help="folder of right images")
+    parser.add_argument("--video", help="one stereo video holding both views per frame (see --layout)")
+    parser.add_argument("--layout", choices=["stacked", "side-by-side"], default="stacked",
+                        help="--video layout: left on top (stacked, default) or left half (side-by-side)")
+    parser.add_argument("--left-video", help="left-view video (with --right-video)")
+    parser.add_argument("--right-video", help="right-view video")
+    parser.add_argument("--max-frames", type=int, default=None, help="stop after this many pairs/frames")
+    add_model_arguments(parser)
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--save-numpy", action="store_true", help="write float .npy instead of .pfm")
+    parser.add_argument("--vmax", type=float, default=None,
+                        help="top of the fixed colour range in px (default: the disparity range searched)")
+    parser.add_argument("--colormap", default="turbo", help="turbo (default), jet, magma, inferno, viridis, gray")
+    parser.add_argument("--png-scale", type=float, default=None,
+                        help="uint16 PNG stores disparity x this (default 256, lowered if the range needs it)")
+    parser.add_argument("--calib", help="calibration for depth: stereo_calib.json, Middlebury calib.txt, "
+                                        "OpenCV YAML or StereoMIS .ini")
+    parser.add_argument("--fx", type=float, help="rectified focal length in px (instead of --calib)")
+    parser.add_argument("--baseline", type=float, help="baseline (depth comes out in its unit, e.g. mm)")
+    parser.add_argument("--cx", type=float, help="principal point x for --ply (default: image centre)")
+    parser.add_argument("--cy", type=float, help="principal point y for --ply (default: image centre)")
+    parser.add_argument("--doffs", type=float, default=0.0, help="x-difference of principal points (Middlebury)")
+    parser.add_argument("--ply", action="store_true", help="also write a coloured PLY point cloud per frame")
+    parser.add_argument("--save-video", action="store_true", help="also write the colourised disparity as mp4")
+
+
+def _source(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from stereomamba.inference import sources
+
+    chosen = [name for name, given in (("LEFT RIGHT", args.left or args.right),
+                                       ("--left-dir/--right-dir", args.left_dir or args.right_dir),
+                                       ("--video", args.video),
+                                       ("--left-video/--right-video", args.left_video or args.right_video)) if given]
+    if len(chosen) != 1:
+        raise ValueError("give exactly one input: LEFT RIGHT, --left-dir/--right-dir, --video or "
+                         f"--left-video/--right-video (got {', '.join(chosen) or 'none'})")
+    if args.left or args.right:
+        if not (args.left and args.right):
+            raise ValueError("a single pair needs both LEFT and RIGHT image paths")
+        return sources.single_pair(args.left, args.right)
+    if args.left_dir or args.right_dir:
+        if not (args.left_dir and args.right_dir):
+            raise ValueError("--left-dir and --right-dir go together")
+        return sources.folder_pairs(args.left_dir, args.right_dir)
+    if args.video:
+        return sources.StereoVideoSource(args.video, args.layout)
+    if not (args.left_video and args.right_video):
+        raise ValueError("--left-video and --right-video go together")
+    return sources.TwoVideoSource(args.left_video, args.right_video)
+
+
+def _calibration(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from stereomamba.inference.outputs import DepthCalibration
+
+    if args.calib and (args.fx is not None or args.baseline is not None):
+        raise ValueError("give either --calib FILE or --fx/--baseline, not both")
+    if args.calib:
+        from stereomamba.inference.calibration import load_depth_calibration
+
+        return load_depth_calibration(args.calib)
+    if (args.fx is None) != (args.baseline is None):
+        raise ValueError("depth needs both --fx and --baseline")
+    if args.fx is None:
+        if args.ply:
+            raise ValueError("--ply needs a calibration: --calib FILE or --fx F --baseline B")
+        return None
+    return DepthCalibration(args.fx, args.baseline, args.cx, args.cy, args.doffs)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from stereomamba.inference.outputs import (
+        ColorVideoWriter,
+        OutputOptions,
+        png_scale_for,
+        write_frame_outputs,
+    )
+
+    source = _source(args)
+    calib = _calibration(args)
+    predictor = build_predictor(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    vmax = args.vmax if args.vmax is not None else predictor.max_disp
+    opts = OutputOptions(out, args.save_numpy, args.png_scale or png_scale_for(predictor.max_disp * 1.25),
+                         vmax, args.colormap, calib, args.ply)
+    video = ColorVideoWriter(out / "disparity_color.mp4", source.fps, vmax, args.colormap) if args.save_video else None
+    total = len(source) if args.max_frames is None else min(len(source), args.max_frames)
+    times: list[float] = []
+    bar = tqdm(total=total, desc="predict", unit="pair")
+    try:
+        for index, frame in enumerate(source):
+            if index >= total:
+                break
+            start = time.perf_counter()
+            disp = predictor(frame.left, frame.right)
+            if predictor.device.type == "cuda":
+                torch.cuda.synchronize(predictor.device)
+            times.append(time.perf_counter() - start)
+            write_frame_outputs(opts, frame.name, disp, frame.left)
+            if video is not None:
+                video.add(disp)
+            bar.update(1)
+            bar.set_postfix(fps=f"{len(times) / sum(times):.2f}")
+    finally:
+        bar.close()
+        if video is not None:
+            video.close()
+    _write_summary(args, predictor, opts, times)
+    fps = len(times) / sum(times) if times else 0.0
+    print(f"{len(times)} pair(s) -> {out}; network time {fps:.2f} FPS on {predictor.device} "
+          f"({predictor.dtype_name}, I/O not included)")
+    return 0
+
+
+def _write_summary(args, predictor, opts, times) -> None:  # type: ignore[no-untyped-def]
+    import torch
+
+    summary = {
+        "model": args.model, "weights": args.weights, "architecture": predictor.config.architecture,
+        "device": str(predictor.device), "dtype": predictor.dtype_name, "threads": torch.get_num_threads(),
+        "scale": predictor.scale, "max_disp_full_resolution": predictor.max_disp,
+        "disparity_png": {"scale": opts.png_scale, "meaning": "disparity_px = value / scale; 0 = invalid"},
+        "color": {"vmin": 0.0, "vmax": opts.vmax, "colormap": opts.colormap, "invalid": "black"},
+        "depth": None if opts.calib is None else {
+            "fx": opts.calib.fx, "baseline": opts.calib.baseline, "doffs": opts.calib.doffs,
+            "unit": "the baseline's unit (mm for stereo_calib.json / calib.txt)",
+            "png": "uint16 rounded depth in that unit; 0 = none or > 65535"},
+        "frames": len(times),
+        "network_seconds_per_frame": (sum(times) / len(times)) if times else None,
+        "fps_network_only": (len(times) / sum(times)) if times else None,
+    }
+    (opts.out_dir / "predict.json").write_text(json.dumps(summary, indent=2) + "\n")

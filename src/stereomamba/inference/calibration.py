@@ -1,0 +1,36 @@
+"""Calibration files -> :class:`~stereomamba.inference.outputs.DepthCalibration` for depth output.
+
+Parsing belongs to :mod:`stereomamba.geometry` (stereo_calib.json, Middlebury calib.txt, OpenCV
+YAML, StereoMIS ini); this only adapts its result to the few numbers depth needs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .outputs import DepthCalibration
+
+
+def from_stereo_calibration(calib: Any) -> DepthCalibration:
+    """Adapt a geometry ``StereoCalibration`` (or any object / dict with fx, baseline, ...)."""
+    def get(key: str, default: Any = None) -> Any:
+        return calib.get(key, default) if isinstance(calib, dict) else getattr(calib, key, default)
+
+    fx, baseline = get("fx"), get("baseline")
+    if fx is None or baseline is None:
+        raise ValueError(f"calibration {type(calib).__name__} has no fx/baseline")
+    return DepthCalibration(float(fx), abs(float(baseline)), get("cx"), get("cy"), float(get("doffs", 0.0) or 0.0))
+
+
+def load_depth_calibration(path: str | Path) -> DepthCalibration:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--calib {path}: no such file")
+    from .. import geometry
+
+    loader = getattr(geometry, "load_calibration", None)
+    if loader is None:
+        raise RuntimeError("stereomamba.geometry has no load_calibration() in this version: "
+                           "use --fx F --baseline B instead of --calib")
+    return from_stereo_calibration(loader(path))

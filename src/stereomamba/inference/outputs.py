@@ -1,0 +1,178 @@
+"""Writers for what ``stereomamba predict`` produces, one set of files per frame.
+
+For a frame named ``N`` under ``--out DIR``:
+
+* ``N_disp.pfm`` (or ``N_disp.npy`` with ``--save-numpy``): lossless float32 disparity (px);
+* ``N_disp16.png``: uint16 PNG of ``round(disparity * scale)``, 0 = invalid; the scale is
+  recorded in ``DIR/predict.json``;
+* ``N_color.png``: colour map over the **fixed** range [0, vmax] so video frames do not flicker;
+  pixels without a disparity (<= 0) are black;
+* with a calibration: ``N_depth.pfm``/``.npy`` (depth in the baseline's unit) and
+  ``N_depth16.png`` (uint16 depth in the baseline's unit, i.e. mm for the usual calibrations;
+  0 = no depth or beyond 65,535);
+* with ``--ply``: ``N.ply``, the valid pixels as coloured 3-D points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..metrics.depth import depth_from_disparity
+
+COLORMAPS = {"turbo": cv2.COLORMAP_TURBO, "jet": cv2.COLORMAP_JET, "magma": cv2.COLORMAP_MAGMA,
+             "inferno": cv2.COLORMAP_INFERNO, "viridis": cv2.COLORMAP_VIRIDIS, "gray": -1}
+
+
+@dataclass(frozen=True)
+class DepthCalibration:
+    """What depth and point clouds need: rectified focal length (px), baseline, principal point."""
+
+    fx: float
+    baseline: float
+    cx: float | None = None
+    cy: float | None = None
+    doffs: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.fx > 0 and self.baseline > 0):
+            raise ValueError(f"calibration needs fx > 0 and baseline > 0, got fx={self.fx}, baseline={self.baseline}")
+
+
+def colorize_disparity(disp: np.ndarray, vmax: float, vmin: float = 0.0, colormap: str = "turbo") -> np.ndarray:
+    """H x W x 3 uint8 **BGR** (ready for cv2) over the fixed range [vmin, vmax]; invalid -> black."""
+    if vmax <= vmin:
+        raise ValueError(f"--vmax ({vmax}) must be greater than vmin ({vmin})")
+    if colormap not in COLORMAPS:
+        raise ValueError(f"colour map must be one of {', '.join(COLORMAPS)}, got {colormap!r}")
+    disp = np.asarray(disp, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(disp) & (disp > 0)
+    levels = np.zeros(disp.shape, dtype=np.uint8)
+    levels[valid] = np.rint(np.clip((disp[valid] - vmin) / (vmax - vmin), 0, 1) * 255).astype(np.uint8)
+    if COLORMAPS[colormap] < 0:
+        bgr = np.repeat(levels[..., None], 3, axis=2)
+    else:
+        bgr = cv2.applyColorMap(levels, COLORMAPS[colormap])
+    bgr[~valid] = 0
+    return bgr
+
+
+def png_scale_for(max_disp: float) -> float:
+    """The largest power-of-two PNG scale (<= 256, KITTI's) that stores ``max_disp`` in 16 bits."""
+    scale = 256.0
+    while max_disp * scale > 65535 and scale > 1 / 64:
+        scale /= 2
+    return scale
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), image):
+        raise RuntimeError(f"{path}: OpenCV could not write this PNG")
+
+
+def depth_png(depth: np.ndarray) -> np.ndarray:
+    """uint16 rounded depth; 0 where there is none or it does not fit in 16 bits."""
+    coded = np.rint(depth)
+    coded[(coded <= 0) | (coded > 65535) | ~np.isfinite(coded)] = 0
+    return coded.astype(np.uint16)
+
+
+def disparity_to_points(disp: np.ndarray, calib: DepthCalibration) -> tuple[np.ndarray, np.ndarray]:
+    """(N x 3 points in the left camera frame, N-long flat pixel indices) of the pixels with depth."""
+    h, w = disp.shape
+    depth = depth_from_disparity(disp, calib.fx, calib.baseline, calib.doffs)
+    cx = (w - 1) / 2 if calib.cx is None else calib.cx
+    cy = (h - 1) / 2 if calib.cy is None else calib.cy
+    ys, xs = np.nonzero(depth > 0)
+    z = depth[ys, xs]
+    points = np.stack([(xs - cx) * z / calib.fx, (ys - cy) * z / calib.fx, z], axis=1)
+    return points.astype(np.float32), ys * w + xs
+
+
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
+    """Binary little-endian PLY with float x, y, z and uchar red, green, blue."""
+    n = len(points)
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    record = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
+    data = np.empty(n, dtype=record)
+    data["xyz"], data["rgb"] = points, colors
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(header.encode("ascii") + data.tobytes())
+
+
+@dataclass
+class OutputOptions:
+    out_dir: Path
+    save_numpy: bool = False
+    png_scale: float = 256.0
+    vmax: float = 192.0
+    colormap: str = "turbo"
+    calib: DepthCalibration | None = None
+    ply: bool = False
+
+
+def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_rgb: np.ndarray) -> dict[str, Path]:
+    """Write every requested file for one frame; returns {kind: path}."""
+    from ..data.io import write_disparity_png, write_pfm
+
+    out = opts.out_dir
+    written: dict[str, Path] = {}
+    lossless = out / f"{name}_disp.{'npy' if opts.save_numpy else 'pfm'}"
+    _write_float(lossless, disp, write_pfm)
+    written["disparity"] = lossless
+    written["disparity_png"] = out / f"{name}_disp16.png"
+    write_disparity_png(written["disparity_png"], disp, opts.png_scale)
+    written["color"] = out / f"{name}_color.png"
+    _write_png(written["color"], colorize_disparity(disp, opts.vmax, colormap=opts.colormap))
+    if opts.calib is not None:
+        depth = depth_from_disparity(disp, opts.calib.fx, opts.calib.baseline, opts.calib.doffs)
+        written["depth"] = out / f"{name}_depth.{'npy' if opts.save_numpy else 'pfm'}"
+        _write_float(written["depth"], depth.astype(np.float32), write_pfm)
+        written["depth_png"] = out / f"{name}_depth16.png"
+        _write_png(written["depth_png"], depth_png(depth))
+    if opts.ply:
+        if opts.calib is None:
+            raise ValueError("--ply needs a calibration (--calib FILE or --fx F --baseline B)")
+        points, flat = disparity_to_points(disp, opts.calib)
+        colors = np.rint(np.clip(left_rgb.reshape(-1, 3)[flat], 0, 1) * 255).astype(np.uint8)
+        written["ply"] = out / f"{name}.ply"
+        write_ply(written["ply"], points, colors)
+    return written
+
+
+def _write_float(path: Path, array: np.ndarray, write_pfm) -> None:  # type: ignore[no-untyped-def]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".npy":
+        np.save(path, np.asarray(array, dtype=np.float32))
+    else:
+        write_pfm(path, array)
+
+
+class ColorVideoWriter:
+    """Colourised disparity frames into an mp4 (fixed range, so colours mean the same in every frame)."""
+
+    def __init__(self, path: Path, fps: float | None, vmax: float, colormap: str = "turbo") -> None:
+        self.path, self.fps, self.vmax, self.colormap = path, fps or 10.0, vmax, colormap
+        self._writer: cv2.VideoWriter | None = None
+
+    def add(self, disp: np.ndarray) -> None:
+        frame = colorize_disparity(disp, self.vmax, colormap=self.colormap)
+        if self._writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            h, w = frame.shape[:2]
+            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            if not self._writer.isOpened():
+                raise RuntimeError(f"{self.path}: OpenCV cannot write an mp4 video here")
+        self._writer.write(frame)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None

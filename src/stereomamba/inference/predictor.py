@@ -1,0 +1,147 @@
+"""The inference core: RGB arrays in, full-resolution float32 disparity out.
+
+:class:`Predictor` owns everything between an image pair and a disparity map: input checks,
+optional down-scaling for memory (``scale``), normalisation with the statistics that belong to
+the weights (``model.config.mean/std``), device placement, ``torch.inference_mode`` and bf16/fp16
+autocast. Padding to the network's size multiple is the model's own job (every registered model
+pads and crops back), so any H x W goes in.
+"""
+
+from __future__ import annotations
+
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn as nn
+
+from ..config import ModelConfig
+
+DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
+          "fp16": torch.float16, "float16": torch.float16}
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when present else CPU; an unavailable CUDA device is an error, not a fallback."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(f"--device {name!r} is not a torch device ({e})") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"--device {name}: CUDA is not available on this machine (use --device cpu)")
+    return device
+
+
+def resolve_dtype(name: str) -> torch.dtype:
+    if name not in DTYPES:
+        raise ValueError(f"--dtype must be one of {', '.join(DTYPES)}, got {name!r}")
+    return DTYPES[name]
+
+
+def load_model_for_inference(model_name: str | None = None, weights: str | Path | None = None,
+                             max_disp: int | None = None, overrides: dict[str, Any] | None = None) -> nn.Module:
+    """Build ``--model NAME`` (random init unless it has bundled weights) or load ``--weights DIR``.
+
+    ``max_disp`` rebuilds the model with another disparity range (the cost volume's depth); the
+    weights do not depend on it. ``overrides`` are further :class:`ModelConfig` fields.
+    """
+    from ..checkpoint import WEIGHTS_NAME, load_state_dict_strict, read_config, read_weights
+    from ..config import apply_overrides
+    from ..registry import build_from_config, create_model, get_entry
+
+    if (model_name is None) == (weights is None):
+        raise ValueError("give exactly one of --model NAME or --weights DIR")
+    changes = dict(overrides or {})
+    if max_disp is not None:
+        if max_disp <= 0:
+            raise ValueError(f"--max-disp must be positive, got {max_disp}")
+        changes["max_disp"] = int(max_disp)
+    if weights is not None:
+        directory = Path(weights)
+        if not directory.is_dir():
+            raise FileNotFoundError(f"--weights {directory}: not a directory (expected weights.safetensors + config.json)")
+        cfg, _ = read_config(directory)
+        cfg = apply_overrides(cfg, changes)
+        model = build_from_config(cfg)
+        load_state_dict_strict(model, read_weights(directory / WEIGHTS_NAME), source=str(directory / WEIGHTS_NAME))
+    else:
+        entry = get_entry(str(model_name))
+        if entry.pretrained_dir is not None:
+            model = load_model_for_inference(weights=entry.pretrained_dir, max_disp=max_disp, overrides=overrides)
+        else:
+            model = create_model(str(model_name), **changes)
+    return model.eval()
+
+
+class Predictor:
+    """Run ``model`` on RGB pairs (H x W x 3 float in [0, 1]); returns H x W float32 disparity.
+
+    ``scale`` < 1 feeds the network a resized pair (less memory and time) and maps the answer
+    back to full resolution: the disparity map is resized and multiplied by ``1 / scale``.
+    ``max_disp`` is the full-resolution disparity range covered, ``model.config.max_disp / scale``
+    unless given (it is what a fixed colour range should default to).
+    """
+
+    def __init__(self, model: nn.Module, device: str | torch.device = "cpu", dtype: str = "float32",
+                 scale: float = 1.0, max_disp: float | None = None) -> None:
+        cfg = getattr(model, "config", None)
+        if not isinstance(cfg, ModelConfig):
+            raise ValueError("the model has no ModelConfig in .config (build it with create_model / load_model)")
+        if not 0 < scale <= 4:
+            raise ValueError(f"--scale must be in (0, 4], got {scale}")
+        self.device = device if isinstance(device, torch.device) else resolve_device(device)
+        self.dtype_name = dtype
+        self.dtype = resolve_dtype(dtype)
+        self.scale = float(scale)
+        self.config = cfg
+        self.max_disp = float(max_disp) if max_disp is not None else cfg.max_disp / self.scale
+        self.model = model.to(self.device).eval()
+        self._mean = torch.tensor(cfg.mean, device=self.device).view(1, 3, 1, 1)
+        self._std = torch.tensor(cfg.std, device=self.device).view(1, 3, 1, 1)
+
+    def _check_pair(self, left: np.ndarray, right: np.ndarray) -> None:
+        for name, img in (("left", left), ("right", right)):
+            if img.ndim != 3 or img.shape[2] != 3:
+                raise ValueError(f"{name} image must be H x W x 3 RGB, got shape {img.shape}")
+        if left.shape != right.shape:
+            raise ValueError(f"left image is {left.shape[1]}x{left.shape[0]} but right is "
+                             f"{right.shape[1]}x{right.shape[0]}: a stereo pair must be rectified to one size")
+
+    def _resize(self, img: np.ndarray, width: int, height: int) -> np.ndarray:
+        shrink = width < img.shape[1]
+        return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+    def _to_tensor(self, img: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(np.ascontiguousarray(img, dtype=np.float32)).permute(2, 0, 1)[None].to(self.device)
+        return (t - self._mean) / self._std
+
+    def _autocast(self):  # type: ignore[no-untyped-def]
+        if self.dtype == torch.float32:
+            return nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.dtype)
+
+    def run_network(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """Normalised B x 3 x h x w tensors -> B x h x w float32 disparity at network resolution."""
+        with torch.inference_mode(), self._autocast():
+            disp = self.model(left, right)
+        if isinstance(disp, (list, tuple)):
+            raise RuntimeError("the model returned a list of maps: it is in train mode")
+        return disp.float()
+
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        left, right = np.asarray(left), np.asarray(right)
+        self._check_pair(left, right)
+        h, w = left.shape[:2]
+        if self.scale != 1.0:
+            sw, sh = max(1, round(w * self.scale)), max(1, round(h * self.scale))
+            left, right = self._resize(left, sw, sh), self._resize(right, sw, sh)
+        disp = self.run_network(self._to_tensor(left), self._to_tensor(right))[0].cpu().numpy()
+        if self.scale != 1.0:
+            # disparity is a horizontal distance: it grows with the width ratio
+            disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_LINEAR) * (w / disp.shape[1])
+        return np.ascontiguousarray(disp, dtype=np.float32)

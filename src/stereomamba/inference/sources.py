@@ -1,0 +1,164 @@
+"""Where stereo pairs come from: one pair of files, two folders, one stereo video or two videos.
+
+Every source is an iterable of :class:`StereoFrame` (RGB float32 H x W x 3 in [0, 1]) with a
+length for the progress bar; unreadable inputs raise with the file named.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+VIDEO_LAYOUTS = ("stacked", "side-by-side")
+
+
+@dataclass
+class StereoFrame:
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+
+
+class PairSource:
+    """Explicit (left, right) file pairs, read lazily."""
+
+    def __init__(self, pairs: list[tuple[Path, Path]], names: list[str]) -> None:
+        self.pairs, self.names = pairs, names
+        self.fps: float | None = None
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __iter__(self) -> Iterator[StereoFrame]:
+        from ..data.io import read_image
+
+        for (lp, rp), name in zip(self.pairs, self.names):
+            yield StereoFrame(name, read_image(lp), read_image(rp))
+
+
+def single_pair(left: str | Path, right: str | Path) -> PairSource:
+    left, right = Path(left), Path(right)
+    for p in (left, right):
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: no such image file")
+    return PairSource([(left, right)], [left.stem])
+
+
+def _images_in(folder: Path) -> dict[str, Path]:
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: not a directory")
+    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
+
+
+def folder_pairs(left_dir: str | Path, right_dir: str | Path) -> PairSource:
+    """Images matched by file stem; a stem present on one side only is an error (naming it)."""
+    lefts, rights = _images_in(Path(left_dir)), _images_in(Path(right_dir))
+    if not lefts:
+        raise FileNotFoundError(f"{left_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    only_left, only_right = sorted(set(lefts) - set(rights)), sorted(set(rights) - set(lefts))
+    if only_left or only_right:
+        raise ValueError(f"left and right folders do not match: only in {left_dir}: {only_left[:5]}, "
+                         f"only in {right_dir}: {only_right[:5]}")
+    stems = sorted(lefts)
+    return PairSource([(lefts[s], rights[s]) for s in stems], stems)
+
+
+def _open_video(path: Path) -> cv2.VideoCapture:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such video file")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"{path}: OpenCV cannot open this video")
+    return cap
+
+
+def _bgr_to_rgb_float(frame: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(frame[..., ::-1], dtype=np.float32) / 255.0
+
+
+def split_stereo_frame(frame: np.ndarray, layout: str, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Cut one frame holding both views: left on top (``stacked``) or on the left (``side-by-side``)."""
+    h, w = frame.shape[:2]
+    if layout == "stacked":
+        if h % 2:
+            raise ValueError(f"{where}: frame height {h} is odd, so it cannot hold two stacked views "
+                             "(is it --layout side-by-side?)")
+        return frame[: h // 2], frame[h // 2:]
+    if layout == "side-by-side":
+        if w % 2:
+            raise ValueError(f"{where}: frame width {w} is odd, so it cannot hold two side-by-side views "
+                             "(is it --layout stacked?)")
+        return frame[:, : w // 2], frame[:, w // 2:]
+    raise ValueError(f"--layout must be one of {', '.join(VIDEO_LAYOUTS)}, got {layout!r}")
+
+
+class StereoVideoSource:
+    """One video whose frames hold both views."""
+
+    def __init__(self, path: str | Path, layout: str) -> None:
+        if layout not in VIDEO_LAYOUTS:
+            raise ValueError(f"--layout must be one of {', '.join(VIDEO_LAYOUTS)}, got {layout!r}")
+        self.path, self.layout = Path(path), layout
+        cap = _open_video(self.path)
+        self.frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+        cap.release()
+
+    def __len__(self) -> int:
+        return self.frames
+
+    def __iter__(self) -> Iterator[StereoFrame]:
+        cap = _open_video(self.path)
+        try:
+            index = 0
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                left, right = split_stereo_frame(frame, self.layout, f"{self.path} frame {index}")
+                yield StereoFrame(f"frame_{index:06d}", _bgr_to_rgb_float(left), _bgr_to_rgb_float(right))
+                index += 1
+        finally:
+            cap.release()
+
+
+class TwoVideoSource:
+    """A left video and a right video, frame by frame; they must have the same length."""
+
+    def __init__(self, left: str | Path, right: str | Path) -> None:
+        self.left, self.right = Path(left), Path(right)
+        counts = []
+        for p in (self.left, self.right):
+            cap = _open_video(p)
+            counts.append(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+            if p == self.left:
+                self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+            cap.release()
+        self.frames = min(counts)
+
+    def __len__(self) -> int:
+        return self.frames
+
+    def __iter__(self) -> Iterator[StereoFrame]:
+        cl, cr = _open_video(self.left), _open_video(self.right)
+        try:
+            index = 0
+            while True:
+                ok_l, fl = cl.read()
+                ok_r, fr = cr.read()
+                if ok_l != ok_r:
+                    shorter = self.left if not ok_l else self.right
+                    raise ValueError(f"{shorter} ends at frame {index} but the other video goes on: "
+                                     "the two videos must have the same number of frames")
+                if not ok_l:
+                    break
+                yield StereoFrame(f"frame_{index:06d}", _bgr_to_rgb_float(fl), _bgr_to_rgb_float(fr))
+                index += 1
+        finally:
+            cl.release()
+            cr.release()

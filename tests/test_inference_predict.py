@@ -1,0 +1,191 @@
+"""``stereomamba predict`` end to end on generated pairs with the sgbm baseline."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from inference_pairs import positive_shift_pair
+from stereomamba.cli.main import main
+from stereomamba.data.io import read_pfm, write_image
+from stereomamba.inference.outputs import colorize_disparity
+from stereomamba.inference.predictor import Predictor, load_model_for_inference
+from stereomamba.inference.sources import split_stereo_frame
+
+H, W, SHIFT = 40, 256, 6
+
+
+def _write_pair(folder, name="pair", h=H, w=W, shift=SHIFT, seed=0):
+    left, right = positive_shift_pair(h, w, shift, seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_image(folder / f"{name}_L.png", left)
+    write_image(folder / f"{name}_R.png", right)
+    return folder / f"{name}_L.png", folder / f"{name}_R.png"
+
+
+def _sgbm_predictor(**kw):
+    return Predictor(load_model_for_inference("sgbm", max_disp=kw.pop("max_disp", 32)), device="cpu", **kw)
+
+
+def test_predictor_returns_full_resolution_float32_and_rejects_unrectified_pairs():
+    left, right = positive_shift_pair(H, W, SHIFT)
+    pred = _sgbm_predictor()
+    disp = pred(left, right)
+    assert disp.shape == (H, W) and disp.dtype == np.float32
+    assert np.median(disp[:, 40:]) == pytest.approx(SHIFT)
+    with pytest.raises(ValueError, match="rectified"):
+        pred(left, right[:, :-2])
+    with pytest.raises(ValueError, match="H x W x 3"):
+        pred(left[..., 0], right[..., 0])
+
+
+def test_predictor_scale_maps_disparity_back_to_full_resolution():
+    left, right = positive_shift_pair(64, 384, 12)
+    disp = _sgbm_predictor(scale=0.5)(left, right)
+    assert disp.shape == (64, 384)
+    # the network saw a 6 px shift; the answer is reported in full-resolution pixels
+    assert np.median(disp[:, 80:]) == pytest.approx(12.0, abs=0.5)
+    assert _sgbm_predictor(scale=0.5).max_disp == 64
+
+
+def test_predict_single_pair_writes_lossless_png_colour_depth_and_ply(tmp_path):
+    lp, rp = _write_pair(tmp_path / "in")
+    out = tmp_path / "out"
+    fx, baseline = 500.0, 4.0
+    rc = main(["predict", str(lp), str(rp), "--model", "sgbm", "--max-disp", "32", "--device", "cpu",
+               "--out", str(out), "--fx", str(fx), "--baseline", str(baseline), "--ply", "--vmax", "64"])
+    assert rc == 0
+    disp = read_pfm(out / "pair_L_disp.pfm")
+    from stereomamba.data.io import read_image
+
+    expected = _sgbm_predictor()(read_image(lp), read_image(rp))
+    np.testing.assert_array_equal(disp, expected)  # PFM round trip is exact
+    summary = json.loads((out / "predict.json").read_text())
+    scale = summary["disparity_png"]["scale"]
+    png = cv2.imread(str(out / "pair_L_disp16.png"), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16
+    np.testing.assert_allclose(png / scale, disp, atol=0.5 / scale)
+    color = cv2.imread(str(out / "pair_L_color.png"))
+    np.testing.assert_array_equal(color, colorize_disparity(disp, 64.0))
+    assert summary["color"]["vmax"] == 64.0
+    depth = read_pfm(out / "pair_L_depth.pfm")
+    valid = disp > 0
+    np.testing.assert_allclose(depth[valid], fx * baseline / disp[valid], rtol=1e-6)
+    assert (depth[~valid] == 0).all()
+    depth16 = cv2.imread(str(out / "pair_L_depth16.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(depth16[valid], np.rint(depth[valid]).astype(np.uint16))
+    _check_ply(out / "pair_L.ply", disp, fx, baseline)
+
+
+def _check_ply(path, disp, fx, baseline):
+    raw = path.read_bytes()
+    header, body = raw.split(b"end_header\n", 1)
+    count = int(header.split(b"element vertex ")[1].split(b"\n")[0])
+    assert count == int((disp > 0).sum())
+    rec = np.frombuffer(body, dtype=np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)]))
+    assert len(rec) == count
+    ys, xs = np.nonzero(disp > 0)
+    z = fx * baseline / disp[ys, xs]
+    cx, cy = (disp.shape[1] - 1) / 2, (disp.shape[0] - 1) / 2
+    np.testing.assert_allclose(rec["xyz"][:, 2], z, rtol=1e-5)
+    np.testing.assert_allclose(rec["xyz"][:, 0], (xs - cx) * z / fx, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(rec["xyz"][:, 1], (ys - cy) * z / fx, rtol=1e-4, atol=1e-3)
+
+
+def test_predict_folders_with_numpy_output(tmp_path):
+    for i in range(2):
+        left, right = positive_shift_pair(H, W, SHIFT, seed=i)
+        write_image(tmp_path / "L" / f"{i:03d}.png", left)
+        write_image(tmp_path / "R" / f"{i:03d}.png", right)
+    rc = main(["predict", "--left-dir", str(tmp_path / "L"), "--right-dir", str(tmp_path / "R"),
+               "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(tmp_path / "o"),
+               "--save-numpy"])
+    assert rc == 0
+    for i in range(2):
+        disp = np.load(tmp_path / "o" / f"{i:03d}_disp.npy")
+        assert disp.shape == (H, W) and np.median(disp[:, 40:]) == pytest.approx(SHIFT)
+    assert json.loads((tmp_path / "o" / "predict.json").read_text())["frames"] == 2
+
+
+def _write_video(path, frames):
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (w, h))
+    assert writer.isOpened()
+    for f in frames:
+        writer.write(np.ascontiguousarray((f[..., ::-1] * 255).round().astype(np.uint8)))
+    writer.release()
+
+
+@pytest.mark.parametrize("layout", ["stacked", "side-by-side"])
+def test_predict_stereo_video_and_colour_video(tmp_path, layout):
+    left, right = positive_shift_pair(H, W, SHIFT)
+    frame = np.concatenate([left, right], axis=0 if layout == "stacked" else 1)
+    _write_video(tmp_path / "v.avi", [frame, frame, frame])
+    out = tmp_path / "o"
+    rc = main(["predict", "--video", str(tmp_path / "v.avi"), "--layout", layout, "--model", "sgbm",
+               "--max-disp", "32", "--device", "cpu", "--out", str(out), "--save-video"])
+    assert rc == 0
+    for i in range(3):
+        disp = read_pfm(out / f"frame_{i:06d}_disp.pfm")
+        assert disp.shape == (H, W)
+        assert np.median(disp[:, 40:]) == pytest.approx(SHIFT, abs=1)  # lossy video codec
+    cap = cv2.VideoCapture(str(out / "disparity_color.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    cap.release()
+
+
+def test_predict_two_videos(tmp_path):
+    left, right = positive_shift_pair(H, W, SHIFT)
+    _write_video(tmp_path / "l.avi", [left, left])
+    _write_video(tmp_path / "r.avi", [right, right])
+    rc = main(["predict", "--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"),
+               "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(tmp_path / "o")])
+    assert rc == 0 and (tmp_path / "o" / "frame_000001_disp.pfm").is_file()
+
+
+def test_predict_bad_inputs_fail_with_one_clear_line(tmp_path, capsys):
+    lp, rp = _write_pair(tmp_path / "in")
+    other, _ = _write_pair(tmp_path / "in2", w=W - 4)
+    base = ["--model", "sgbm", "--device", "cpu", "--out", str(tmp_path / "o")]
+
+    def error_of(argv):
+        assert main(["predict", *argv, *base]) == 1
+        return capsys.readouterr().err
+
+    assert "rectified" in error_of([str(lp), str(other)])
+    assert "no such image" in error_of([str(lp), str(tmp_path / "missing.png")])
+    (tmp_path / "junk.png").write_bytes(b"not an image")
+    assert "junk.png" in error_of([str(lp), str(tmp_path / "junk.png")])
+    assert "--ply needs a calibration" in error_of([str(lp), str(rp), "--ply"])
+    assert "both --fx and --baseline" in error_of([str(lp), str(rp), "--fx", "500"])
+    assert "exactly one input" in error_of([str(lp), str(rp), "--video", "x.mp4"])
+    (tmp_path / "bad.mp4").write_bytes(b"no video here")
+    assert "cannot open" in error_of(["--video", str(tmp_path / "bad.mp4")])
+
+
+def test_video_layout_that_cannot_hold_two_views_is_an_error():
+    # codecs round frame sizes to even numbers, so the check is exercised on the frame itself
+    frame = np.zeros((81, 64, 3), np.uint8)
+    with pytest.raises(ValueError, match="height 81 is odd"):
+        split_stereo_frame(frame, "stacked", "v.mp4 frame 0")
+    with pytest.raises(ValueError, match="width 63 is odd"):
+        split_stereo_frame(frame[:80, :63], "side-by-side", "v.mp4 frame 0")
+    top, bottom = split_stereo_frame(frame[:80], "stacked", "v.mp4 frame 0")
+    assert top.shape == bottom.shape == (40, 64, 3)
+
+
+def test_cuda_request_without_cuda(tmp_path, capsys):
+    if _has_cuda():
+        pytest.skip("this machine has CUDA")
+    lp, rp = _write_pair(tmp_path / "in")
+    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--device", "cuda", "--out", str(tmp_path)]) == 1
+    assert "CUDA is not available" in capsys.readouterr().err
+
+
+def _has_cuda():
+    import torch
+
+    return torch.cuda.is_available()
