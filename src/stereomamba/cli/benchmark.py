@@ -1,0 +1,52 @@
+"""``stereomamba benchmark``: batch-1 latency, FPS and peak memory of models side by side."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", action="append", required=True,
+                        help="registered model name (repeat to compare), e.g. --model stereomamba --model sgbm")
+    parser.add_argument("--weights", action="append", default=[], help="also time a model directory (repeatable)")
+    parser.add_argument("--size", action="append", default=None, help="input HxW (repeatable; default 256x512)")
+    parser.add_argument("--runs", type=int, default=30, help="timed runs per model and size (default 30)")
+    parser.add_argument("--warmup", type=int, default=10, help="untimed warm-up runs (default 10)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default)")
+    parser.add_argument("--dtype", default="float32", help="float32, bf16 or fp16 (autocast)")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--max-disp", type=int, default=None, help="override the models' disparity range")
+    parser.add_argument("--json", help="write the results as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from stereomamba.inference.benchmark import markdown_table, parse_size, time_model
+    from stereomamba.inference.predictor import load_model_for_inference, resolve_device, resolve_dtype
+
+    sizes = [parse_size(s) for s in (args.size or ["256x512"])]
+    device, dtype = resolve_device(args.device), resolve_dtype(args.dtype)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    targets = [(name, dict(model_name=name)) for name in args.model]
+    targets += [(Path(w).name, dict(weights=w)) for w in args.weights]
+    results = []
+    for label, source in targets:
+        model = load_model_for_inference(max_disp=args.max_disp, **source)
+        for size in sizes:
+            result = time_model(model, label, size, device, dtype, args.dtype, runs=args.runs, warmup=args.warmup)
+            results.append(result)
+            print(f"{label} {size[0]}x{size[1]}: median {result.median_ms:.1f} ms, {result.fps:.3g} FPS, "
+                  f"peak {result.peak_memory_mb:.0f} MB", flush=True)
+        del model
+    print()
+    print(markdown_table(results), end="")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+    return 0

@@ -1,0 +1,160 @@
+"""Batch-1 latency / FPS / peak memory of models, measured the same way for each (§4 "Speed").
+
+Protocol: random normalised inputs already on the device (I/O not included), ``warmup`` untimed
+runs, then ``runs`` timed runs, each closed by a device synchronisation; we report the median,
+the spread (min, max, inter-quartile range) and FPS = 1 / median. Peak memory is
+``torch.cuda.max_memory_allocated`` on GPU, and on CPU the peak resident-set size sampled during
+the runs minus the resident size before them (so it excludes the weights already loaded).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import threading
+import time
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+from tqdm import tqdm
+
+
+@dataclass
+class BenchResult:
+    model: str
+    height: int
+    width: int
+    device: str
+    dtype: str
+    threads: int
+    parameters: int
+    warmup: int
+    runs: int
+    median_ms: float
+    min_ms: float
+    max_ms: float
+    iqr_ms: float
+    fps: float
+    peak_memory_mb: float
+    memory_kind: str
+    io_included: bool = False
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"512x960"`` -> (512, 960): height x width."""
+    parts = text.lower().replace("×", "x").split("x")
+    try:
+        h, w = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--size must be HxW, e.g. 512x960, got {text!r}") from None
+    if h <= 0 or w <= 0:
+        raise ValueError(f"--size must be positive, got {text!r}")
+    return h, w
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"CPU {model} ({os.cpu_count()} logical cores)"
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class _RssPeak:
+    """Samples this process's resident memory in a thread (every 2 ms) to catch the peak."""
+
+    def __init__(self) -> None:
+        self.base = _rss_bytes()
+        self.peak = self.base
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    def _sample(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _rss_bytes())
+            self._stop.wait(0.002)
+
+    def __enter__(self) -> _RssPeak:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch.device, dtype: torch.dtype,
+               dtype_name: str, runs: int = 30, warmup: int = 10, progress: bool = True) -> BenchResult:
+    """Benchmark one model at one size (see the module docstring for the protocol)."""
+    if runs < 1 or warmup < 0:
+        raise ValueError(f"--runs must be >= 1 and --warmup >= 0, got {runs} and {warmup}")
+    h, w = size
+    gen = torch.Generator().manual_seed(0)
+    left = torch.randn(1, 3, h, w, generator=gen).to(device)
+    right = torch.randn(1, 3, h, w, generator=gen).to(device)
+    model = model.to(device).eval()
+    autocast = nullcontext() if dtype == torch.float32 else torch.autocast(device.type, dtype=dtype)
+    times: list[float] = []
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.memory_allocated(device)
+    bar = tqdm(total=warmup + runs, desc=f"{name} {h}x{w}", unit="run", disable=not progress, leave=False)
+    with _RssPeak() as rss, torch.inference_mode(), autocast:
+        for i in range(warmup + runs):
+            _sync(device)
+            start = time.perf_counter()
+            model(left, right)
+            _sync(device)
+            if i >= warmup:
+                times.append(time.perf_counter() - start)
+            bar.update(1)
+    bar.close()
+    if device.type == "cuda":
+        peak, kind = torch.cuda.max_memory_allocated(device) - before, "cuda max allocated"
+    else:
+        peak, kind = rss.peak - rss.base, "RSS peak - RSS before"
+    ms = np.array(times) * 1000.0
+    q1, q3 = np.percentile(ms, [25, 75])
+    return BenchResult(
+        model=name, height=h, width=w, device=device_name(device), dtype=dtype_name,
+        threads=torch.get_num_threads(), parameters=sum(p.numel() for p in model.parameters()),
+        warmup=warmup, runs=runs, median_ms=float(np.median(ms)), min_ms=float(ms.min()), max_ms=float(ms.max()),
+        iqr_ms=float(q3 - q1), fps=float(1000.0 / np.median(ms)), peak_memory_mb=peak / 2**20, memory_kind=kind)
+
+
+def markdown_table(results: list[BenchResult]) -> str:
+    """One row per (model, size); the header names device, dtype, threads and that I/O is excluded."""
+    if not results:
+        return "(no results)\n"
+    first = results[0]
+    lines = [f"Device: {first.device}; dtype {first.dtype}; {first.threads} torch thread(s); batch 1; "
+             f"{first.warmup} warm-up + {first.runs} timed runs, synchronised; I/O not included; "
+             f"memory = {first.memory_kind}.", "",
+             "| model | parameters | input HxW | median ms | min–max ms | IQR ms | FPS | peak memory MB |",
+             "|---|---:|---|---:|---:|---:|---:|---:|"]
+    for r in results:
+        lines.append(f"| {r.model} | {r.parameters:,} | {r.height}x{r.width} | {r.median_ms:.1f} | "
+                     f"{r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | {r.fps:.3g} | {r.peak_memory_mb:.0f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,59 @@
+"""The benchmark harness: it times what it runs, counts runs, and reports in table and JSON."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+import torch
+import torch.nn as nn
+
+from stereomamba.cli.main import main
+from stereomamba.inference.benchmark import markdown_table, parse_size, time_model
+
+
+class _Sleeper(nn.Module):
+    """Takes a known 15 ms per call and counts its calls."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(7))
+        self.calls = 0
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        time.sleep(0.015)
+        return left[:, 0]
+
+
+def test_time_model_measures_the_call_and_counts_warmup_and_runs():
+    model = _Sleeper()
+    r = time_model(model, "sleeper", (8, 16), torch.device("cpu"), torch.float32, "float32", runs=5, warmup=2,
+                   progress=False)
+    assert model.calls == 7 and r.runs == 5 and r.warmup == 2
+    assert 15.0 <= r.min_ms <= r.median_ms <= r.max_ms
+    assert r.median_ms < 100.0
+    assert r.fps == pytest.approx(1000.0 / r.median_ms)
+    assert r.parameters == 7 and (r.height, r.width) == (8, 16) and not r.io_included
+    table = markdown_table([r])
+    assert "| sleeper | 7 | 8x16 |" in table and "I/O not included" in table
+
+
+def test_parse_size():
+    assert parse_size("512x960") == (512, 960)
+    for bad in ("512", "axb", "0x4"):
+        with pytest.raises(ValueError, match="--size"):
+            parse_size(bad)
+
+
+def test_benchmark_cli_writes_json_for_each_model_and_size(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    rc = main(["benchmark", "--model", "sgbm", "--size", "32x96", "--size", "48x128", "--runs", "3",
+               "--warmup", "1", "--device", "cpu", "--max-disp", "16", "--json", str(out)])
+    assert rc == 0
+    rows = json.loads(out.read_text())
+    assert [(r["model"], r["height"], r["width"]) for r in rows] == [("sgbm", 32, 96), ("sgbm", 48, 128)]
+    assert all(r["runs"] == 3 and r["median_ms"] > 0 for r in rows)
+    assert "| sgbm | 0 | 48x128 |" in capsys.readouterr().out
+    assert main(["benchmark", "--model", "no-such-model", "--size", "32x96"]) == 1
