@@ -1,7 +1,79 @@
-"""Placeholder until the compiled kernel lands: reports itself unavailable."""
+"""Our own fused C++ selective-scan kernel for CPU tensors, built on first use.
+
+Built with ``torch.utils.cpp_extension.load_inline`` from ``csrc/selective_scan.cpp`` and
+cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
+first process on a machine pays the ~30 s compile. Where no compiler (or ninja) is available
+the build fails, :func:`status` says why in one line, and the pure-PyTorch backend is used.
+"""
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import os
+import platform
+import warnings
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+_SOURCE = Path(__file__).with_name("csrc") / "selective_scan.cpp"
+# -ffast-math lets gcc vectorise exp (glibc libmvec); the state stays in the input precision
+_CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
+
+
+@functools.lru_cache(maxsize=1)
+def _build() -> tuple[ModuleType | None, str]:
+    try:
+        from torch.utils.cpp_extension import load_inline
+
+        source = _SOURCE.read_text()
+        tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + torch.__version__).encode())
+        module = load_inline(
+            name=f"stereomamba_scan_{tag.hexdigest()[:10]}",
+            cpp_sources=[source],
+            extra_cflags=_CFLAGS,
+            extra_ldflags=["-fopenmp"],
+            with_cuda=False,
+            verbose=False,
+        )
+    except Exception as exc:  # no compiler, no ninja, read-only cache, ...: fall back, say why
+        reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+        message = f"C++ kernel unavailable ({type(exc).__name__}: {reason[:200]}); using pure PyTorch on CPU"
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+        return None, message
+    return module, f"C++ kernel built ({module.__name__})"
+
 
 def status() -> tuple[bool, str]:
-    return False, "C++ kernel not built yet"
+    if os.environ.get("STEREOMAMBA_NO_CPP", "") not in ("", "0"):
+        return False, "C++ kernel disabled by STEREOMAMBA_NO_CPP"
+    module, message = _build()
+    return module is not None, message
+
+
+class _SelectiveScanCpp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C):  # type: ignore[override]
+        module, _ = _build()
+        assert module is not None
+        u, delta, A = u.contiguous(), delta.contiguous(), A.contiguous()
+        Bt, Ct = B.transpose(-1, -2).contiguous(), C.transpose(-1, -2).contiguous()
+        ctx.save_for_backward(u, delta, A, Bt, Ct)
+        return module.forward(u, delta, A, Bt, Ct)
+
+    @staticmethod
+    def backward(ctx, grad_y):  # type: ignore[override]
+        module, _ = _build()
+        assert module is not None
+        u, delta, A, Bt, Ct = ctx.saved_tensors
+        gu, gdelta, gA, gBt, gCt = module.backward(u, delta, A, Bt, Ct, grad_y.contiguous())
+        return gu, gdelta, gA, gBt.transpose(-1, -2), gCt.transpose(-1, -2)
+
+
+def scan_core_cpp(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """Same contract as ``scan_core_torch``: u, delta (b, d, L); A (d, N); B, C (b, g, N, L) -> (b, d, L)."""
+    if u.device.type != "cpu":
+        raise RuntimeError(f"the C++ scan kernel needs CPU tensors, got {u.device}")
+    return _SelectiveScanCpp.apply(u, delta, A, B, C)
