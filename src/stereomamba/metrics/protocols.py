@@ -59,15 +59,19 @@ def scared_paper_frame(pred: np.ndarray, gt: np.ndarray, fx: float, baseline: fl
 
 def photometric_frame(left: np.ndarray, right: np.ndarray, pred: np.ndarray,
                       lpips_fn: LpipsFn | None = None) -> dict[str, float]:
-    """Standard: left_hat = right(x - d), masked SSIM (windowed) and PSNR on [0, 1] images."""
+    """Standard: left_hat = right(x - d), masked SSIM (windowed) and PSNR on [0, 1] images.
+
+    Pixels whose source leaves the image are excluded from every mean; before the windowed SSIM
+    and LPIPS they are also copied from the target, so that they do not leak into the windows of
+    their valid neighbours.
+    """
     disp = fill_invalid_predictions(as_float_map(pred, "prediction"))
     left_hat, inside = reconstruct_left(right, disp)
     left = np.asarray(left, dtype=np.float64)
-    out = {"ssim": ssim(left_hat, left, mask=inside), "psnr": psnr(left_hat, left, mask=inside),
+    filled = np.where(inside[..., None], left_hat, left)
+    out = {"ssim": ssim(filled, left, mask=inside), "psnr": psnr(left_hat, left, mask=inside),
            "valid_fraction": float(inside.mean())}
     if lpips_fn is not None:
-        # LPIPS cannot take a mask: unreconstructable pixels are copied from the target instead
-        filled = np.where(inside[..., None], left_hat, left)
         out["lpips"] = lpips_fn(to_signed(filled), to_signed(left))
     return out
 

@@ -1,0 +1,192 @@
+"""Run a predictor over a dataset under one named protocol; write CSV, JSON and Markdown.
+
+Rows are per frame; the summary averages them per group (SCARED: per keyframe; otherwise the
+folder part of the frame name) and overall (over frames, or for ``scared-paper`` the unweighted
+mean of the keyframe means). Frames a protocol skips are listed, with the reason, not averaged.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from ..metrics import protocols as P
+from ..metrics.depth import depth_from_disparity, depth_mae
+from ..metrics.disparity import INVALID_PREDICTION_POLICY, fill_invalid_predictions
+from ..metrics.lpips_metric import load_lpips, lpips_unavailable_reason
+
+DISPARITY_METRICS = ["epe", "bad1", "bad2", "bad3", "bad5", "d1"]
+PHOTOMETRIC_METRICS = ["ssim", "psnr"]
+
+
+@dataclass
+class EvalOptions:
+    protocol: str = "disparity"
+    max_disp: float = 192.0  # ground-truth range that counts (0 < gt < max_disp)
+    min_gt_fraction: float = 0.1  # scared-paper: frames with less GT are skipped
+    quantize_even: bool = False  # photometric-paper: the authors' even-integer disparities
+    limit: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.protocol not in P.PROTOCOLS:
+            raise ValueError(f"--protocol must be one of {', '.join(P.PROTOCOLS)}, got {self.protocol!r}")
+
+
+def _calib_value(calib: Any, key: str) -> float | None:
+    value = calib.get(key) if isinstance(calib, dict) else getattr(calib, key, None)
+    return None if value is None else float(value)
+
+
+def _fx_baseline(sample: dict[str, Any]) -> tuple[float, float] | None:
+    calib = sample.get("calib")
+    if calib is None:
+        return None
+    fx, baseline = _calib_value(calib, "fx"), _calib_value(calib, "baseline")
+    if fx is None or baseline is None:
+        return None
+    return fx, abs(baseline)
+
+
+def _hwc(t: Any) -> np.ndarray:
+    array = t.detach().cpu().numpy() if hasattr(t, "detach") else np.asarray(t)
+    return np.ascontiguousarray(array.transpose(1, 2, 0), dtype=np.float32)
+
+
+def _ground_truth(sample: dict[str, Any], protocol: str) -> tuple[np.ndarray, np.ndarray | None]:
+    if "disparity" not in sample:
+        raise ValueError(f"frame {sample.get('name')!r} has no ground-truth disparity, which protocol "
+                         f"{protocol!r} needs (use --protocol photometric for data without GT)")
+    gt = np.asarray(sample["disparity"], dtype=np.float64)
+    valid = sample.get("valid")
+    return gt, None if valid is None else np.asarray(valid, dtype=bool)
+
+
+class FrameEvaluator:
+    """Per-frame metrics for one protocol (LPIPS loaded once when it can run offline)."""
+
+    def __init__(self, opts: EvalOptions) -> None:
+        self.opts = opts
+        self.lpips_fn: Callable[[np.ndarray, np.ndarray], float] | None = None
+        self.lpips_status = "not part of this protocol"
+        if opts.protocol.startswith("photometric"):
+            net = "vgg" if opts.protocol == "photometric-paper" else "alex"
+            reason = lpips_unavailable_reason(net)
+            if reason is None:
+                self.lpips_fn, self.lpips_status = load_lpips(net), f"computed (LPIPS-{net})"
+            else:
+                self.lpips_status = f"skipped: {reason}"
+
+    @property
+    def metric_names(self) -> list[str]:
+        if self.opts.protocol.startswith("photometric"):
+            return PHOTOMETRIC_METRICS + (["lpips"] if self.lpips_fn is not None else [])
+        return DISPARITY_METRICS + ["depth_mae"]
+
+    def __call__(self, sample: dict[str, Any], pred: np.ndarray) -> dict[str, float] | str:
+        """Metrics, or the reason the frame is skipped."""
+        protocol = self.opts.protocol
+        if protocol == "photometric":
+            return P.photometric_frame(_hwc(sample["left"]), _hwc(sample["right"]), pred, self.lpips_fn)
+        if protocol == "photometric-paper":
+            return P.photometric_paper_frame(_hwc(sample["left"]), _hwc(sample["right"]), pred,
+                                             quantize=self.opts.quantize_even, lpips_fn=self.lpips_fn)
+        gt, valid = _ground_truth(sample, protocol)
+        calib = _fx_baseline(sample)
+        if protocol == "scared-paper":
+            if calib is None:
+                raise ValueError(f"frame {sample.get('name')!r} has no calibration (fx, baseline): the "
+                                 "scared-paper protocol needs each keyframe's stereo_calib.json")
+            out = P.scared_paper_frame(pred, gt, calib[0], calib[1], self.opts.max_disp, self.opts.min_gt_fraction)
+            return out if out is not None else f"under {self.opts.min_gt_fraction:.0%} of pixels have GT"
+        out = P.disparity_frame(pred, gt, mask=valid, max_disp=self.opts.max_disp)
+        if calib is not None:
+            has_gt = gt > 0 if valid is None else valid & (gt > 0)
+            filled = fill_invalid_predictions(np.asarray(pred, dtype=np.float64))
+            out["depth_mae"] = depth_mae(depth_from_disparity(filled, *calib),
+                                         depth_from_disparity(np.where(has_gt, gt, 0.0), *calib), has_gt)
+        return out
+
+
+def evaluate(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], dataset: Sequence[dict[str, Any]],
+             opts: EvalOptions, progress: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """(per-frame rows, summary) of ``predictor`` over ``dataset`` under ``opts.protocol``."""
+    frame_eval = FrameEvaluator(opts)
+    count = len(dataset) if opts.limit is None else min(len(dataset), opts.limit)
+    rows: list[dict[str, Any]] = []
+    for index in tqdm(range(count), desc=f"evaluate ({opts.protocol})", unit="frame", disable=not progress):
+        sample = dataset[index]
+        name = str(sample.get("name", index))
+        start = time.perf_counter()
+        pred = predictor(_hwc(sample["left"]), _hwc(sample["right"]))
+        seconds = time.perf_counter() - start
+        result = frame_eval(sample, pred)
+        row: dict[str, Any] = {"name": name, "group": str(sample.get("group") or P.group_of(name)),
+                               "seconds": seconds}
+        if isinstance(result, str):
+            row["skipped"] = result
+        else:
+            row.update(result)
+        rows.append(row)
+    kept = [r for r in rows if "skipped" not in r]
+    if not kept:
+        raise RuntimeError(f"no frame could be evaluated under {opts.protocol!r} "
+                           f"({len(rows)} skipped, e.g. {rows[0]['skipped'] if rows else 'empty dataset'})")
+    metrics = [m for m in frame_eval.metric_names if any(m in r for r in kept)]
+    summary = P.summarize(kept, metrics, overall="groups" if opts.protocol == "scared-paper" else "images")
+    summary.update({
+        "protocol": opts.protocol, "options": asdict(opts), "metrics": metrics,
+        "frames_evaluated": len(kept), "frames_skipped": len(rows) - len(kept),
+        "skipped": [{"name": r["name"], "reason": r["skipped"]} for r in rows if "skipped" in r],
+        "lpips": frame_eval.lpips_status, "invalid_predictions": INVALID_PREDICTION_POLICY,
+        "seconds_per_frame": float(np.mean([r["seconds"] for r in rows])),
+    })
+    return rows, summary
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else f"{value:.4f}"
+    return str(value)
+
+
+def write_reports(out_dir: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -> dict[str, Path]:
+    """``per_image.csv``, ``summary.json`` and ``summary.md`` under ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics = list(summary["metrics"])
+    columns = ["name", "group", *metrics, *[k for k in ("valid_pixels", "gt_fraction", "valid_fraction")
+                                            if any(k in r for r in rows)], "seconds", "skipped"]
+    paths = {"csv": out_dir / "per_image.csv", "json": out_dir / "summary.json", "markdown": out_dir / "summary.md"}
+    with paths["csv"].open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: r.get(k, "") for k in columns})
+    paths["json"].write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n")
+    paths["markdown"].write_text(markdown_summary(summary))
+    return paths
+
+
+def markdown_summary(summary: dict[str, Any]) -> str:
+    metrics = list(summary["metrics"])
+    title = summary.get("title") or f"protocol {summary['protocol']}"
+    over = "unweighted mean of group means" if summary["overall_mean_over"] == "groups" else "mean over frames"
+    lines = [f"### {title}", "",
+             f"Overall = {over}; {summary['frames_evaluated']} frame(s) evaluated, "
+             f"{summary['frames_skipped']} skipped. LPIPS: {summary['lpips']}. "
+             f"Invalid predictions: {summary['invalid_predictions']}.", "",
+             "| group | frames | " + " | ".join(metrics) + " |", "|---|---:|" + "---:|" * len(metrics)]
+    rows = [("**overall**", summary["overall"])]
+    if len(summary["groups"]) > 1 or "" not in summary["groups"]:
+        rows += list(summary["groups"].items())
+    for name, values in rows:
+        lines.append(f"| {name or '(root)'} | {values['frames']} | " + " | ".join(_fmt(values[m]) for m in metrics) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,113 @@
+"""Evaluation loop and reports on in-memory datasets with known answers."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from inference_pairs import positive_shift_pair
+from stereomamba.inference.evaluation import EvalOptions, evaluate, write_reports
+from stereomamba.inference.predictor import Predictor, load_model_for_inference
+
+
+def _sample(name, gt, left=None, right=None, calib=None):
+    h, w = gt.shape
+    left = np.zeros((h, w, 3), np.float32) if left is None else left
+    right = np.zeros((h, w, 3), np.float32) if right is None else right
+    s = {"name": name, "left": torch.from_numpy(left.transpose(2, 0, 1).copy()),
+         "right": torch.from_numpy(right.transpose(2, 0, 1).copy()),
+         "disparity": torch.from_numpy(gt.astype(np.float32)), "valid": torch.from_numpy(gt > 0)}
+    if calib is not None:
+        s["calib"] = calib
+    return s
+
+
+def _constant(value):
+    return lambda left, right: np.full(left.shape[:2], value, np.float32)
+
+
+def test_disparity_protocol_rows_summary_and_reports(tmp_path):
+    data = [_sample("a/0", np.full((4, 5), 10.0)), _sample("a/1", np.full((4, 5), 12.0)),
+            _sample("b/0", np.full((4, 5), 20.0))]
+    rows, summary = evaluate(_constant(11.0), data, EvalOptions("disparity"), progress=False)
+    assert [r["epe"] for r in rows] == [1.0, 1.0, 9.0]
+    assert summary["overall"]["epe"] == pytest.approx(11 / 3)  # mean over frames
+    assert summary["groups"]["a"]["epe"] == 1.0 and summary["groups"]["b"]["bad5"] == 100.0
+    assert "depth_mae" not in summary["metrics"]  # no calibration
+    paths = write_reports(tmp_path, rows, summary)
+    with paths["csv"].open() as f:
+        table = list(csv.DictReader(f))
+    assert [t["name"] for t in table] == ["a/0", "a/1", "b/0"] and float(table[2]["epe"]) == 9.0
+    assert json.loads(paths["json"].read_text())["overall"]["bad1"] == pytest.approx(100 / 3)
+    md = paths["markdown"].read_text()
+    assert "| **overall** | 3 | 3.6667 |" in md and "| b | 1 | 9.0000 |" in md
+
+
+def test_disparity_protocol_adds_depth_mae_when_calibrated():
+    calib = {"fx": 100.0, "baseline": 2.0}
+    rows, summary = evaluate(_constant(10.0), [_sample("x", np.full((2, 2), 20.0), calib=calib)],
+                             EvalOptions("disparity"), progress=False)
+    assert rows[0]["depth_mae"] == pytest.approx(200 / 10 - 200 / 20)
+    assert "depth_mae" in summary["metrics"]
+
+
+def test_scared_paper_skips_sparse_frames_and_averages_keyframe_means():
+    calib = {"fx": 1000.0, "baseline": 4.0}
+    dense = np.full((10, 10), 20.0)
+    sparse = np.zeros((10, 10))
+    sparse[0, :5] = 20.0  # 5 % GT: skipped
+    data = [_sample("dataset_8/keyframe_0/000000", dense, calib=calib),
+            _sample("dataset_8/keyframe_0/000001", dense * 2, calib=calib),
+            _sample("dataset_8/keyframe_0/000002", sparse, calib=calib),
+            _sample("dataset_9/keyframe_1/000000", dense, calib=calib)]
+    rows, summary = evaluate(_constant(25.0), data, EvalOptions("scared-paper"), progress=False)
+    assert summary["frames_skipped"] == 1 and "GT" in summary["skipped"][0]["reason"]
+    # depth mm: 4000/20 = 200 vs 160 -> 40; 4000/40 = 100 vs 160 -> 60
+    k0, k1 = summary["groups"]["dataset_8/keyframe_0"], summary["groups"]["dataset_9/keyframe_1"]
+    assert k0["depth_mae"] == pytest.approx(50.0) and k0["frames"] == 2
+    assert k1["depth_mae"] == pytest.approx(40.0)
+    assert summary["overall"]["depth_mae"] == pytest.approx(45.0)  # not (40 + 60 + 40) / 3
+    assert summary["overall"]["epe"] == pytest.approx((10.0 + 5.0) / 2)
+    assert summary["overall_mean_over"] == "groups"
+
+
+def test_protocol_input_errors():
+    no_gt = _sample("x", np.ones((2, 2)))
+    del no_gt["disparity"]
+    with pytest.raises(ValueError, match="no ground-truth"):
+        evaluate(_constant(1.0), [no_gt], EvalOptions("disparity"), progress=False)
+    with pytest.raises(ValueError, match="no calibration"):
+        evaluate(_constant(1.0), [_sample("x", np.ones((2, 2)))], EvalOptions("scared-paper"), progress=False)
+    with pytest.raises(ValueError, match="--protocol"):
+        EvalOptions("kitti-online")
+
+
+def test_photometric_protocols_reward_the_right_disparity():
+    left, right = positive_shift_pair(40, 256, 6)
+    data = [_sample("p", np.zeros((40, 256)), left, right)]
+    good_std, summary = evaluate(_constant(6.0), data, EvalOptions("photometric"), progress=False)
+    bad_std, _ = evaluate(_constant(0.0), data, EvalOptions("photometric"), progress=False)
+    assert good_std[0]["ssim"] == pytest.approx(1.0, abs=1e-6) and good_std[0]["psnr"] > 60
+    assert bad_std[0]["ssim"] < 0.8
+    assert summary["lpips"].startswith(("skipped: ", "computed"))
+    good_paper, _ = evaluate(_constant(6.0), data, EvalOptions("photometric-paper"), progress=False)
+    bad_paper, _ = evaluate(_constant(0.0), data, EvalOptions("photometric-paper"), progress=False)
+    assert good_paper[0]["ssim"] > bad_paper[0]["ssim"] and good_paper[0]["psnr"] > bad_paper[0]["psnr"]
+    # quantising 7 px down to 6 px (even) turns a wrong answer into the right one
+    q, _ = evaluate(_constant(7.0), data, EvalOptions("photometric-paper", quantize_even=True), progress=False)
+    assert q[0]["psnr"] == pytest.approx(good_paper[0]["psnr"])
+
+
+def test_evaluate_with_sgbm_predictor_on_a_shifted_pair():
+    left, right = positive_shift_pair(40, 256, 6)
+    gt = np.full((40, 256), 6.0)
+    predictor = Predictor(load_model_for_inference("sgbm", max_disp=32), device="cpu")
+    rows, summary = evaluate(predictor, [_sample("s", gt, left, right)], EvalOptions("disparity"), progress=False)
+    # the first 32 columns are SGBM holes (0): they count as 6 px errors
+    holes = (predictor(left, right) == 0).mean()
+    assert holes >= 32 / 256
+    assert rows[0]["bad3"] == pytest.approx(100 * holes, abs=2.0)
