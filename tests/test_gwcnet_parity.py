@@ -96,3 +96,27 @@ def test_train_mode_bn_is_per_view(reference_io: Path) -> None:
         batched = build_gwc_volume(both[:1], both[1:], 48, 40)
         per_view = model.cost_volume(left, right)
     assert float((batched - per_view).abs().max()) > 1e-3 * float(per_view.abs().max())
+
+
+@pytest.fixture
+def no_tf32():  # type: ignore[no-untyped-def]
+    # README section 7: TF32 matmuls/convs would exceed the float32 tolerances
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("layout", ["gwcnet-g", "gwcnet-gc"])
+def test_gwcnet_matches_official_on_cuda(reference_io: Path, layout: str, no_tf32: None) -> None:
+    fixture = load_fixture(reference_io / f"{layout.replace('-', '_')}_64x128.npz")
+    left, right = (t.cuda() for t in _inputs(reference_io, fixture, torch.float32))
+    model = _model_for(reference_io, layout, fixture, torch.float32).cuda().eval()
+    disp, cost3 = _run(model, left, right)
+    _check("disp_eval (cuda)", disp.cpu(), fixture["disp_eval"], TOLERANCE[torch.float32]["disp"])
+    _check("cost3_eval (cuda)", cost3.cpu(), fixture["cost3_eval"], 1e-3 * np.abs(fixture["cost3_eval"]).max())
+    model.train()
+    maps, _ = _run(model, left, right)
+    for i, m in enumerate(maps):
+        _check(f"disp_train_{i} (cuda)", m.cpu(), fixture[f"disp_train_{i}"], TOLERANCE[torch.float32]["disp"])

@@ -147,3 +147,15 @@ def test_head_init_follows_gwcnet() -> None:
     assert abs(w.std().item() - (2 / (27 * 32)) ** 0.5) < 2e-3
     bn = head.dres0[0][1]
     assert torch.equal(bn.weight, torch.ones(32)) and torch.equal(bn.bias, torch.zeros(32))
+
+
+def test_regression_under_bf16_autocast_runs_in_float32() -> None:
+    logits = torch.randn(1, 1, 12, 4, 8)
+    expected = regress_disparity(logits, 48, (16, 32))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        tiled = regress_disparity_tiled(logits.bfloat16(), 48, (16, 32))
+        plain = regress_disparity(logits.bfloat16(), 48, (16, 32))
+    assert tiled.dtype == plain.dtype == torch.float32
+    # only the bf16 rounding of the logits themselves remains (about 0.4 % of each logit)
+    torch.testing.assert_close(tiled, plain, rtol=0, atol=1e-4)
+    assert float((tiled - expected).abs().max()) < 0.1

@@ -150,10 +150,17 @@ def _check_logits(logits: torch.Tensor, max_disp: int, out_size: Sequence[int]) 
 def regress_disparity(logits: torch.Tensor, max_disp: int, out_size: Sequence[int]) -> torch.Tensor:
     """Plain form: trilinear upsample to (max_disp, H, W), softmax over disparity, soft-argmin -> (B, H, W)."""
     h, w = _check_logits(logits, max_disp, out_size)
-    volume = F.interpolate(logits, size=(max_disp, h, w), mode="trilinear", align_corners=False).squeeze(1)
-    prob = torch.softmax(volume, dim=1)
-    levels = torch.arange(max_disp, dtype=prob.dtype, device=prob.device).view(1, max_disp, 1, 1)
-    return (prob * levels).sum(dim=1)
+    with torch.autocast(logits.device.type, enabled=False):
+        volume = F.interpolate(_precise(logits), size=(max_disp, h, w), mode="trilinear",
+                               align_corners=False).squeeze(1)
+        prob = torch.softmax(volume, dim=1)
+        levels = torch.arange(max_disp, dtype=prob.dtype, device=prob.device).view(1, max_disp, 1, 1)
+        return (prob * levels).sum(dim=1)
+
+
+def _precise(logits: torch.Tensor) -> torch.Tensor:
+    """16-bit logits (autocast) are regressed in float32: a softmax over 192 levels in bf16 is coarse."""
+    return logits.float() if logits.dtype in (torch.float16, torch.bfloat16) else logits
 
 
 def linear_interp_matrix(n_in: int, n_out: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -185,6 +192,12 @@ def regress_disparity_tiled(logits: torch.Tensor, max_disp: int, out_size: Seque
     h_out, w_out = _check_logits(logits, max_disp, out_size)
     if max_tile_elements < 1:
         raise ValueError(f"max_tile_elements must be positive, got {max_tile_elements}")
+    with torch.autocast(logits.device.type, enabled=False):
+        return _regress_tiled(_precise(logits), max_disp, h_out, w_out, max_tile_elements)
+
+
+def _regress_tiled(logits: torch.Tensor, max_disp: int, h_out: int, w_out: int,
+                   max_tile_elements: int) -> torch.Tensor:
     b, _, d_in, h_in, w_in = logits.shape
     dt, dev = logits.dtype, logits.device
     mat_d = linear_interp_matrix(d_in, max_disp, dt, dev)  # (D, d)
