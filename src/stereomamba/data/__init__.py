@@ -1,1 +1,79 @@
-"""stereomamba.data"""
+"""stereomamba.data: readers/writers, datasets by layout name, procedural pairs, augmentation.
+
+``build_dataset(name, root, split=None, transform=None, **options)`` returns a torch Dataset of
+sample dicts ``{left, right: float 3×H×W in [0, 1]; disparity: float H×W (0 invalid); valid:
+bool H×W; name: str; calib (where known)}``. :data:`DATASETS` lists the layout names.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from torch.utils.data import ConcatDataset, Dataset
+
+from . import io, transforms
+from .datasets import LayoutError, PairEntry, StereoDataset, folder_layout, load_entry
+from .synthetic import SyntheticStereo, make_pair
+
+Layout = Callable[..., list[PairEntry]]
+_LAYOUTS: dict[str, Layout] = {"folder": folder_layout}
+
+
+def register_layout(name: str, layout: Layout) -> None:
+    _LAYOUTS[name] = layout
+
+
+def _load_layouts() -> None:
+    from . import layouts  # noqa: F401  (registers the named dataset layouts)
+
+
+def dataset_names() -> list[str]:
+    _load_layouts()
+    return sorted([*_LAYOUTS, "synthetic"])
+
+
+def build_dataset(name: str, root: str | Path | None = None, split: str | None = None,
+                  transform: Callable[[dict], dict] | None = None, **options: Any) -> Dataset:
+    """The dataset ``name`` (see :func:`dataset_names`) found under ``root``.
+
+    ``synthetic`` needs no root; its options are those of :class:`SyntheticStereo` (``height``,
+    ``width``, ``length``, ``seed``, ``max_disp``, ...). Other layouts raise :class:`LayoutError`
+    naming what they expected where when ``root`` does not match.
+    """
+    _load_layouts()
+    if name == "synthetic":
+        return SyntheticStereo(transform=transform, **options)
+    if name not in _LAYOUTS:
+        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(dataset_names())}")
+    if root is None or str(root) == "":
+        raise ValueError(f"dataset {name!r} needs a root folder (--root DIR)")
+    root = Path(root)
+    if not root.is_dir():
+        raise LayoutError(f"dataset {name!r}: root {root} is not a folder")
+    entries = _LAYOUTS[name](root, split, **options)
+    return StereoDataset(entries, transform=transform, description=f"{name} at {root}" + (f" ({split})" if split else ""))
+
+
+def concat_datasets(datasets: Sequence[Dataset]) -> ConcatDataset:
+    """Concatenate datasets for mixed training (samples keep their own format and names)."""
+    if not datasets:
+        raise ValueError("concat_datasets: no datasets given")
+    return ConcatDataset(list(datasets))
+
+
+__all__ = [
+    "LayoutError",
+    "PairEntry",
+    "StereoDataset",
+    "SyntheticStereo",
+    "build_dataset",
+    "concat_datasets",
+    "dataset_names",
+    "io",
+    "load_entry",
+    "make_pair",
+    "register_layout",
+    "transforms",
+]

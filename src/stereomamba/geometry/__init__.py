@@ -1,1 +1,17 @@
-"""stereomamba.geometry"""
+"""stereomamba.geometry: calibration, rectification, disparity to depth / points, PLY."""
+
+from .calibration import CalibrationError, StereoCalibration, calibration_in_folder
+from .projection import disparity_to_depth, disparity_to_points, read_ply, write_ply
+from .rectify import Rectification, stereo_rectify
+
+__all__ = [
+    "CalibrationError",
+    "Rectification",
+    "StereoCalibration",
+    "calibration_in_folder",
+    "disparity_to_depth",
+    "disparity_to_points",
+    "read_ply",
+    "stereo_rectify",
+    "write_ply",
+]

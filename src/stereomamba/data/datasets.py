@@ -1,0 +1,163 @@
+"""Datasets of stereo pairs on disk, in the common sample-dict format.
+
+A layout function turns ``(root, split, **options)`` into a list of :class:`PairEntry` (paths
+plus how to decode them); :class:`StereoDataset` reads them lazily. Every layout checks the
+folder it is given and, when it does not match, says what it expected where.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from . import io
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
+FLOAT_DISPARITY_SUFFIXES = (".pfm", ".npy", ".tif", ".tiff")
+
+
+class LayoutError(FileNotFoundError):
+    """A dataset root that does not have the layout its name promises."""
+
+
+@dataclass
+class PairEntry:
+    """Where one stereo pair lives and how its ground truth is encoded."""
+
+    name: str
+    left: Path
+    right: Path
+    disparity: Path | None = None
+    disparity_kind: str | float = "auto"
+    disparity_factor: float = 1.0
+    # optional mask image: pixels whose value is in ``mask_keep`` are valid (e.g. Middlebury nocc 255)
+    mask: Path | None = None
+    mask_keep: tuple[int, ...] = (255,)
+    calib: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _to_chw(img: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+
+
+def load_entry(entry: PairEntry) -> dict[str, Any]:
+    """Read one pair into the sample-dict format, checking that all parts agree in size."""
+    left = io.read_image(entry.left)
+    right = io.read_image(entry.right)
+    if left.shape != right.shape:
+        raise io.DataFormatError(f"{entry.right}: size {right.shape[:2]} differs from the left image "
+                                 f"{entry.left} ({left.shape[:2]})")
+    h, w = left.shape[:2]
+    sample: dict[str, Any] = {"left": _to_chw(left), "right": _to_chw(right), "name": entry.name}
+    if entry.disparity is not None:
+        disp = io.read_disparity(entry.disparity, entry.disparity_kind, entry.disparity_factor)
+        if disp.shape != (h, w):
+            raise io.DataFormatError(f"{entry.disparity}: disparity size {disp.shape} differs from the "
+                                     f"image {entry.left} ({h}, {w})")
+        valid = disp > 0
+        if entry.mask is not None:
+            mask = io.read_image(entry.mask)[..., 0]
+            if mask.shape != (h, w):
+                raise io.DataFormatError(f"{entry.mask}: mask size {mask.shape} differs from the image ({h}, {w})")
+            keep = np.isin(np.rint(mask * 255).astype(np.int32), entry.mask_keep)
+            valid &= keep
+        disp = np.where(valid, disp, 0).astype(np.float32)
+        sample["disparity"] = torch.from_numpy(disp)
+        sample["valid"] = torch.from_numpy(valid)
+    if entry.calib is not None:
+        sample["calib"] = entry.calib
+    sample.update(entry.extra)
+    return sample
+
+
+class StereoDataset(Dataset):
+    """A list of :class:`PairEntry` read lazily; ``transform`` maps each sample dict."""
+
+    def __init__(self, entries: Sequence[PairEntry], transform: Callable[[dict], dict] | None = None,
+                 description: str = "") -> None:
+        if not entries:
+            raise LayoutError(f"{description or 'dataset'}: no stereo pairs found")
+        self.entries = list(entries)
+        self.transform = transform
+        self.description = description
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        sample = load_entry(self.entries[index])
+        return self.transform(sample) if self.transform is not None else sample
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return all(e.disparity is not None for e in self.entries)
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers shared by the layouts
+
+
+def require_dir(path: Path, what: str) -> Path:
+    if not path.is_dir():
+        raise LayoutError(f"expected {what} at {path}, but that folder does not exist")
+    return path
+
+
+def images_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def find_with_stem(folder: Path, stem: str, suffixes: Sequence[str]) -> Path | None:
+    for suffix in suffixes:
+        candidate = folder / f"{stem}{suffix}"
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# plain folder layout
+
+
+def folder_layout(root: Path, split: str | None = None, disparity_scale: float | None = None,
+                  **_: Any) -> list[PairEntry]:
+    """``root[/split]/left/*``, ``right/*`` with the same names, optional ``disparity/<stem>.*``.
+
+    Disparity files may be PFM, NPY or float TIFF; integer PNGs need ``disparity_scale``
+    (e.g. 256 for KITTI-style, 128 for SCARED-style files).
+    """
+    base = root / split if split else root
+    left_dir = require_dir(base / "left", "the left images (folder layout: left/, right/, [disparity/])")
+    right_dir = require_dir(base / "right", "the right images (folder layout: left/, right/, [disparity/])")
+    disp_dir = base / "disparity"
+    calib = _folder_calib(base)
+    entries = []
+    for left in images_in(left_dir):
+        right = find_with_stem(right_dir, left.stem, (left.suffix, *IMAGE_SUFFIXES))
+        if right is None:
+            raise LayoutError(f"{left}: no right image named {left.stem}.* in {right_dir}")
+        disp = find_with_stem(disp_dir, left.stem, (*FLOAT_DISPARITY_SUFFIXES, ".png")) if disp_dir.is_dir() else None
+        kind: str | float = "auto"
+        if disp is not None and disp.suffix.lower() == ".png":
+            if disparity_scale is None:
+                raise ValueError(f"{disp}: integer PNG disparities need their scale; pass disparity_scale "
+                                 "(256 for KITTI-style, 128 for SCARED-style files)")
+            kind = float(disparity_scale)
+        entries.append(PairEntry(left.stem, left, right, disp, kind, calib=calib))
+    if not entries:
+        raise LayoutError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {left_dir}")
+    return entries
+
+
+def _folder_calib(base: Path) -> dict[str, Any] | None:
+    from ..geometry.calibration import calibration_in_folder
+
+    calib = calibration_in_folder(base)
+    return None if calib is None else calib.to_dict()

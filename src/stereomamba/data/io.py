@@ -1,0 +1,314 @@
+"""Readers and writers for stereo images and disparity maps.
+
+Every reader names the offending file in its error (:class:`DataFormatError`, a ``ValueError``)
+and validates what it decodes, so a corrupt or truncated file can never come back as a partial
+or garbage array. Disparity conventions (see ``shared/spec/data-and-protocols.md``):
+
+=====================  ==============================  ==========
+kind                   encoding                        invalid
+=====================  ==============================  ==========
+``kitti``              uint16 PNG, value / 256         0
+``scared``             uint16 PNG, value / 128         0
+``middlebury-2001``    uint8 PNG, value / 16           0
+``middlebury-2003``    uint8 PNG/PGM, value / 4        0
+``middlebury-2005``    uint8 PNG, value / 1 (``/2``, ``/3`` for half / third size: pass a factor)  0
+``pfm``                float32 PFM                     inf / nan
+``npy``                float ``.npy``                  inf / nan
+``tiff``               float TIFF                      inf / nan
+=====================  ==============================  ==========
+
+Decoded disparities are float32 H×W with every invalid pixel set to 0.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+PathLike = str | Path
+
+# the largest image side we accept: a header claiming more is corrupt, not a real image
+MAX_SIDE = 1 << 15
+
+PNG_SCALES: dict[str, float] = {
+    "kitti": 256.0,
+    "scared": 128.0,
+    "middlebury-2001": 16.0,
+    "middlebury-2003": 4.0,
+    "middlebury-2005": 1.0,
+}
+FLOAT_KINDS = ("pfm", "npy", "tiff")
+
+
+class DataFormatError(ValueError):
+    """A file that is missing, corrupt, truncated or not of the expected type."""
+
+
+def _read_bytes(path: PathLike) -> bytes:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such file")
+    return p.read_bytes()
+
+
+def _decode(path: PathLike, flags: int) -> np.ndarray:
+    raw = _read_bytes(path)
+    if not raw:
+        raise DataFormatError(f"{path}: empty file")
+    try:
+        img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), flags)
+    except cv2.error as e:  # OpenCV rejects some corrupt headers by raising
+        raise DataFormatError(f"{path}: cannot decode image ({e.msg if hasattr(e, 'msg') else e})") from None
+    if img is None or img.size == 0:
+        raise DataFormatError(f"{path}: not a readable image (corrupt, truncated or unsupported format)")
+    return img
+
+
+# ---------------------------------------------------------------------------------------------
+# images
+
+
+def read_image(path: PathLike) -> np.ndarray:
+    """Read an image as float32 H×W×3 RGB in [0, 1].
+
+    Grayscale is replicated to three channels, alpha is dropped, 8- and 16-bit integer images are
+    scaled by their type's maximum; float images must already lie in [0, 1].
+    """
+    if Path(path).suffix.lower() in (".tif", ".tiff"):
+        img = _read_tiff_array(path)
+    else:
+        img = _decode(path, cv2.IMREAD_UNCHANGED)
+        if img.ndim == 3:
+            img = img[..., 2::-1] if img.shape[2] >= 3 else img  # BGR(A) -> RGB
+    return _to_rgb_float(img, path)
+
+
+def _to_rgb_float(img: np.ndarray, path: PathLike) -> np.ndarray:
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    elif img.ndim == 3 and img.shape[2] in (3, 4):
+        img = img[..., :3]
+    else:
+        raise DataFormatError(f"{path}: expected a grayscale or RGB image, got shape {img.shape}")
+    if img.dtype == np.uint8:
+        out = img.astype(np.float32) / 255.0
+    elif img.dtype == np.uint16:
+        out = img.astype(np.float32) / 65535.0
+    elif img.dtype in (np.float32, np.float64):
+        out = img.astype(np.float32)
+        if not np.isfinite(out).all() or out.min() < 0 or out.max() > 1:
+            raise DataFormatError(f"{path}: float image values must be finite and in [0, 1]")
+    else:
+        raise DataFormatError(f"{path}: unsupported image dtype {img.dtype}")
+    return np.ascontiguousarray(out)
+
+
+def write_image(path: PathLike, img: np.ndarray) -> None:
+    """Write float RGB in [0, 1] (H×W×3 or H×W) as an 8-bit image (format from the suffix)."""
+    arr = np.asarray(img)
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3):
+        raise ValueError(f"write_image({path}): expected H×W or H×W×3, got shape {arr.shape}")
+    u8 = np.clip(np.rint(arr.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
+    if u8.ndim == 3:
+        u8 = u8[..., ::-1]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.ascontiguousarray(u8)):
+        raise ValueError(f"{path}: OpenCV could not write this image (check the suffix)")
+
+
+# ---------------------------------------------------------------------------------------------
+# PFM
+
+_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+(\S+)\s")
+
+
+def read_pfm(path: PathLike) -> np.ndarray:
+    """Read a PFM: float32 H×W (``Pf``) or H×W×3 (``PF``), rows top-down, values as stored."""
+    raw = _read_bytes(path)
+    # the header is three short whitespace-separated lines; 64 bytes is plenty
+    m = _PFM_HEADER.match(raw[:128])
+    if m is None:
+        raise DataFormatError(f"{path}: not a PFM file (expected 'PF'/'Pf', width, height, scale)")
+    channels = 3 if m.group(1) == b"PF" else 1
+    width, height = int(m.group(2)), int(m.group(3))
+    if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
+        raise DataFormatError(f"{path}: implausible PFM size {width}x{height}")
+    try:
+        scale = float(m.group(4))
+    except ValueError:
+        raise DataFormatError(f"{path}: PFM scale {m.group(4)!r} is not a number") from None
+    if not np.isfinite(scale) or scale == 0:
+        raise DataFormatError(f"{path}: PFM scale must be a non-zero number, got {scale}")
+    # the sign of the scale gives the byte order: negative = little-endian
+    dtype = np.dtype("<f4" if scale < 0 else ">f4")
+    expected = width * height * channels * 4
+    payload = raw[m.end():]
+    if len(payload) < expected:
+        raise DataFormatError(f"{path}: truncated PFM ({len(payload)} of {expected} data bytes)")
+    data = np.frombuffer(payload[:expected], dtype=dtype).astype(np.float32)
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    # PFM stores rows bottom-up
+    return np.ascontiguousarray(data.reshape(shape)[::-1])
+
+
+def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> None:
+    """Write float32 H×W or H×W×3 as PFM (rows top-down in ``array``)."""
+    arr = np.asarray(array, dtype=np.float32)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3):
+        raise ValueError(f"write_pfm({path}): expected H×W or H×W×3, got shape {arr.shape}")
+    magic = "PF" if arr.ndim == 3 else "Pf"
+    h, w = arr.shape[:2]
+    header = f"{magic}\n{w} {h}\n{-1.0 if little_endian else 1.0}\n".encode("ascii")
+    body = arr[::-1].astype("<f4" if little_endian else ">f4").tobytes()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_bytes(header + body)
+
+
+# ---------------------------------------------------------------------------------------------
+# TIFF / NPY
+
+
+def _read_tiff_array(path: PathLike) -> np.ndarray:
+    import tifffile
+
+    _read_bytes(path)  # existence check with our message
+    try:
+        arr = tifffile.imread(str(path))
+    except Exception as e:  # tifffile raises many types for corrupt input
+        raise DataFormatError(f"{path}: not a readable TIFF ({type(e).__name__}: {e})") from None
+    arr = np.asarray(arr)
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        raise DataFormatError(f"{path}: expected a 2-D or H×W×C TIFF, got shape {arr.shape}")
+    return arr
+
+
+def read_tiff(path: PathLike) -> np.ndarray:
+    """Read a TIFF as stored (e.g. SCARED's H×W×3 float point maps in mm)."""
+    return _read_tiff_array(path)
+
+
+def _read_npy(path: PathLike) -> np.ndarray:
+    _read_bytes(path)
+    try:
+        arr = np.load(str(path), allow_pickle=False)
+    except Exception as e:
+        raise DataFormatError(f"{path}: not a readable .npy array ({type(e).__name__}: {e})") from None
+    if not isinstance(arr, np.ndarray):
+        raise DataFormatError(f"{path}: expected a single array, got {type(arr).__name__}")
+    return arr
+
+
+# ---------------------------------------------------------------------------------------------
+# disparity
+
+
+def _single_channel(arr: np.ndarray, path: PathLike) -> np.ndarray:
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim == 3 and arr.shape[2] >= 3:
+        # some tools save grey disparities as RGB; accept only when the channels agree
+        if not (np.array_equal(arr[..., 0], arr[..., 1]) and np.array_equal(arr[..., 0], arr[..., 2])):
+            raise DataFormatError(f"{path}: disparity must be single-channel, got {arr.shape[2]} differing channels")
+        arr = arr[..., 0]
+    if arr.ndim != 2:
+        raise DataFormatError(f"{path}: disparity must be H×W, got shape {arr.shape}")
+    return arr
+
+
+def _clean(disp: np.ndarray) -> np.ndarray:
+    out = disp.astype(np.float32, copy=True)
+    out[~np.isfinite(out)] = 0.0
+    return out
+
+
+def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1.0) -> np.ndarray:
+    """Read a disparity map as float32 H×W with invalid pixels set to 0.
+
+    ``kind`` is one of :data:`PNG_SCALES`' names, ``pfm``, ``npy``, ``tiff``, a number (the
+    integer PNG's scale: disparity = value / scale) or ``auto`` (by suffix; integer PNGs need an
+    explicit kind because their scale is not recorded in the file). ``factor`` divides the decoded
+    values further (Middlebury 2005/06 half size: 2, third size: 3).
+    """
+    if factor <= 0:
+        raise ValueError(f"read_disparity({path}): factor must be positive, got {factor}")
+    suffix = Path(path).suffix.lower()
+    if kind == "auto":
+        by_suffix = {".pfm": "pfm", ".npy": "npy", ".tif": "tiff", ".tiff": "tiff"}
+        if suffix not in by_suffix:
+            raise ValueError(f"{path}: cannot guess the disparity encoding of '{suffix}' files; "
+                             f"pass kind= one of {', '.join([*PNG_SCALES, *FLOAT_KINDS])} or a scale")
+        kind = by_suffix[suffix]
+    if kind == "pfm":
+        disp = _single_channel(read_pfm(path), path)
+    elif kind == "npy":
+        disp = _single_channel(_read_npy(path), path)
+        if not np.issubdtype(disp.dtype, np.floating):
+            raise DataFormatError(f"{path}: .npy disparity must be floating point, got {disp.dtype}")
+    elif kind == "tiff":
+        disp = _single_channel(_read_tiff_array(path), path)
+    else:
+        scale = _png_scale(kind, path)
+        raw = _single_channel(_decode(path, cv2.IMREAD_UNCHANGED), path)
+        if raw.dtype not in (np.uint8, np.uint16):
+            raise DataFormatError(f"{path}: integer disparity PNG must be 8- or 16-bit, got {raw.dtype}")
+        if isinstance(kind, str) and kind in ("kitti", "scared") and raw.dtype != np.uint16:
+            raise DataFormatError(f"{path}: {kind} disparity must be a 16-bit PNG, got {raw.dtype}")
+        disp = raw.astype(np.float32) / np.float32(scale)
+    disp = _clean(disp)
+    return disp / np.float32(factor) if factor != 1.0 else disp
+
+
+def _png_scale(kind: str | float, path: PathLike) -> float:
+    if isinstance(kind, (int, float)) and not isinstance(kind, bool):
+        if kind <= 0:
+            raise ValueError(f"read_disparity({path}): scale must be positive, got {kind}")
+        return float(kind)
+    if kind not in PNG_SCALES:
+        raise ValueError(f"read_disparity({path}): unknown kind {kind!r}; expected one of "
+                         f"{', '.join([*PNG_SCALES, *FLOAT_KINDS])}, 'auto' or a number")
+    return PNG_SCALES[kind]
+
+
+def write_disparity_png(path: PathLike, disp: np.ndarray, scale: float) -> None:
+    """Write disparity as uint16 PNG of ``round(disp * scale)``; non-finite or <= 0 becomes 0 (invalid).
+
+    Raises if a value would not fit 16 bits rather than wrapping it silently.
+    """
+    arr = np.asarray(disp, dtype=np.float64)
+    if arr.ndim != 2:
+        raise ValueError(f"write_disparity_png({path}): expected H×W, got shape {arr.shape}")
+    if scale <= 0:
+        raise ValueError(f"write_disparity_png({path}): scale must be positive, got {scale}")
+    valid = np.isfinite(arr) & (arr > 0)
+    coded = np.zeros(arr.shape, dtype=np.float64)
+    coded[valid] = np.rint(arr[valid] * scale)
+    if coded.max(initial=0) > 65535:
+        raise ValueError(f"write_disparity_png({path}): disparity {arr[valid].max():.2f} exceeds "
+                         f"{65535 / scale:.2f}, the largest that scale {scale} can store in 16 bits")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), coded.astype(np.uint16)):
+        raise ValueError(f"{path}: OpenCV could not write a PNG here")
+
+
+def write_disparity(path: PathLike, disp: np.ndarray, scale: float | None = None) -> None:
+    """Lossless write chosen by suffix: ``.pfm``, ``.npy``, or ``.png`` (needs ``scale``)."""
+    suffix = Path(path).suffix.lower()
+    arr = np.asarray(disp, dtype=np.float32)
+    if suffix == ".pfm":
+        write_pfm(path, arr)
+    elif suffix == ".npy":
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        np.save(str(path), arr)
+    elif suffix == ".png":
+        if scale is None:
+            raise ValueError(f"write_disparity({path}): a PNG needs its scale (e.g. 256 for KITTI, 128 for SCARED)")
+        write_disparity_png(path, arr, scale)
+    else:
+        raise ValueError(f"write_disparity({path}): unsupported suffix '{suffix}' (use .pfm, .npy or .png)")

@@ -1,0 +1,319 @@
+"""Stereo calibration: one typed record and loaders for the formats our datasets use.
+
+``StereoCalibration`` describes a *rectified* pair by ``fx, fy, cx, cy, baseline, doffs`` (so
+that ``depth = fx * baseline / (disparity + doffs)``, in the file's length unit) and keeps the
+raw camera model (``K1 D1 K2 D2 R T``) and the rectification (``R1 R2 P1 P2 Q``) where known.
+Loaders: OpenCV-JSON ``stereo_calib.json`` (each matrix ``{"type_id", "rows", "cols", "dt",
+"data"}``), OpenCV YAML (``cv2.FileStorage``), Middlebury / ETH3D ``calib.txt`` and StereoMIS
+``StereoCalibration.ini``. Every error names the file.
+"""
+
+from __future__ import annotations
+
+import configparser
+import json
+import re
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+MATRIX_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q")
+
+
+class CalibrationError(ValueError):
+    """A calibration file that is missing keys, malformed or inconsistent."""
+
+
+@dataclass
+class StereoCalibration:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline: float  # positive distance between the optical centres, in ``units``
+    doffs: float = 0.0  # cx_right - cx_left of the rectified cameras (Middlebury convention)
+    width: int | None = None
+    height: int | None = None
+    units: str = "mm"
+    source: str = ""
+    matrices: dict[str, np.ndarray] = field(default_factory=dict)
+
+    # -----------------------------------------------------------------------------------------
+    def depth(self, disparity: np.ndarray) -> np.ndarray:
+        from .projection import disparity_to_depth
+
+        return disparity_to_depth(disparity, self.fx, self.baseline, self.doffs)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (matrices as nested lists)."""
+        out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "matrices"}
+        out["matrices"] = {k: np.asarray(v).tolist() for k, v in self.matrices.items()}
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> StereoCalibration:
+        mats = {k: np.asarray(v, dtype=np.float64) for k, v in data.get("matrices", {}).items()}
+        return cls(**{k: v for k, v in data.items() if k != "matrices"}, matrices=mats)
+
+    @property
+    def Q(self) -> np.ndarray:
+        """The 4×4 reprojection matrix (from the file, or built from the pinhole parameters)."""
+        if "Q" in self.matrices:
+            return self.matrices["Q"]
+        # [x y d 1] -> [X Y Z W]: Z = fx B / (d + doffs)
+        return np.array([[1, 0, 0, -self.cx], [0, 1, 0, -self.cy], [0, 0, 0, self.fx],
+                         [0, 0, 1.0 / self.baseline, self.doffs / self.baseline]], dtype=np.float64)
+
+    def scaled(self, factor: float) -> StereoCalibration:
+        """The calibration of the images resized by ``factor`` (disparities scale alike)."""
+        return replace(self, fx=self.fx * factor, fy=self.fy * factor, cx=(self.cx + 0.5) * factor - 0.5,
+                       cy=(self.cy + 0.5) * factor - 0.5, doffs=self.doffs * factor,
+                       width=None if self.width is None else round(self.width * factor),
+                       height=None if self.height is None else round(self.height * factor), matrices={})
+
+    # -----------------------------------------------------------------------------------------
+    @classmethod
+    def from_rectified(cls, P1: np.ndarray, P2: np.ndarray, Q: np.ndarray | None = None, source: str = "",
+                       units: str = "mm", **matrices: np.ndarray) -> StereoCalibration:
+        P1, P2 = np.asarray(P1, np.float64).reshape(3, 4), np.asarray(P2, np.float64).reshape(3, 4)
+        fx = P1[0, 0]
+        if fx <= 0:
+            raise CalibrationError(f"{source}: P1[0,0] (fx) must be positive, got {fx}")
+        # P2[0,3] = -fx * Tx for a right camera at +Tx
+        baseline = abs(P2[0, 3] / P2[0, 0])
+        if baseline == 0:
+            raise CalibrationError(f"{source}: P2 has no horizontal baseline (P2[0,3] = 0)")
+        mats = {"P1": P1, "P2": P2, **{k: np.asarray(v, np.float64) for k, v in matrices.items()}}
+        if Q is not None:
+            mats["Q"] = np.asarray(Q, np.float64).reshape(4, 4)
+        return cls(fx=float(fx), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
+                   baseline=float(baseline), doffs=float(P2[0, 2] - P1[0, 2]), units=units, source=source,
+                   matrices=mats)
+
+    @classmethod
+    def load(cls, path: str | Path) -> StereoCalibration:
+        """Pick the loader by name/suffix: ``.json``, ``.yaml``/``.yml``/``.xml``, ``calib.txt``, ``.ini``."""
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: no such calibration file")
+        suffix = p.suffix.lower()
+        if suffix == ".json":
+            return load_opencv_json(p)
+        if suffix in (".yaml", ".yml", ".xml"):
+            return load_opencv_yaml(p)
+        if suffix == ".txt":
+            return load_middlebury_calib(p)
+        if suffix == ".ini":
+            return load_stereomis_ini(p)
+        raise CalibrationError(f"{p}: unknown calibration format '{suffix}' (expected .json, .yaml, calib.txt or .ini)")
+
+
+# ---------------------------------------------------------------------------------------------
+# OpenCV JSON / YAML
+
+
+def _matrix_from_json(node: Any, key: str, path: Path) -> np.ndarray:
+    if isinstance(node, list):
+        return np.asarray(node, dtype=np.float64)
+    if not isinstance(node, dict) or not {"rows", "cols", "data"} <= set(node):
+        raise CalibrationError(f"{path}: '{key}' is not an OpenCV matrix "
+                               "({'type_id', 'rows', 'cols', 'dt', 'data'})")
+    try:
+        rows, cols = int(node["rows"]), int(node["cols"])
+        data = np.asarray(node["data"], dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise CalibrationError(f"{path}: matrix '{key}' is malformed ({e})") from None
+    if data.size != rows * cols:
+        raise CalibrationError(f"{path}: matrix '{key}' declares {rows}×{cols} but has {data.size} values")
+    return data.reshape(rows, cols)
+
+
+def matrices_to_opencv_json(matrices: dict[str, np.ndarray]) -> dict[str, Any]:
+    return {k: {"type_id": "opencv-matrix", "rows": int(np.asarray(v).shape[0]),
+                "cols": int(np.asarray(v).reshape(np.asarray(v).shape[0], -1).shape[1]), "dt": "d",
+                "data": [float(x) for x in np.asarray(v, np.float64).ravel()]} for k, v in matrices.items()}
+
+
+def save_opencv_json(path: str | Path, calib: StereoCalibration) -> None:
+    """Write ``stereo_calib.json`` in the OpenCV-JSON layout (all known matrices)."""
+    Path(path).write_text(json.dumps(matrices_to_opencv_json(calib.matrices), indent=2))
+
+
+def load_opencv_json(path: str | Path) -> StereoCalibration:
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CalibrationError(f"{p}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{p}: expected a JSON object of OpenCV matrices")
+    mats = {k: _matrix_from_json(data[k], k, p) for k in MATRIX_KEYS if k in data}
+    return _from_matrices(mats, p)
+
+
+def load_opencv_yaml(path: str | Path) -> StereoCalibration:
+    p = Path(path)
+    text = p.read_bytes()
+    if not text.strip():
+        raise CalibrationError(f"{p}: empty calibration file")
+    try:
+        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    except cv2.error as e:
+        raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({e})") from None
+    try:
+        if not fs.isOpened():
+            raise CalibrationError(f"{p}: not readable by OpenCV FileStorage")
+        mats: dict[str, np.ndarray] = {}
+        # SCARED's files name the intrinsics M1/M2 in some releases and K1/K2 in others
+        aliases = {"K1": ("K1", "M1"), "K2": ("K2", "M2")}
+        for key in MATRIX_KEYS:
+            for name in aliases.get(key, (key,)):
+                node = fs.getNode(name)
+                if not node.empty():
+                    m = node.mat()
+                    if m is None:
+                        raise CalibrationError(f"{p}: '{name}' is not a matrix")
+                    mats[key] = np.asarray(m, dtype=np.float64)
+                    break
+    finally:
+        fs.release()
+    return _from_matrices(mats, p)
+
+
+def _from_matrices(mats: dict[str, np.ndarray], path: Path) -> StereoCalibration:
+    for k in ("K1", "K2", "R"):
+        if k in mats and mats[k].shape != (3, 3):
+            raise CalibrationError(f"{path}: {k} must be 3×3, got {mats[k].shape}")
+    if "T" in mats:
+        mats["T"] = mats["T"].reshape(3, 1)
+    if "P1" in mats and "P2" in mats:
+        return StereoCalibration.from_rectified(mats.pop("P1"), mats.pop("P2"), mats.pop("Q", None),
+                                                source=str(path), **mats)
+    missing = [k for k in ("K1", "D1", "K2", "D2", "R", "T") if k not in mats]
+    if missing:
+        raise CalibrationError(f"{path}: need either P1 and P2 or all of K1 D1 K2 D2 R T; missing {', '.join(missing)}")
+    # unrectified: describe the left camera; the stereo geometry comes from rectification
+    K1 = mats["K1"]
+    return StereoCalibration(fx=float(K1[0, 0]), fy=float(K1[1, 1]), cx=float(K1[0, 2]), cy=float(K1[1, 2]),
+                             baseline=float(np.linalg.norm(mats["T"])), source=str(path), matrices=mats)
+
+
+# ---------------------------------------------------------------------------------------------
+# Middlebury / ETH3D calib.txt
+
+_MATRIX_TEXT = re.compile(r"^\[(.*)\]$")
+
+
+def load_middlebury_calib(path: str | Path) -> StereoCalibration:
+    """``cam0=[f 0 cx; 0 f cy; 0 0 1]``, ``cam1=...``, ``doffs``, ``baseline`` (mm), ``width``, ``height``."""
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise CalibrationError(f"{p}: not a text calibration file ({e})") from None
+    values: dict[str, str] = {}
+    for line in lines:
+        if "=" in line:
+            key, value = line.split("=", 1)
+            values[key.strip()] = value.strip()
+    missing = [k for k in ("cam0", "cam1", "baseline") if k not in values]
+    if missing:
+        raise CalibrationError(f"{p}: not a Middlebury/ETH3D calib.txt (missing {', '.join(missing)})")
+    cam0, cam1 = _text_matrix(values["cam0"], "cam0", p), _text_matrix(values["cam1"], "cam1", p)
+    try:
+        baseline = float(values["baseline"])
+        doffs = float(values.get("doffs", cam1[0, 2] - cam0[0, 2]))
+        width = int(values["width"]) if "width" in values else None
+        height = int(values["height"]) if "height" in values else None
+    except ValueError as e:
+        raise CalibrationError(f"{p}: malformed number ({e})") from None
+    mats = {"K1": cam0, "K2": cam1}
+    extra = {k: float(values[k]) for k in ("ndisp", "vmin", "vmax") if k in values and _is_number(values[k])}
+    for k, v in extra.items():
+        mats[k] = np.array([[v]])
+    return StereoCalibration(fx=float(cam0[0, 0]), fy=float(cam0[1, 1]), cx=float(cam0[0, 2]), cy=float(cam0[1, 2]),
+                             baseline=baseline, doffs=doffs, width=width, height=height, units="mm",
+                             source=str(p), matrices=mats)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _text_matrix(text: str, key: str, path: Path) -> np.ndarray:
+    m = _MATRIX_TEXT.match(text)
+    try:
+        rows = [[float(v) for v in row.split()] for row in m.group(1).split(";")] if m else None
+    except ValueError:
+        rows = None
+    if rows is None or len(rows) != 3 or any(len(r) != 3 for r in rows):
+        raise CalibrationError(f"{path}: {key} must look like [f 0 cx; 0 f cy; 0 0 1], got {text!r}")
+    return np.asarray(rows, dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# StereoMIS StereoCalibration.ini
+
+
+def load_stereomis_ini(path: str | Path) -> StereoCalibration:
+    """Sections ``[StereoLeft]`` / ``[StereoRight]`` with ``fc_x fc_y cc_x cc_y kc_0..kc_7``;
+    ``[StereoRight]`` also has ``R_0..R_8``, ``T_0..T_2`` (and ``res_x res_y``). Returns the raw
+    (unrectified) calibration; rectify with :func:`stereomamba.geometry.rectify.stereo_rectify`."""
+    p = Path(path)
+    parser = configparser.ConfigParser()
+    try:
+        parser.read_string(p.read_text())
+    except (OSError, UnicodeDecodeError, configparser.Error) as e:
+        raise CalibrationError(f"{p}: not a readable .ini file ({e})") from None
+    for section in ("StereoLeft", "StereoRight"):
+        if section not in parser:
+            raise CalibrationError(f"{p}: missing section [{section}]")
+
+    def get(section: str, key: str) -> float:
+        try:
+            return float(parser[section][key])
+        except KeyError:
+            raise CalibrationError(f"{p}: [{section}] has no '{key}'") from None
+        except ValueError:
+            raise CalibrationError(f"{p}: [{section}] {key} = {parser[section][key]!r} is not a number") from None
+
+    def camera(section: str) -> tuple[np.ndarray, np.ndarray]:
+        K = np.array([[get(section, "fc_x"), 0, get(section, "cc_x")], [0, get(section, "fc_y"), get(section, "cc_y")],
+                      [0, 0, 1]], dtype=np.float64)
+        # OpenCV's stereoRectify takes the first five terms (k1 k2 p1 p2 k3)
+        D = np.array([get(section, f"kc_{i}") if f"kc_{i}" in parser[section] else 0.0 for i in range(5)])
+        return K, D.reshape(1, 5)
+
+    K1, D1 = camera("StereoLeft")
+    K2, D2 = camera("StereoRight")
+    R = np.array([get("StereoRight", f"R_{i}") for i in range(9)]).reshape(3, 3)
+    T = np.array([get("StereoRight", f"T_{i}") for i in range(3)]).reshape(3, 1)
+    width = height = None
+    for section in ("StereoRight", "StereoLeft"):
+        if "res_x" in parser[section] and "res_y" in parser[section]:
+            width, height = int(get(section, "res_x")), int(get(section, "res_y"))
+            break
+    return StereoCalibration(fx=float(K1[0, 0]), fy=float(K1[1, 1]), cx=float(K1[0, 2]), cy=float(K1[1, 2]),
+                             baseline=float(np.linalg.norm(T)), width=width, height=height, source=str(p),
+                             matrices={"K1": K1, "D1": D1, "K2": K2, "D2": D2, "R": R, "T": T})
+
+
+# ---------------------------------------------------------------------------------------------
+
+CALIB_NAMES = ("stereo_calib.json", "calib.txt", "StereoCalibration.ini", "endoscope_calibration.yaml")
+
+
+def calibration_in_folder(folder: str | Path) -> StereoCalibration | None:
+    """The first known calibration file in ``folder`` (by name), or None."""
+    for name in CALIB_NAMES:
+        p = Path(folder) / name
+        if p.is_file():
+            return StereoCalibration.load(p)
+    return None

@@ -1,0 +1,143 @@
+"""Readers/writers: round trips, the documented encodings, and clear errors naming the file."""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+import pytest
+
+from stereomamba.data import io
+
+
+def _rand(shape, seed=0):
+    return np.random.default_rng(seed).random(shape, dtype=np.float32) * 200
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+@pytest.mark.parametrize("little", [True, False])
+def test_pfm_round_trip(tmp_path, channels, little):
+    arr = _rand((7, 11) if channels == 1 else (7, 11, 3))
+    arr[0, 0] = np.inf
+    path = tmp_path / "a.pfm"
+    io.write_pfm(path, arr, little_endian=little)
+    back = io.read_pfm(path)
+    assert back.dtype == np.float32 and back.shape == arr.shape
+    np.testing.assert_array_equal(back, arr)
+
+
+def test_pfm_hand_built_big_endian_bottom_up(tmp_path):
+    # a 2×3 big-endian file written by hand: rows are stored bottom-up
+    rows_top_down = [[1, 2, 3], [4, 5, 6]]
+    body = b"".join(struct.pack(">3f", *row) for row in reversed(rows_top_down))
+    path = tmp_path / "hand.pfm"
+    path.write_bytes(b"Pf\n3 2\n1.0\n" + body)
+    np.testing.assert_array_equal(io.read_pfm(path), np.array(rows_top_down, np.float32))
+    # and its inf becomes 0 (invalid) through read_disparity
+    path.write_bytes(b"Pf\n3 2\n-1.0\n" + struct.pack("<6f", 1, 2, np.inf, 4, np.nan, 6))
+    d = io.read_disparity(path)
+    assert d[1, 2] == 0 and d[0, 1] == 0 and d[0, 0] == 4
+
+
+@pytest.mark.parametrize("kind,scale", [("kitti", 256), ("scared", 128)])
+def test_uint16_png_scales(tmp_path, kind, scale):
+    disp = np.round(_rand((9, 13)) * scale) / scale
+    disp[2, 3] = 0
+    path = tmp_path / "d.png"
+    io.write_disparity_png(path, disp, scale)
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw[4, 5] == round(disp[4, 5] * scale)
+    np.testing.assert_allclose(io.read_disparity(path, kind), disp, atol=1e-6)
+
+
+def test_scared_close_up_beyond_255(tmp_path):
+    disp = np.full((4, 4), 300.25, np.float32)
+    io.write_disparity_png(tmp_path / "d.png", disp, 128)
+    assert io.read_disparity(tmp_path / "d.png", "scared")[0, 0] == pytest.approx(300.25)
+    with pytest.raises(ValueError, match="exceeds"):
+        io.write_disparity_png(tmp_path / "k.png", np.full((2, 2), 300.0), 256)
+
+
+@pytest.mark.parametrize("kind,div,factor", [("middlebury-2001", 16, 1), ("middlebury-2003", 4, 1),
+                                             ("middlebury-2005", 1, 1), ("middlebury-2005", 1, 2)])
+def test_middlebury_uint8(tmp_path, kind, div, factor):
+    raw = np.arange(0, 240, 2, dtype=np.uint8).reshape(10, 12)
+    for suffix in (".png", ".pgm"):
+        path = tmp_path / f"disp{suffix}"
+        cv2.imwrite(str(path), raw)
+        d = io.read_disparity(path, kind, factor=factor)
+        np.testing.assert_allclose(d, raw / div / factor)
+
+
+def test_kitti_rejects_8bit(tmp_path):
+    cv2.imwrite(str(tmp_path / "d.png"), np.ones((3, 3), np.uint8))
+    with pytest.raises(io.DataFormatError, match="d.png"):
+        io.read_disparity(tmp_path / "d.png", "kitti")
+
+
+def test_npy_and_tiff(tmp_path):
+    import tifffile
+
+    disp = _rand((5, 6))
+    np.save(tmp_path / "d.npy", disp)
+    tifffile.imwrite(tmp_path / "d.tiff", disp)
+    np.testing.assert_array_equal(io.read_disparity(tmp_path / "d.npy"), disp)
+    np.testing.assert_array_equal(io.read_disparity(tmp_path / "d.tiff"), disp)
+    np.save(tmp_path / "i.npy", np.ones((3, 3), np.int32))
+    with pytest.raises(io.DataFormatError, match="floating point"):
+        io.read_disparity(tmp_path / "i.npy")
+
+
+def test_read_image_formats(tmp_path):
+    rgb = (np.random.default_rng(1).random((6, 8, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "c.png"), rgb[..., ::-1])
+    img = io.read_image(tmp_path / "c.png")
+    assert img.dtype == np.float32 and img.shape == (6, 8, 3)
+    np.testing.assert_allclose(img, rgb / 255.0, atol=1e-7)  # RGB order, [0, 1]
+    grey = rgb[..., 0]
+    cv2.imwrite(str(tmp_path / "g.png"), grey)
+    g = io.read_image(tmp_path / "g.png")
+    assert g.shape == (6, 8, 3) and np.allclose(g[..., 1], grey / 255.0)
+    cv2.imwrite(str(tmp_path / "w.png"), np.full((2, 2, 3), 65535, np.uint16))
+    assert io.read_image(tmp_path / "w.png").max() == 1.0
+
+
+@pytest.mark.parametrize("content", [b"", b"not an image at all", b"\x89PNG\r\n\x1a\n\x00\x00"])
+def test_corrupt_image_names_file(tmp_path, content):
+    path = tmp_path / "broken.png"
+    path.write_bytes(content)
+    with pytest.raises(io.DataFormatError, match="broken.png"):
+        io.read_image(path)
+
+
+def test_truncated_png_and_pfm(tmp_path):
+    ok = tmp_path / "ok.png"
+    cv2.imwrite(str(ok), (np.random.default_rng(0).random((64, 64, 3)) * 255).astype(np.uint8))
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(ok.read_bytes()[:200])
+    with pytest.raises(io.DataFormatError, match="cut.png"):
+        io.read_image(cut)
+    io.write_pfm(tmp_path / "ok.pfm", _rand((8, 8)))
+    (tmp_path / "cut.pfm").write_bytes((tmp_path / "ok.pfm").read_bytes()[:-5])
+    with pytest.raises(io.DataFormatError, match="cut.pfm.*truncated"):
+        io.read_pfm(tmp_path / "cut.pfm")
+
+
+def test_missing_file_and_unknown_kind(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pfm"):
+        io.read_pfm(tmp_path / "nope.pfm")
+    (tmp_path / "d.png").write_bytes(b"x")
+    with pytest.raises(ValueError, match="pass kind"):
+        io.read_disparity(tmp_path / "d.png")
+    with pytest.raises(ValueError, match="unknown kind"):
+        io.read_disparity(tmp_path / "d.png", "kiti")
+
+
+def test_write_disparity_by_suffix(tmp_path):
+    disp = _rand((4, 5))
+    for name in ("a.pfm", "a.npy"):
+        io.write_disparity(tmp_path / name, disp)
+        np.testing.assert_array_equal(io.read_disparity(tmp_path / name), disp)
+    with pytest.raises(ValueError, match="scale"):
+        io.write_disparity(tmp_path / "a.png", disp)
