@@ -75,6 +75,17 @@ def test_scared_paper_skips_sparse_frames_and_averages_keyframe_means():
     assert summary["overall_mean_over"] == "groups"
 
 
+def test_scared_paper_baseline_is_the_x_component_of_t():
+    # rectified baseline |T| = 5 mm, but the paper uses |T_x| = 4 mm
+    calib = {"fx": 1000.0, "baseline": 5.0, "matrices": {"T": [[-4.0], [3.0], [0.0]]}}
+    rows, _ = evaluate(_constant(25.0), [_sample("dataset_8/keyframe_0/0", np.full((4, 4), 20.0), calib=calib)],
+                       EvalOptions("scared-paper"), progress=False)
+    assert rows[0]["depth_mae"] == pytest.approx(4000 / 20 - 4000 / 25)
+    rows, _ = evaluate(_constant(25.0), [_sample("k/0", np.full((4, 4), 20.0), calib=calib)],
+                       EvalOptions("disparity"), progress=False)
+    assert rows[0]["depth_mae"] == pytest.approx(5000 / 20 - 5000 / 25)
+
+
 def test_protocol_input_errors():
     no_gt = _sample("x", np.ones((2, 2)))
     del no_gt["disparity"]

@@ -95,6 +95,25 @@ def _check_ply(path, disp, fx, baseline):
     np.testing.assert_allclose(rec["xyz"][:, 1], (ys - cy) * z / fx, rtol=1e-4, atol=1e-3)
 
 
+def test_predict_depth_from_a_stereo_calib_json(tmp_path):
+    lp, rp = _write_pair(tmp_path / "in")
+    fx, tx = 800.0, -4.5
+    p1 = [fx, 0, 100.0, 0, 0, fx, 20.0, 0, 0, 0, 1, 0]
+    p2 = [fx, 0, 100.0, fx * tx, 0, fx, 20.0, 0, 0, 0, 1, 0]
+    calib = {k: {"type_id": "opencv-matrix", "rows": 3, "cols": 4, "dt": "d", "data": v}
+             for k, v in (("P1", p1), ("P2", p2))}
+    (tmp_path / "stereo_calib.json").write_text(json.dumps(calib))
+    out = tmp_path / "out"
+    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--max-disp", "32", "--device", "cpu",
+                 "--out", str(out), "--calib", str(tmp_path / "stereo_calib.json"), "--ply"]) == 0
+    disp, depth = read_pfm(out / "pair_L_disp.pfm"), read_pfm(out / "pair_L_depth.pfm")
+    valid = disp > 0
+    np.testing.assert_allclose(depth[valid], fx * 4.5 / disp[valid], rtol=1e-6)
+    assert json.loads((out / "predict.json").read_text())["depth"]["baseline"] == pytest.approx(4.5)
+    header = (out / "pair_L.ply").read_bytes().split(b"end_header")[0]
+    assert f"element vertex {int(valid.sum())}".encode() in header
+
+
 def test_predict_folders_with_numpy_output(tmp_path):
     for i in range(2):
         left, right = positive_shift_pair(H, W, SHIFT, seed=i)

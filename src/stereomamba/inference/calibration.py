@@ -20,17 +20,15 @@ def from_stereo_calibration(calib: Any) -> DepthCalibration:
     fx, baseline = get("fx"), get("baseline")
     if fx is None or baseline is None:
         raise ValueError(f"calibration {type(calib).__name__} has no fx/baseline")
-    return DepthCalibration(float(fx), abs(float(baseline)), get("cx"), get("cy"), float(get("doffs", 0.0) or 0.0))
+    return DepthCalibration(float(fx), abs(float(baseline)), get("cx"), get("cy"), float(get("doffs", 0.0) or 0.0),
+                            get("fy"))
 
 
 def load_depth_calibration(path: str | Path) -> DepthCalibration:
+    """stereo_calib.json / OpenCV YAML / Middlebury calib.txt / StereoMIS .ini (by suffix)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--calib {path}: no such file")
-    from .. import geometry
+    from ..geometry import StereoCalibration
 
-    loader = getattr(geometry, "load_calibration", None)
-    if loader is None:
-        raise RuntimeError("stereomamba.geometry has no load_calibration() in this version: "
-                           "use --fx F --baseline B instead of --calib")
-    return from_stereo_calibration(loader(path))
+    return from_stereo_calibration(StereoCalibration.load(path))

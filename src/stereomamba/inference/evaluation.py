@@ -46,13 +46,21 @@ def _calib_value(calib: Any, key: str) -> float | None:
     return None if value is None else float(value)
 
 
-def _fx_baseline(sample: dict[str, Any]) -> tuple[float, float] | None:
+def _fx_baseline(sample: dict[str, Any], protocol: str) -> tuple[float, float] | None:
+    """(fx, baseline) of the frame's calibration, None when it has none.
+
+    scared-paper follows the paper exactly: B = |T_x| of the extrinsic ``T`` in stereo_calib.json
+    when the calibration carries it (the rectified baseline |T| differs from it slightly).
+    """
     calib = sample.get("calib")
     if calib is None:
         return None
     fx, baseline = _calib_value(calib, "fx"), _calib_value(calib, "baseline")
     if fx is None or baseline is None:
         return None
+    matrices = calib.get("matrices") if isinstance(calib, dict) else getattr(calib, "matrices", None)
+    if protocol == "scared-paper" and matrices and "T" in matrices:
+        baseline = float(np.asarray(matrices["T"], dtype=np.float64).ravel()[0])
     return fx, abs(baseline)
 
 
@@ -100,7 +108,7 @@ class FrameEvaluator:
             return P.photometric_paper_frame(_hwc(sample["left"]), _hwc(sample["right"]), pred,
                                              quantize=self.opts.quantize_even, lpips_fn=self.lpips_fn)
         gt, valid = _ground_truth(sample, protocol)
-        calib = _fx_baseline(sample)
+        calib = _fx_baseline(sample, protocol)
         if protocol == "scared-paper":
             if calib is None:
                 raise ValueError(f"frame {sample.get('name')!r} has no calibration (fx, baseline): the "

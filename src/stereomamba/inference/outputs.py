@@ -10,7 +10,9 @@ For a frame named ``N`` under ``--out DIR``:
 * with a calibration: ``N_depth.pfm``/``.npy`` (depth in the baseline's unit) and
   ``N_depth16.png`` (uint16 depth in the baseline's unit, i.e. mm for the usual calibrations;
   0 = no depth or beyond 65,535);
-* with ``--ply``: ``N.ply``, the valid pixels as coloured 3-D points.
+* with ``--ply``: ``N.ply``, the valid pixels as coloured 3-D points (binary PLY).
+
+Depth, points and PLY come from :mod:`stereomamba.geometry`.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..metrics.depth import depth_from_disparity
+from ..geometry import disparity_to_depth, disparity_to_points, write_ply
 
 COLORMAPS = {"turbo": cv2.COLORMAP_TURBO, "jet": cv2.COLORMAP_JET, "magma": cv2.COLORMAP_MAGMA,
              "inferno": cv2.COLORMAP_INFERNO, "viridis": cv2.COLORMAP_VIRIDIS, "gray": -1}
@@ -33,9 +35,10 @@ class DepthCalibration:
 
     fx: float
     baseline: float
-    cx: float | None = None
+    cx: float | None = None  # None: the image centre
     cy: float | None = None
     doffs: float = 0.0
+    fy: float | None = None  # None: fx (square pixels)
 
     def __post_init__(self) -> None:
         if not (self.fx > 0 and self.baseline > 0):
@@ -82,31 +85,6 @@ def depth_png(depth: np.ndarray) -> np.ndarray:
     return coded.astype(np.uint16)
 
 
-def disparity_to_points(disp: np.ndarray, calib: DepthCalibration) -> tuple[np.ndarray, np.ndarray]:
-    """(N x 3 points in the left camera frame, N-long flat pixel indices) of the pixels with depth."""
-    h, w = disp.shape
-    depth = depth_from_disparity(disp, calib.fx, calib.baseline, calib.doffs)
-    cx = (w - 1) / 2 if calib.cx is None else calib.cx
-    cy = (h - 1) / 2 if calib.cy is None else calib.cy
-    ys, xs = np.nonzero(depth > 0)
-    z = depth[ys, xs]
-    points = np.stack([(xs - cx) * z / calib.fx, (ys - cy) * z / calib.fx, z], axis=1)
-    return points.astype(np.float32), ys * w + xs
-
-
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
-    """Binary little-endian PLY with float x, y, z and uchar red, green, blue."""
-    n = len(points)
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    record = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
-    data = np.empty(n, dtype=record)
-    data["xyz"], data["rgb"] = points, colors
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(header.encode("ascii") + data.tobytes())
-
-
 @dataclass
 class OutputOptions:
     out_dir: Path
@@ -132,7 +110,7 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
     written["color"] = out / f"{name}_color.png"
     _write_png(written["color"], colorize_disparity(disp, opts.vmax, colormap=opts.colormap))
     if opts.calib is not None:
-        depth = depth_from_disparity(disp, opts.calib.fx, opts.calib.baseline, opts.calib.doffs)
+        depth = disparity_to_depth(disp, opts.calib.fx, opts.calib.baseline, opts.calib.doffs)
         written["depth"] = out / f"{name}_depth.{'npy' if opts.save_numpy else 'pfm'}"
         _write_float(written["depth"], depth.astype(np.float32), write_pfm)
         written["depth_png"] = out / f"{name}_depth16.png"
@@ -140,10 +118,12 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
     if opts.ply:
         if opts.calib is None:
             raise ValueError("--ply needs a calibration (--calib FILE or --fx F --baseline B)")
-        points, flat = disparity_to_points(disp, opts.calib)
-        colors = np.rint(np.clip(left_rgb.reshape(-1, 3)[flat], 0, 1) * 255).astype(np.uint8)
+        c = opts.calib
+        h, w = disp.shape
+        points, _ = disparity_to_points(disp, fx=c.fx, fy=c.fy, cx=(w - 1) / 2 if c.cx is None else c.cx,
+                                        cy=(h - 1) / 2 if c.cy is None else c.cy, baseline=c.baseline, doffs=c.doffs)
         written["ply"] = out / f"{name}.ply"
-        write_ply(written["ply"], points, colors)
+        write_ply(written["ply"], points, left_rgb)  # pixels without a point are left out
     return written
 
 

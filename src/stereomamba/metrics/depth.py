@@ -1,7 +1,7 @@
 """Depth from disparity and depth error, as the SCARED paper protocol uses them.
 
 depth = fx * B / (d + doffs), with fx in pixels and B in the unit the depth is wanted in (mm for
-SCARED). Pixels with non-positive ``d + doffs`` have no depth and get 0, the same "fill with 0"
+SCARED). Pixels with no positive disparity (or ``d + doffs <= 0``) have no depth and get 0, the same "fill with 0"
 policy as :mod:`stereomamba.metrics.disparity`: a hole in the prediction therefore costs its full
 ground-truth depth in the MAE.
 """
@@ -18,7 +18,7 @@ def depth_from_disparity(disp: np.ndarray, fx: float, baseline: float, doffs: fl
     disp = np.asarray(disp, dtype=np.float64)
     denom = disp + doffs
     with np.errstate(invalid="ignore"):
-        positive = np.isfinite(denom) & (denom > 0)
+        positive = np.isfinite(denom) & (disp > 0) & (denom > 0)
     depth = np.zeros_like(denom)
     depth[positive] = fx * baseline / denom[positive]
     return depth
