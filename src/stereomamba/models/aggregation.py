@@ -268,5 +268,8 @@ class GwcAggregation(nn.Module):
         if not self.training:
             logits = getattr(self, f"classif{self.num_hourglasses}")(stages[-1])
             return regress_disparity_tiled(logits, self.max_disp, out_size, self.max_tile_elements)
-        return [regress_disparity(getattr(self, f"classif{i}")(s), self.max_disp, out_size)
+        # training regresses through the same separable (matmul) interpolation in one band per image:
+        # identical maths to F.interpolate, and its backward is 3-4x faster on CPU
+        full = self.max_disp * int(out_size[0]) * int(out_size[1])
+        return [regress_disparity_tiled(getattr(self, f"classif{i}")(s), self.max_disp, out_size, full)
                 for i, s in enumerate(stages)]
