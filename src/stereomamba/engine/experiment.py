@@ -9,6 +9,7 @@ written out) reproduces the same model when loaded again.
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +56,7 @@ def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
 
 def resolve_experiment(data: dict[str, Any], overrides: list[str] | None = None) -> ExperimentConfig:
     """Resolve a raw config mapping plus ``key=value`` overrides into a full ExperimentConfig."""
-    data = _deep_merge({}, data)
+    data = copy.deepcopy(data)  # overrides must not change the caller's mapping
     for key, value in map(parse_override, overrides or []):
         _set_dotted(data, key, value)
     name = data.get("model_name", "")

@@ -43,6 +43,10 @@ SESSION_KEYS = frozenset({"train.time_budget_s", "train.stop_after_steps", "trai
                           "train.keep_checkpoints", "train.device"})
 
 
+class RunExistsError(ValueError):
+    """A new run was pointed at a directory that already holds something."""
+
+
 class NonFiniteLossError(RuntimeError):
     """The loss became NaN or infinite and ``train.on_nonfinite`` is ``stop``."""
 
@@ -166,12 +170,13 @@ class Trainer:
         return cls(wanted, run_dir, resume_from=latest)
 
     def _prepare_run_dir(self, resume_from: Path | None) -> None:
-        error = None
+        # rank 0 decides; every rank raises the same error so that none is left waiting
+        error: tuple[str, str] | None = None
         if self.ctx.is_main:
             try:
                 if resume_from is None:
                     if self.run_dir.exists() and (not self.run_dir.is_dir() or any(self.run_dir.iterdir())):
-                        raise FileExistsError(
+                        raise RunExistsError(
                             f"run directory {self.run_dir} already exists and is not empty; choose another "
                             f"--out, or continue it with --resume {self.run_dir}")
                     (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
@@ -181,12 +186,13 @@ class Trainer:
                 else:
                     save_yaml(self.cfg, self.run_dir / "config.yaml")  # only session keys can differ
                     write_version(self.run_dir, self.ctx.world_size, resumed_from=resume_from.name)
-            except (OSError, ValueError) as e:
-                error = f"{type(e).__name__}: {e}"
+            except RunExistsError as e:
+                error = ("exists", str(e))
+            except OSError as e:
+                error = ("os", f"cannot write the run directory {self.run_dir}: {e}")
         error = dist_utils.broadcast_object(self.ctx, error)
         if error:
-            raise FileExistsError(error.split(": ", 1)[1]) if error.startswith("FileExistsError") \
-                else RuntimeError(error)
+            raise RunExistsError(error[1]) if error[0] == "exists" else RuntimeError(error[1])
 
     def _build(self, resume_from: Path | None) -> None:
         cfg, ctx = self.cfg, self.ctx

@@ -1,0 +1,77 @@
+"""Sample order, DDP sharding and per-sample augmentation of the training engine."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from stereomamba.engine import resolve_experiment
+from stereomamba.engine.data import EpochOrder, TrainView
+
+
+def test_order_is_a_permutation_split_into_global_batches() -> None:
+    order = EpochOrder(num_samples=10, global_batch=3, world_size=1, seed=5)
+    assert order.steps_per_epoch == 3  # the incomplete last batch is dropped
+    batches = order.local_batches(epoch=0, rank=0)
+    flat = [i for b in batches for i in b]
+    assert len(flat) == 9 and len(set(flat)) == 9 and set(flat) <= set(range(10))
+    assert order.permutation(0).tolist() != order.permutation(1).tolist()  # reshuffled every epoch
+
+
+def test_ranks_take_their_part_of_the_single_process_global_batch() -> None:
+    single = EpochOrder(12, global_batch=4, world_size=1, seed=3).local_batches(2, rank=0)
+    two = EpochOrder(12, global_batch=4, world_size=2, seed=3)
+    rank0, rank1 = two.local_batches(2, rank=0), two.local_batches(2, rank=1)
+    for glob, a, b in zip(single, rank0, rank1):
+        assert a + b == glob
+
+
+def test_resuming_inside_an_epoch_continues_the_same_order() -> None:
+    order = EpochOrder(20, global_batch=2, world_size=1, seed=1)
+    assert order.local_batches(1, 0, start_step=4) == order.local_batches(1, 0)[4:]
+
+
+@pytest.mark.parametrize(("n", "batch", "world", "message"), [
+    (10, 3, 2, "not divisible"), (2, 4, 1, "fewer than one global batch"), (5, 0, 1, ">= 1")])
+def test_bad_batch_settings_are_refused(n: int, batch: int, world: int, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        EpochOrder(n, batch, world, seed=0)
+
+
+class _Ramp(torch.utils.data.Dataset):
+    """A 3x8x10 image whose pixel (y, x) holds 10*y + x, to locate crops exactly."""
+
+    def __len__(self) -> int:
+        return 4
+
+    def __getitem__(self, i: int) -> dict:
+        grid = torch.arange(80, dtype=torch.float32).view(8, 10) / 100
+        return {"left": grid.expand(3, 8, 10).clone(), "right": grid.expand(3, 8, 10).clone() * 0.5,
+                "disparity": grid * 100, "valid": grid * 100 != 33, "name": f"ramp{i}"}
+
+
+def _view(**data: object) -> TrainView:
+    cfg = resolve_experiment({"data": {"crop_size": [4, 6], **data},
+                              "model": {"mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}})
+    return TrainView(_Ramp(), cfg, seed=7)
+
+
+def test_crop_cuts_all_maps_at_the_same_place_and_zeroes_invalid_pixels() -> None:
+    view = _view(color_augment=False)
+    for key in [(0, 0), (1, 0), (1, 3)]:
+        s = view[key]
+        assert s["left"].shape == (3, 4, 6) and s["disparity"].shape == (4, 6)
+        top_left = round(float(s["left"][0, 0, 0]) * 100)
+        y, x = divmod(top_left, 10)
+        expected = torch.arange(80, dtype=torch.float32).view(8, 10)[y:y + 4, x:x + 6]
+        expected = torch.where(expected == 33, torch.zeros_like(expected), expected)
+        assert torch.allclose(s["disparity"], expected)
+        assert torch.allclose(s["right"], s["raw_left"] * 0.5)
+
+
+def test_augmentation_depends_only_on_epoch_and_index() -> None:
+    view = _view()
+    a, b = view[(2, 5)], view[(2, 5)]
+    assert torch.equal(a["left"], b["left"]) and torch.equal(a["right"], b["right"])
+    c = view[(2, 6)]
+    assert not torch.equal(a["left"], c["left"])  # a new epoch draws a new crop / jitter

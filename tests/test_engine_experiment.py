@@ -1,0 +1,61 @@
+"""Experiment configs: registry-based model sections, strict keys, shipped configs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from stereomamba.config import ConfigError, ExperimentConfig, load_yaml, save_yaml
+from stereomamba.engine import build_model, load_experiment, resolve_experiment
+from stereomamba.registry import get_entry
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_model_name_takes_the_entry_defaults_and_applies_the_model_section() -> None:
+    cfg = resolve_experiment({"model_name": "stereomamba-tiny", "model": {"max_disp": 48}})
+    tiny = get_entry("stereomamba-tiny").default_config
+    assert cfg.model.max_disp == 48
+    assert cfg.model.dims == tiny.dims and cfg.model.depths == tiny.depths  # not the paper's defaults
+    assert ExperimentConfig().model.dims != tiny.dims
+
+
+def test_overrides_apply_after_the_file_and_unknown_keys_fail_by_name() -> None:
+    cfg = resolve_experiment({"model_name": "stereomamba-tiny", "optim": {"lr": 0.1}},
+                             ["optim.lr=0.5", "model.agg_channels=4"])
+    assert cfg.optim.lr == 0.5 and cfg.model.agg_channels == 4
+    with pytest.raises(ConfigError, match="train.sed"):
+        resolve_experiment({}, ["train.sed=1"])
+    with pytest.raises(ConfigError, match="model_name: unknown model 'nope'"):
+        resolve_experiment({"model_name": "nope"})
+
+
+def test_resolved_config_reloads_to_the_same_model(tmp_path: Path) -> None:
+    cfg = resolve_experiment({"model_name": "stereomamba-tiny"}, ["model.max_disp=32"])
+    save_yaml(cfg, tmp_path / "config.yaml")
+    again = load_experiment(tmp_path / "config.yaml")
+    assert again == cfg
+    assert load_yaml(tmp_path / "config.yaml", ExperimentConfig) == cfg
+    a, b = build_model(cfg), build_model(again)
+    assert [(k, v.shape) for k, v in a.state_dict().items()] == [(k, v.shape) for k, v in b.state_dict().items()]
+
+
+@pytest.mark.parametrize("name", ["sceneflow.yaml", "scared-finetune.yaml", "scared-finetune-onecycle.yaml",
+                                  "tiny-synthetic.yaml"])
+def test_shipped_configs_load_strictly(name: str) -> None:
+    cfg = load_experiment(CONFIGS / name)
+    assert cfg.loss.weights == (0.5, 0.5, 0.7, 1.0)
+    assert cfg.optim.name == "adamw"
+
+
+def test_shipped_recipes_follow_the_paper() -> None:
+    sf = load_experiment(CONFIGS / "sceneflow.yaml")
+    assert (sf.optim.lr, sf.optim.betas, sf.optim.weight_decay) == (2e-4, (0.9, 0.999), 1e-4)
+    assert (sf.schedule.name, sf.schedule.epochs, sf.data.batch_size) == ("onecycle", 40, 14)
+    assert sf.data.crop_size == (256, 512) and sf.model.max_disp == 192
+    ft = load_experiment(CONFIGS / "scared-finetune.yaml")
+    oc = load_experiment(CONFIGS / "scared-finetune-onecycle.yaml")
+    assert (ft.schedule.name, oc.schedule.name) == ("constant", "onecycle")
+    for c in (ft, oc):
+        assert (c.optim.lr, c.schedule.epochs, c.data.batch_size, c.data.crop_size) == (1e-3, 150, 5, (384, 640))

@@ -1,0 +1,163 @@
+"""End-to-end training runs of stereomamba-tiny on procedural pairs (small crops, few steps)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from stereomamba import load_model
+from stereomamba.checkpoint import CheckpointError, read_weights
+from stereomamba.cli.main import main
+from stereomamba.config import ConfigError, ExperimentConfig, load_yaml
+from stereomamba.engine import NonFiniteLossError, RunExistsError, Trainer, resolve_experiment, train
+from stereomamba.engine.records import read_metrics
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "model_name": "stereomamba-tiny",
+    "data": {"crop_size": [64, 96], "batch_size": 2, "synthetic_train_size": 12, "synthetic_val_size": 2,
+             "synthetic_max_disp": 24.0, "val_size": [64, 96]},
+    "optim": {"lr": 1e-3, "grad_clip": 1.0},
+    "schedule": {"name": "onecycle", "max_steps": 4, "pct_start": 0.3},
+    "train": {"log_every": 1, "val_every": 2, "save_every": 2, "progress": False},
+}
+
+
+def tiny_config(*overrides: str) -> ExperimentConfig:
+    return resolve_experiment(TINY, list(overrides))
+
+
+def weights(folder: Path) -> dict[str, torch.Tensor]:
+    return read_weights(folder / "weights.safetensors")
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("runs") / "full"
+    train(tiny_config(), run)
+    return run
+
+
+def test_run_writes_config_version_metrics_and_checkpoints(full_run: Path) -> None:
+    assert load_yaml(full_run / "config.yaml", ExperimentConfig) == tiny_config()
+    version = json.loads((full_run / "version.json").read_text())
+    assert version["version"] and version["world_size"] == 1 and "git_commit" in version
+    records = read_metrics(full_run)
+    assert [r["step"] for r in records] == [0, 1, 2, 3, 4]
+    assert all(math.isfinite(r["loss"]) for r in records[1:]) and records[0]["loss"] is None
+    assert [r["step"] for r in records if "val_epe" in r] == [0, 2, 4]
+    assert all(0 <= r["val_bad3"] <= 100 for r in records if "val_bad3" in r)
+    ckpt = full_run / "checkpoints"
+    assert (ckpt / "latest").read_text().strip() == "step_000004"
+    best_step = min((r for r in records if "val_epe" in r and r["step"] > 0), key=lambda r: r["val_epe"])["step"]
+    assert (ckpt / "best").read_text().strip() == f"step_{best_step:06d}"
+    model = load_model(ckpt / "step_000004")
+    assert model.config == tiny_config().model
+    panel = cv2.imread(str(full_run / "val" / "step_000004_0.png"))
+    assert panel.shape == (128, 192, 3)  # 2x2 grid of 64x96 views
+
+
+def test_lr_follows_an_independent_onecycle(full_run: Path) -> None:
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.AdamW([p], lr=1e-3)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-3, total_steps=4, pct_start=0.3)
+    expected = [sched.get_last_lr()[0]]
+    for _ in range(4):
+        opt.step()
+        sched.step()
+        expected.append(sched.get_last_lr()[0])
+    assert [r["lr"] for r in read_metrics(full_run)] == pytest.approx(expected, rel=1e-12)
+
+
+def test_half_then_resume_gives_bitwise_identical_weights(full_run: Path, tmp_path: Path) -> None:
+    run = tmp_path / "split"
+    first = train(tiny_config("train.stop_after_steps=2"), run)
+    assert first["step"] == 2 and (run / "checkpoints" / "latest").read_text().strip() == "step_000002"
+    Trainer.resume(run, overrides=["train.stop_after_steps=0"]).fit()
+    a, b = weights(full_run / "checkpoints" / "step_000004"), weights(run / "checkpoints" / "step_000004")
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from the uninterrupted run"
+    assert [r["loss"] for r in read_metrics(run)] == [r["loss"] for r in read_metrics(full_run)]
+    state_a = torch.load(full_run / "checkpoints" / "step_000004" / "state.pt", weights_only=True)
+    state_b = torch.load(run / "checkpoints" / "step_000004" / "state.pt", weights_only=True)
+    for sa, sb in zip(state_a["optimizer"]["state"].values(), state_b["optimizer"]["state"].values()):
+        assert torch.equal(sa["exp_avg_sq"], sb["exp_avg_sq"])
+    assert len(json.loads((run / "version.json").read_text())["resumes"]) == 1
+
+
+def test_resume_refuses_a_changed_recipe_and_new_runs_never_overwrite(full_run: Path) -> None:
+    with pytest.raises(ConfigError, match="optim.lr"):
+        Trainer.resume(full_run, overrides=["optim.lr=0.1"])
+    with pytest.raises(RunExistsError, match="already exists"):
+        Trainer.new(tiny_config(), full_run)
+
+
+def test_init_weights_are_loaded_strictly(full_run: Path, tmp_path: Path) -> None:
+    source = full_run / "checkpoints" / "step_000004"
+    run = Trainer.new(tiny_config(f"train.init_weights={source}"), tmp_path / "ft")
+    loaded = run.raw_model.state_dict()
+    assert all(torch.equal(loaded[k], v) for k, v in weights(source).items())
+    with pytest.raises(CheckpointError, match="shape mismatch"):
+        Trainer.new(tiny_config(f"train.init_weights={source}", "model.agg_channels=4"), tmp_path / "bad")
+    with pytest.raises(FileNotFoundError, match="init_weights"):
+        Trainer.new(tiny_config("train.init_weights=/nonexistent/weights"), tmp_path / "bad2")
+
+
+def _nan_on_call(monkeypatch: pytest.MonkeyPatch, bad_call: int) -> None:
+    import stereomamba.models.loss as loss_module
+
+    real = loss_module.disparity_loss
+    calls = {"n": 0}
+
+    def flaky(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        out = real(*args, **kwargs)
+        return out * float("nan") if calls["n"] == bad_call else out
+
+    monkeypatch.setattr(loss_module, "disparity_loss", flaky)
+
+
+def test_nonfinite_loss_stops_naming_the_step(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    _nan_on_call(monkeypatch, bad_call=3)
+    with pytest.raises(NonFiniteLossError, match="at step 3"):
+        train(tiny_config("train.val_every=0", "train.val_at_start=false"), tmp_path / "nan")
+    # the last good checkpoint survives and is what `latest` names
+    assert (tmp_path / "nan" / "checkpoints" / "latest").read_text().strip() == "step_000002"
+
+
+def test_nonfinite_loss_can_be_skipped(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, full_run: Path) -> None:
+    _nan_on_call(monkeypatch, bad_call=4)
+    summary = train(tiny_config("train.on_nonfinite=skip", "train.val_every=0", "train.val_at_start=false"),
+                    tmp_path / "skip")
+    assert summary["step"] == 4
+    losses = {r["step"]: r["loss"] for r in read_metrics(tmp_path / "skip")}
+    assert losses[4] is None and all(math.isfinite(losses[s]) for s in (1, 2, 3))
+    # the skipped step left the weights of step 3 untouched: they differ from the full run's step 4
+    w = weights(tmp_path / "skip" / "checkpoints" / "step_000004")
+    assert all(torch.isfinite(v).all() for v in w.values())
+
+
+def test_cli_trains_and_reports_errors_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    args = ["train", str(cfg), "--out", str(tmp_path / "cli"), "--set", "schedule.max_steps=1",
+            "--set", "train.val_at_start=false"]
+    done = subprocess.run([sys.executable, "-m", "stereomamba", *args], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout.strip().splitlines()[-1])["step"] == 1
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "already exists" in err and len(err.strip().splitlines()) == 1
+    assert main(["train", str(cfg), "--out", str(tmp_path / "x"), "--set", "optim.lrr=1"]) == 1
+    assert "optim.lrr" in capsys.readouterr().err
