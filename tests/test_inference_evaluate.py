@@ -122,3 +122,49 @@ def test_evaluate_with_sgbm_predictor_on_a_shifted_pair():
     holes = (predictor(left, right) == 0).mean()
     assert holes >= 32 / 256
     assert rows[0]["bad3"] == pytest.approx(100 * holes, abs=2.0)
+
+
+def test_evaluate_cli_on_a_folder_dataset_with_calibration(tmp_path, capsys):
+    from stereomamba.cli.main import main
+    from stereomamba.data.io import write_image, write_pfm
+
+    for i, shift in enumerate((5, 9)):
+        left, right = positive_shift_pair(40, 224, shift, seed=i)
+        write_image(tmp_path / "ds" / "left" / f"{i:02d}.png", left)
+        write_image(tmp_path / "ds" / "right" / f"{i:02d}.png", right)
+        write_pfm(tmp_path / "ds" / "disparity" / f"{i:02d}.pfm", np.full((40, 224), float(shift), np.float32))
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--dataset", "folder",
+               "--root", str(tmp_path / "ds"), "--out", str(out)])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    with (out / "per_image.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["name"] for r in rows] == ["00", "01"]
+    # independent check: the same predictions scored by hand
+    predictor = Predictor(load_model_for_inference("sgbm", max_disp=32), device="cpu")
+    from stereomamba.data.io import read_image
+
+    epes = []
+    for i, shift in enumerate((5, 9)):
+        pred = predictor(read_image(tmp_path / "ds" / "left" / f"{i:02d}.png"),
+                         read_image(tmp_path / "ds" / "right" / f"{i:02d}.png"))
+        epes.append(np.abs(np.where(pred > 0, pred, 0) - shift).mean())
+        assert float(rows[i]["epe"]) == pytest.approx(epes[-1], rel=1e-6)
+    assert summary["overall"]["epe"] == pytest.approx(np.mean(epes), rel=1e-6)
+    assert summary["protocol"] == "disparity" and summary["model"] == "sgbm"
+    assert "| **overall** | 2 |" in (out / "summary.md").read_text()
+    assert "overall" in capsys.readouterr().out
+
+
+def test_evaluate_cli_photometric_on_synthetic_reports_lpips_status(tmp_path):
+    from stereomamba.cli.main import main
+
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "--model", "sgbm", "--max-disp", "64", "--device", "cpu", "--dataset", "synthetic",
+               "--dataset-option", "height=48", "--dataset-option", "width=160", "--dataset-option", "length=2",
+               "--dataset-option", "max_disp=24", "--protocol", "photometric", "--out", str(out)])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_evaluated"] == 2 and 0 < summary["overall"]["ssim"] <= 1
+    assert summary["lpips"].startswith(("skipped: ", "computed"))

@@ -10,8 +10,11 @@ from .predict import add_model_arguments, build_predictor
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser)
-    parser.add_argument("--dataset", required=True, help="dataset layout name (e.g. folder, scared, middlebury)")
-    parser.add_argument("--root", required=True, help="dataset root folder")
+    parser.add_argument("--dataset", required=True,
+                        help="dataset layout name (folder, synthetic, scared, ...: see stereomamba.data.dataset_names)")
+    parser.add_argument("--root", default=None, help="dataset root folder (not needed for synthetic)")
+    parser.add_argument("--dataset-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="layout option, e.g. disparity_scale=256 or (synthetic) length=8 (repeatable)")
     parser.add_argument("--split", default=None, help="split of the dataset (layout specific)")
     parser.add_argument("--protocol", default="disparity",
                         choices=["disparity", "scared-paper", "photometric", "photometric-paper"],
@@ -27,13 +30,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from stereomamba.config import parse_override
     from stereomamba.data import build_dataset
     from stereomamba.inference.evaluation import EvalOptions, evaluate, write_reports
 
     opts = EvalOptions(args.protocol, args.gt_max_disp, args.min_gt_fraction, args.quantize_even, args.limit)
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
-    dataset = build_dataset(args.dataset, args.root, split=args.split)
+    options = dict(parse_override(item) for item in args.dataset_option)
+    dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
     predictor = build_predictor(args)
     rows, summary = evaluate(predictor, dataset, opts)
     summary.update({"dataset": args.dataset, "root": str(args.root), "split": args.split,
