@@ -60,3 +60,10 @@ def test_sgbm_batches_and_refuses_train_mode():
     model.train()
     with pytest.raises(RuntimeError, match="nothing to train"):
         model(lt, rt)
+
+
+def test_sgbm_rejects_images_narrower_than_its_search_range():
+    model = create_model("sgbm").eval()  # 192 disparities
+    narrow = torch.zeros(1, 3, 16, 192)
+    with pytest.raises(ValueError, match="width 192 must exceed"):
+        model(narrow, narrow)

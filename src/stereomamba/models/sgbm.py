@@ -69,6 +69,11 @@ class SGBM(nn.Module):
         if left.ndim != 4 or left.shape[1] != 3 or left.shape != right.shape:
             raise ValueError(f"sgbm expects two B x 3 x H x W tensors of one shape, got "
                              f"{tuple(left.shape)} and {tuple(right.shape)}")
+        search = self.matcher.getNumDisparities() + self.matcher.getMinDisparity()
+        if left.shape[-1] <= search:
+            # OpenCV would fail with a bogus allocation error: say what is wrong instead
+            raise ValueError(f"sgbm: image width {left.shape[-1]} must exceed minDisparity + numDisparities "
+                             f"= {search}; lower max_disp (--max-disp) or use wider images")
         grays_left, grays_right = self._to_gray_uint8(left), self._to_gray_uint8(right)
         out = []
         for gl, gr in zip(grays_left, grays_right):
