@@ -1,3 +1,356 @@
-"""Named on-disk dataset layouts (registered into :func:`stereomamba.data.build_dataset`)."""
+"""Named on-disk dataset layouts, registered into :func:`stereomamba.data.build_dataset`.
+
+Each layout documents the tree it expects; a root that does not match raises
+:class:`~stereomamba.data.datasets.LayoutError` saying what was expected where.
+"""
 
 from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Iterable
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from . import register_layout
+from .datasets import (
+    IMAGE_SUFFIXES,
+    LayoutError,
+    PairEntry,
+    find_with_stem,
+    folder_layout,
+    images_in,
+    require_dir,
+)
+
+# ---------------------------------------------------------------------------------------------
+# SceneFlow
+
+SCENEFLOW_PAPER_COUNTS = {"train": 35454, "test": 4370}
+SCENEFLOW_SUBSETS = ("FlyingThings3D", "Monkaa", "Driving")
+
+
+def _sceneflow_frames(root: Path, subset: str, split: str, render_pass: str) -> list[tuple[Path, Path, Path]]:
+    """(left, right, left disparity) triples of one SceneFlow subset, sorted."""
+    frames_dir = root / subset / f"frames_{render_pass}"
+    disp_dir = root / subset / "disparity"
+    if subset == "FlyingThings3D":
+        frames_dir = frames_dir / split.upper()
+        disp_dir = disp_dir / split.upper()
+    require_dir(frames_dir, f"SceneFlow {subset} {render_pass} frames ({subset}/frames_{render_pass}/...)")
+    require_dir(disp_dir, f"SceneFlow {subset} disparities ({subset}/disparity/...)")
+    triples = []
+    for left_dir in sorted(p for p in frames_dir.rglob("left") if p.is_dir()):
+        rel = left_dir.relative_to(frames_dir)
+        for left in images_in(left_dir):
+            right = left_dir.parent / "right" / left.name
+            disp = disp_dir / rel / f"{left.stem}.pfm"
+            if right.is_file() and disp.is_file():
+                triples.append((left, right, disp))
+    return triples
+
+
+def sceneflow_list(root: Path, split: str, render_pass: str = "cleanpass") -> list[tuple[str, str, str]]:
+    """The paper's split from the folders: train = FlyingThings3D TRAIN + Monkaa + Driving,
+    test = FlyingThings3D TEST. Paths are relative to ``root``."""
+    if split not in SCENEFLOW_PAPER_COUNTS:
+        raise ValueError(f"SceneFlow split must be 'train' or 'test', got {split!r}")
+    subsets = SCENEFLOW_SUBSETS if split == "train" else ("FlyingThings3D",)
+    rows = []
+    for subset in subsets:
+        for triple in _sceneflow_frames(root, subset, split, render_pass):
+            rows.append(tuple(p.relative_to(root).as_posix() for p in triple))
+    return rows  # type: ignore[return-value]
+
+
+def list_name(split: str, render_pass: str = "cleanpass") -> str:
+    return f"sceneflow_{render_pass}_{split}.txt"
+
+
+def write_sceneflow_lists(root: Path, out_dir: Path, render_pass: str = "cleanpass") -> dict[str, int]:
+    """Write ``sceneflow_<pass>_{train,test}.txt`` (``left right disparity`` per line, relative)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    counts = {}
+    for split in ("train", "test"):
+        rows = sceneflow_list(root, split, render_pass)
+        if not rows:
+            raise LayoutError(f"no SceneFlow {split} pairs under {root} (expected FlyingThings3D/frames_{render_pass}/...)")
+        (out_dir / list_name(split, render_pass)).write_text("".join(" ".join(r) + "\n" for r in rows))
+        counts[split] = len(rows)
+    return counts
+
+
+def read_list(path: Path) -> list[tuple[str, str, str]]:
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 3:
+            raise ValueError(f"{path}:{number}: expected 'left right disparity', got {line!r}")
+        rows.append((parts[0], parts[1], parts[2]))
+    return rows
+
+
+def packaged_list(name: str) -> Path | None:
+    candidate = resources.files("stereomamba.data") / "splits" / name
+    return Path(str(candidate)) if candidate.is_file() else None
+
+
+def sceneflow_layout(root: Path, split: str | None = None, render_pass: str = "cleanpass",
+                     list_file: str | Path | None = None, **_: Any) -> list[PairEntry]:
+    """SceneFlow from a stored list (``list_file``, else the packaged one) or by scanning the folders."""
+    split = split or "train"
+    source = Path(list_file) if list_file else packaged_list(list_name(split, render_pass))
+    if source is not None:
+        rows = read_list(source)
+        if rows and not (root / rows[0][0]).is_file():
+            raise LayoutError(f"{source} lists {rows[0][0]}, which is not under {root}: "
+                              "is --root the folder that holds FlyingThings3D/, Monkaa/ and Driving/?")
+    else:
+        rows = sceneflow_list(root, split, render_pass)
+    return [PairEntry(Path(left).with_suffix("").as_posix(), root / left, root / right, root / disp, "pfm")
+            for left, right, disp in rows]
+
+
+# ---------------------------------------------------------------------------------------------
+# SCARED (processed layout)
+
+SCARED_TEST_FRAMES = {(8, 0): 945, (8, 1): 637, (8, 2): 693, (8, 3): 877, (8, 4): 1,
+                      (9, 0): 903, (9, 1): 590, (9, 2): 953, (9, 3): 309, (9, 4): 1}
+SCARED_TRAIN_DATASETS = (1, 2, 3, 6, 7)
+
+
+def _keyframe_dirs(base: Path, dataset_pattern: str) -> list[tuple[int, int, Path]]:
+    found = []
+    for ds_dir in sorted(base.iterdir()) if base.is_dir() else []:
+        m = re.fullmatch(dataset_pattern, ds_dir.name)
+        if not (m and ds_dir.is_dir()):
+            continue
+        for kf_dir in sorted(ds_dir.iterdir()):
+            k = re.fullmatch(r"keyframe_?(\d+)", kf_dir.name)
+            if k and kf_dir.is_dir():
+                found.append((int(m.group(1)), int(k.group(1)), kf_dir))
+    return found
+
+
+def scared_keyframe_entries(kf_dir: Path, dataset: int, keyframe: int, first_only: bool = False) -> list[PairEntry]:
+    data = kf_dir / "data"
+    left_dir = require_dir(data / "left_rectified", f"SCARED rectified left frames of dataset {dataset} keyframe {keyframe}")
+    right_dir = require_dir(data / "right_rectified", "SCARED rectified right frames")
+    disp_dir = data / "disparity"
+    calib_file = kf_dir / "stereo_calib.json"
+    calib = None
+    if calib_file.is_file():
+        from ..geometry.calibration import load_opencv_json
+
+        calib = load_opencv_json(calib_file).to_dict()
+    lefts = images_in(left_dir)[:1] if first_only else images_in(left_dir)
+    entries = []
+    for left in lefts:
+        right = right_dir / left.name
+        disp = disp_dir / f"{left.stem}.png"
+        entries.append(PairEntry(f"dataset_{dataset}/keyframe_{keyframe}/{left.stem}", left, right,
+                                 disp if disp.is_file() else None, "scared", calib=calib,
+                                 extra={"dataset": dataset, "keyframe": keyframe, "frame": int(left.stem)
+                                        if left.stem.isdigit() else left.stem}))
+    return entries
+
+
+def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] | None = None,
+                  all_frames: bool = False, **_: Any) -> list[PairEntry]:
+    """Processed SCARED: ``test_data/dataset_{8,9}/keyframe_{0..4}/data/{left_rectified,
+    right_rectified,disparity}/%06d.png`` (+ ``keyframe_k/stereo_calib.json``), and
+    ``training_data/dataset{1,2,3,6,7}/keyframe_{1..5}/...``.
+
+    ``split="train"``: frame 000000 of every keyframe of datasets 1, 2, 3, 6, 7 (the paper's 25
+    pairs; ``all_frames=True`` takes every frame). ``split="test"`` (default): every frame of
+    datasets 8 and 9, each sample carrying ``dataset`` and ``keyframe``.
+    """
+    split = split or "test"
+    if split not in ("train", "test"):
+        raise ValueError(f"SCARED split must be 'train' or 'test', got {split!r}")
+    base = root / ("training_data" if split == "train" else "test_data")
+    require_dir(base, f"the SCARED {'training_data' if split == 'train' else 'test_data'} folder "
+                "(processed layout: test_data/dataset_8/keyframe_0/data/left_rectified/000000.png ...)")
+    wanted = set(datasets) if datasets is not None else (set(SCARED_TRAIN_DATASETS) if split == "train" else {8, 9})
+    keyframes = [k for k in _keyframe_dirs(base, r"dataset_?(\d+)") if k[0] in wanted]
+    if not keyframes:
+        raise LayoutError(f"no dataset*/keyframe* folders for datasets {sorted(wanted)} under {base}")
+    entries = []
+    for dataset, keyframe, kf_dir in keyframes:
+        entries += scared_keyframe_entries(kf_dir, dataset, keyframe, first_only=split == "train" and not all_frames)
+    if split == "test" and datasets is None:
+        _check_scared_test_counts(entries, base)
+    return entries
+
+
+def _check_scared_test_counts(entries: list[PairEntry], base: Path) -> None:
+    counts: dict[tuple[int, int], int] = {}
+    for e in entries:
+        key = (e.extra["dataset"], e.extra["keyframe"])
+        counts[key] = counts.get(key, 0) + 1
+    if counts != SCARED_TEST_FRAMES:
+        diff = {k: (counts.get(k, 0), v) for k, v in SCARED_TEST_FRAMES.items() if counts.get(k, 0) != v}
+        warnings.warn(f"{base}: SCARED test frame counts differ from the paper's 5,909-frame set "
+                      f"((dataset, keyframe): (found, expected)) {diff}", stacklevel=3)
+
+
+# ---------------------------------------------------------------------------------------------
+# KITTI
+
+
+def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ: bool, year: str) -> list[PairEntry]:
+    split = split or "training"
+    folder = {"train": "training", "training": "training", "test": "testing", "testing": "testing"}.get(split)
+    if folder is None:
+        raise ValueError(f"KITTI split must be 'training' or 'testing', got {split!r}")
+    left_name, right_name, occ_name, noc_name = names
+    base = root / folder
+    left_dir = require_dir(base / left_name, f"KITTI {year} left images ({folder}/{left_name}/000000_10.png)")
+    right_dir = require_dir(base / right_name, f"KITTI {year} right images ({folder}/{right_name}/)")
+    disp_dir = base / (occ_name if occ else noc_name)
+    if folder == "training":
+        require_dir(disp_dir, f"KITTI {year} disparities ({folder}/{disp_dir.name}/)")
+    entries = []
+    for left in images_in(left_dir):
+        if not left.stem.endswith("_10"):
+            continue  # the _11 frames are the flow partners, without disparity
+        disp = disp_dir / left.name
+        entries.append(PairEntry(left.stem, left, right_dir / left.name, disp if disp.is_file() else None, "kitti"))
+    return entries
+
+
+def kitti2015_layout(root: Path, split: str | None = None, occ: bool = True, **_: Any) -> list[PairEntry]:
+    """``training/{image_2,image_3,disp_occ_0,disp_noc_0}/NNNNNN_10.png`` (``occ=False``: disp_noc_0)."""
+    return _kitti(root, split, ("image_2", "image_3", "disp_occ_0", "disp_noc_0"), occ, "2015")
+
+
+def kitti2012_layout(root: Path, split: str | None = None, occ: bool = True, **_: Any) -> list[PairEntry]:
+    """``training/{colored_0,colored_1,disp_occ,disp_noc}/NNNNNN_10.png``."""
+    return _kitti(root, split, ("colored_0", "colored_1", "disp_occ", "disp_noc"), occ, "2012")
+
+
+# ---------------------------------------------------------------------------------------------
+# Middlebury (all conventions) and ETH3D
+
+
+def _image(folder: Path, stem: str) -> Path | None:
+    return find_with_stem(folder, stem, IMAGE_SUFFIXES)
+
+
+def _middlebury_third_or_half(width: int) -> float:
+    """2005/06 disparities are stored at full-size scale / factor: full ~1300 px, half ~650, third ~440."""
+    return 1.0 if width >= 1000 else (2.0 if width >= 550 else 3.0)
+
+
+def middlebury_scene(scene: Path, nonocc: bool = False, factor: float | None = None) -> PairEntry | None:
+    """One scene folder in whichever Middlebury convention it follows (None when none fits)."""
+    from ..geometry.calibration import load_middlebury_calib
+
+    if _image(scene, "im0") and _image(scene, "im1"):  # 2014 / 2021 / ETH3D
+        disp = find_with_stem(scene, "disp0GT", (".pfm",)) or find_with_stem(scene, "disp0", (".pfm",))
+        mask = _image(scene, "mask0nocc") if nonocc else None
+        calib = load_middlebury_calib(scene / "calib.txt").to_dict() if (scene / "calib.txt").is_file() else None
+        return PairEntry(scene.name, _image(scene, "im0"), _image(scene, "im1"), disp, "pfm",  # type: ignore[arg-type]
+                         mask=mask, calib=calib)
+    if _image(scene, "view1") and _image(scene, "view5"):  # 2005 / 2006
+        left = _image(scene, "view1")
+        disp = _image(scene, "disp1")
+        if factor is None:
+            from .io import read_image
+
+            factor = _middlebury_third_or_half(read_image(left).shape[1])  # type: ignore[arg-type]
+        return PairEntry(scene.name, left, _image(scene, "view5"), disp, "middlebury-2005",  # type: ignore[arg-type]
+                         disparity_factor=factor)
+    if _image(scene, "im2") and _image(scene, "im6"):  # 2003 (quarter size, x4)
+        return PairEntry(scene.name, _image(scene, "im2"), _image(scene, "im6"), _image(scene, "disp2"),  # type: ignore[arg-type]
+                         "middlebury-2003")
+    return None
+
+
+def middlebury_layout(root: Path, split: str | None = None, nonocc: bool = False, factor: float | None = None,
+                      **_: Any) -> list[PairEntry]:
+    """Scene folders (or ``root`` itself) with 2014/2021 ``im0 im1 disp0GT.pfm [mask0nocc calib.txt]``,
+    2005/06 ``view1 view5 disp1`` (/1, /2, /3 by image width or ``factor``) or 2003 ``im2 im6 disp2`` (/4).
+    ``split`` optionally names a sub-folder (e.g. ``trainingQ``)."""
+    base = root / split if split else root
+    require_dir(base, "the Middlebury scenes")
+    own = middlebury_scene(base, nonocc, factor)
+    if own is not None:
+        return [own]
+    entries = [e for scene in sorted(p for p in base.iterdir() if p.is_dir())
+               if (e := middlebury_scene(scene, nonocc, factor)) is not None]
+    if not entries:
+        raise LayoutError(f"no Middlebury scenes under {base}: expected folders holding im0.png + im1.png "
+                          "(2014/2021), view1.png + view5.png (2005/06) or im2 + im6 (2003)")
+    return entries
+
+
+def eth3d_layout(root: Path, split: str | None = None, gt_root: str | Path | None = None, nonocc: bool = False,
+                 **_: Any) -> list[PairEntry]:
+    """ETH3D two-view: ``<scene>/im0.png im1.png calib.txt``; ground truth ``disp0GT.pfm`` and
+    ``mask0nocc.png`` in the scene folder or in ``gt_root/<scene>/`` (two_view_training_gt)."""
+    entries = middlebury_layout(root, split, nonocc)
+    for e in entries:
+        if e.disparity is None and gt_root is not None:
+            gt = Path(gt_root) / e.name
+            e.disparity = find_with_stem(gt, "disp0GT", (".pfm",))
+            if nonocc:
+                e.mask = _image(gt, "mask0nocc")
+    return entries
+
+
+# ---------------------------------------------------------------------------------------------
+# RIS2017 and StereoMIS (no ground truth)
+
+
+def ris2017_layout(root: Path, split: str | None = None, **_: Any) -> list[PairEntry]:
+    """``instrument_dataset_K/{left_frames,right_frames}/frameNNN.png`` (rectified, no GT)."""
+    base = root / split if split else root
+    sets = sorted(p for p in base.glob("instrument_dataset_*") if p.is_dir()) if base.is_dir() else []
+    if not sets:
+        raise LayoutError(f"expected instrument_dataset_K/ folders (with left_frames/, right_frames/) under {base}")
+    entries = []
+    for ds in sets:
+        left_dir = require_dir(ds / "left_frames", f"RIS2017 left frames of {ds.name}")
+        right_dir = require_dir(ds / "right_frames", f"RIS2017 right frames of {ds.name}")
+        for left in images_in(left_dir):
+            right = right_dir / left.name
+            if not right.is_file():
+                raise LayoutError(f"{left}: no right frame {right}")
+            entries.append(PairEntry(f"{ds.name}/{left.stem}", left, right))
+    return entries
+
+
+def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[str] | None = None,
+                     **_: Any) -> list[PairEntry]:
+    """Prepared StereoMIS (``stereomamba data stereomis-prepare``): ``<sequence>/{left,right}/%06d.png``
+    with ``<sequence>/stereo_calib.json``."""
+    base = root / split if split else root
+    require_dir(base, "the prepared StereoMIS sequences")
+    wanted = set(sequences) if sequences is not None else None
+    seqs = [p for p in sorted(base.iterdir()) if p.is_dir() and (p / "left").is_dir()
+            and (wanted is None or p.name in wanted)]
+    if not seqs:
+        raise LayoutError(f"expected prepared StereoMIS sequences <name>/left/, <name>/right/ under {base} "
+                          "(run 'stereomamba data stereomis-prepare RAW OUT' first)")
+    entries = []
+    for seq in seqs:
+        for e in folder_layout(seq):
+            e.name = f"{seq.name}/{e.name}"
+            e.extra = {"sequence": seq.name}
+            entries.append(e)
+    return entries
+
+
+register_layout("sceneflow", sceneflow_layout)
+register_layout("scared", scared_layout)
+register_layout("kitti2012", kitti2012_layout)
+register_layout("kitti2015", kitti2015_layout)
+register_layout("kitti", kitti2015_layout)
+register_layout("middlebury", middlebury_layout)
+register_layout("eth3d", eth3d_layout)
+register_layout("ris2017", ris2017_layout)
+register_layout("stereomis", stereomis_layout)

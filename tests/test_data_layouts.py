@@ -1,0 +1,173 @@
+"""Every named layout on a small fake tree built with the real file formats."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from stereomamba.data import LayoutError, build_dataset, io
+from stereomamba.data.layouts import read_list, write_sceneflow_lists
+
+H, W = 10, 14
+
+
+def _img(path, seed=0, h=H, w=W):
+    io.write_image(path, np.random.default_rng(seed).random((h, w, 3)))
+
+
+def _pair(left, right, seed=0, h=H, w=W):
+    _img(left, seed, h, w)
+    _img(right, seed + 100, h, w)
+
+
+def _sceneflow_tree(root, render_pass="cleanpass"):
+    disp = np.full((H, W), 7.25, np.float32)
+    layout = {
+        ("FlyingThings3D", "TRAIN/A/0000"): 2, ("FlyingThings3D", "TRAIN/B/0001"): 1,
+        ("FlyingThings3D", "TEST/A/0000"): 2, ("Monkaa", "funnyworld_x2"): 2,
+        ("Driving", "35mm_focallength/scene_forwards/fast"): 1,
+    }
+    for (subset, rel), n in layout.items():
+        for i in range(n):
+            stem = f"{6 + i:04d}"
+            frames = root / subset / f"frames_{render_pass}" / rel
+            _pair(frames / "left" / f"{stem}.png", frames / "right" / f"{stem}.png", i)
+            io.write_pfm(root / subset / "disparity" / rel / "left" / f"{stem}.pfm", disp)
+    # a frame without disparity is not a training pair
+    _img(root / "Monkaa" / f"frames_{render_pass}" / "funnyworld_x2" / "left" / "9999.png")
+
+
+def test_sceneflow_lists_and_dataset(tmp_path):
+    _sceneflow_tree(tmp_path)
+    counts = write_sceneflow_lists(tmp_path, tmp_path / "lists")
+    assert counts == {"train": 6, "test": 2}
+    rows = read_list(tmp_path / "lists" / "sceneflow_cleanpass_train.txt")
+    assert rows[0] == ("FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png",
+                       "FlyingThings3D/frames_cleanpass/TRAIN/A/0000/right/0006.png",
+                       "FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm")
+    assert any(r[0].startswith("Monkaa/") for r in rows) and any(r[0].startswith("Driving/") for r in rows)
+    test = build_dataset("sceneflow", tmp_path, split="test")
+    assert len(test) == 2 and float(test[0]["disparity"][0, 0]) == 7.25
+    listed = build_dataset("sceneflow", tmp_path, split="train",
+                           list_file=tmp_path / "lists" / "sceneflow_cleanpass_train.txt")
+    assert len(listed) == 6
+    with pytest.raises(LayoutError, match="FlyingThings3D"):
+        build_dataset("sceneflow", tmp_path / "lists", split="test")
+
+
+def _scared_tree(root):
+    calib = {"P1": {"type_id": "opencv-matrix", "rows": 3, "cols": 4, "dt": "d",
+                    "data": [1000, 0, 600, 0, 0, 1000, 500, 0, 0, 0, 1, 0]},
+             "P2": {"type_id": "opencv-matrix", "rows": 3, "cols": 4, "dt": "d",
+                    "data": [1000, 0, 600, -4300, 0, 1000, 500, 0, 0, 0, 1, 0]}}
+    disp = np.full((H, W), 260.5)
+    for top, ds_name, datasets, keyframes, frames in (("training_data", "dataset{}", (1, 2, 3, 4, 6, 7), range(1, 6), 2),
+                                                       ("test_data", "dataset_{}", (8, 9), range(5), 3)):
+        for d in datasets:
+            for k in keyframes:
+                kf = root / top / ds_name.format(d) / f"keyframe_{k}"
+                kf.mkdir(parents=True)
+                (kf / "stereo_calib.json").write_text(json.dumps(calib))
+                for f in range(frames):
+                    data = kf / "data"
+                    _pair(data / "left_rectified" / f"{f:06d}.png", data / "right_rectified" / f"{f:06d}.png", f)
+                    io.write_disparity_png(data / "disparity" / f"{f:06d}.png", disp, 128)
+
+
+def test_scared_processed(tmp_path):
+    _scared_tree(tmp_path)
+    train = build_dataset("scared", tmp_path, split="train")
+    assert len(train) == 25  # frame 000000 of 5 keyframes of datasets 1, 2, 3, 6, 7 (not 4)
+    assert {e.extra["dataset"] for e in train.entries} == {1, 2, 3, 6, 7}
+    assert all(e.name.endswith("/000000") for e in train.entries)
+    with pytest.warns(UserWarning, match="5,909"):
+        test = build_dataset("scared", tmp_path, split="test")
+    assert len(test) == 30
+    s = test[4]
+    assert (s["dataset"], s["keyframe"], s["frame"]) == (8, 1, 1)
+    assert float(s["disparity"][0, 0]) == 260.5  # beyond 255: the x128 encoding
+    assert s["calib"]["fx"] == 1000 and s["calib"]["baseline"] == pytest.approx(4.3)
+    with pytest.raises(LayoutError, match="test_data"):
+        build_dataset("scared", tmp_path / "training_data")
+
+
+@pytest.mark.parametrize("year,names", [("kitti2015", ("image_2", "image_3", "disp_occ_0", "disp_noc_0")),
+                                        ("kitti2012", ("colored_0", "colored_1", "disp_occ", "disp_noc"))])
+def test_kitti(tmp_path, year, names):
+    tr = tmp_path / "training"
+    for i in range(3):
+        _pair(tr / names[0] / f"{i:06d}_10.png", tr / names[1] / f"{i:06d}_10.png", i)
+        _img(tr / names[0] / f"{i:06d}_11.png")
+        io.write_disparity_png(tr / names[2] / f"{i:06d}_10.png", np.full((H, W), 10.5), 256)
+        io.write_disparity_png(tr / names[3] / f"{i:06d}_10.png", np.full((H, W), 3.0), 256)
+    ds = build_dataset(year, tmp_path)
+    assert len(ds) == 3 and float(ds[0]["disparity"][2, 2]) == 10.5
+    assert float(build_dataset(year, tmp_path, occ=False)[1]["disparity"][2, 2]) == 3.0
+    with pytest.raises(LayoutError, match=names[0]):
+        build_dataset(year, tmp_path / "training")
+
+
+def test_middlebury_conventions(tmp_path):
+    # 2014: im0/im1/disp0GT.pfm (+ nocc mask and calib)
+    s14 = tmp_path / "Adirondack"
+    _pair(s14 / "im0.png", s14 / "im1.png")
+    disp = np.full((H, W), 30.5, np.float32)
+    disp[0, :] = np.inf
+    io.write_pfm(s14 / "disp0GT.pfm", disp)
+    mask = np.full((H, W), 255, np.uint8)
+    mask[5:, :] = 128
+    cv2.imwrite(str(s14 / "mask0nocc.png"), mask)
+    (s14 / "calib.txt").write_text("cam0=[100 0 7; 0 100 5; 0 0 1]\ncam1=[100 0 9; 0 100 5; 0 0 1]\n"
+                                   "doffs=2\nbaseline=176.252\nwidth=14\nheight=10\nndisp=64\n")
+    # 2005/06 third size: view1/view5/disp1 stored /3 relative to full-size disparities
+    s05 = tmp_path / "Art"
+    _pair(s05 / "view1.png", s05 / "view5.png")
+    cv2.imwrite(str(s05 / "disp1.png"), np.full((H, W), 90, np.uint8))
+    # 2003 quarter size: im2/im6/disp2 (pgm), value / 4
+    s03 = tmp_path / "Cones"
+    _pair(s03 / "im2.ppm", s03 / "im6.ppm")
+    cv2.imwrite(str(s03 / "disp2.pgm"), np.full((H, W), 200, np.uint8))
+    (tmp_path / "notes").mkdir()
+    ds = build_dataset("middlebury", tmp_path)
+    samples = {ds.entries[i].name: ds[i] for i in range(len(ds))}
+    assert set(samples) == {"Adirondack", "Art", "Cones"}
+    a = samples["Adirondack"]
+    assert float(a["disparity"][3, 3]) == 30.5 and not a["valid"][0].any() and a["valid"][6].all()
+    assert a["calib"]["baseline"] == 176.252 and a["calib"]["doffs"] == 2
+    assert float(samples["Art"]["disparity"][0, 0]) == 30.0  # 90 / 3 (width 14 < 550: third size)
+    assert float(samples["Cones"]["disparity"][0, 0]) == 50.0
+    nocc = build_dataset("middlebury", tmp_path, nonocc=True)
+    a = next(nocc[i] for i in range(3) if nocc.entries[i].name == "Adirondack")
+    assert not a["valid"][6].any() and a["valid"][3].all()
+    single = build_dataset("middlebury", s14)
+    assert len(single) == 1
+    with pytest.raises(LayoutError, match="im0.png"):
+        build_dataset("middlebury", tmp_path / "notes")
+
+
+def test_eth3d_with_separate_gt(tmp_path):
+    scene = tmp_path / "images" / "delivery_area_1l"
+    _pair(scene / "im0.png", scene / "im1.png")
+    io.write_pfm(tmp_path / "gt" / "delivery_area_1l" / "disp0GT.pfm", np.full((H, W), 4.0, np.float32))
+    ds = build_dataset("eth3d", tmp_path / "images", gt_root=tmp_path / "gt")
+    assert float(ds[0]["disparity"][0, 0]) == 4.0
+
+
+def test_ris2017_and_stereomis(tmp_path):
+    for k in (1, 2):
+        base = tmp_path / "ris" / f"instrument_dataset_{k}"
+        for f in range(2):
+            _pair(base / "left_frames" / f"frame{f:03d}.png", base / "right_frames" / f"frame{f:03d}.png", f)
+    ris = build_dataset("ris2017", tmp_path / "ris")
+    assert len(ris) == 4 and ris.entries[2].name == "instrument_dataset_2/frame000" and "disparity" not in ris[0]
+    with pytest.raises(LayoutError, match="instrument_dataset_K"):
+        build_dataset("ris2017", tmp_path)
+    seq = tmp_path / "mis" / "P2_1"
+    _pair(seq / "left" / "000000.png", seq / "right" / "000000.png")
+    mis = build_dataset("stereomis", tmp_path / "mis")
+    assert len(mis) == 1 and mis[0]["sequence"] == "P2_1" and mis.entries[0].name == "P2_1/000000"
+    with pytest.raises(LayoutError, match="stereomis-prepare"):
+        build_dataset("stereomis", tmp_path / "ris")
