@@ -127,3 +127,19 @@ def test_config_errors() -> None:
         create_model("gwcnet-gc", pad_mode="reflect")
     with pytest.raises(ValueError, match="divide the 320"):
         create_model("gwcnet-g", num_groups=48)
+
+
+def test_train_step_gives_finite_gradients_everywhere() -> None:
+    from stereomamba.models.loss import disparity_loss
+
+    torch.manual_seed(0)
+    model = create_model("gwcnet-gc", max_disp=32).train()
+    left, right = torch.randn(1, 3, 16, 32), torch.randn(1, 3, 16, 32)
+    gt = torch.full((1, 16, 32), 5.0)
+    loss = disparity_loss(model(left, right), gt, 32)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert missing == []
+    # the deepest classifier and the first tower conv both receive signal
+    assert model.disparity_head.classif3[2].weight.grad.abs().sum() > 0
+    assert model.feature_extraction.firstconv[0][0].weight.grad.abs().sum() > 0
