@@ -159,3 +159,22 @@ def test_regression_under_bf16_autocast_runs_in_float32() -> None:
     # only the bf16 rounding of the logits themselves remains (about 0.4 % of each logit)
     torch.testing.assert_close(tiled, plain, rtol=0, atol=1e-4)
     assert float((tiled - expected).abs().max()) < 0.1
+
+
+def test_tiled_regression_never_softmaxes_more_than_its_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    sizes: list[int] = []
+    real_softmax = torch.softmax
+
+    def spy(x: torch.Tensor, *args, **kwargs):  # type: ignore[no-untyped-def]
+        sizes.append(x.numel())
+        return real_softmax(x, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "softmax", spy)
+    logits = torch.randn(1, 1, 12, 16, 16)
+    budget = 48 * 64 * 5  # five output rows of 48 levels x 64 columns
+    regress_disparity_tiled(logits, 48, (64, 64), max_tile_elements=budget)
+    assert max(sizes) <= budget < 48 * 64 * 64  # the whole volume would be 12.8x larger
+    assert len(sizes) == 13  # ceil(64 / 5) bands
+    sizes.clear()
+    regress_disparity(logits, 48, (64, 64))
+    assert sizes == [48 * 64 * 64]  # the plain path holds everything at once
