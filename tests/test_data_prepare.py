@@ -1,0 +1,213 @@
+"""scared-prepare / stereomis-prepare on scenes rendered from known geometry through a known,
+distorted stereo rig: the produced disparity must match the analytic one (< 0.1 px)."""
+
+from __future__ import annotations
+
+import configparser
+import io as pyio
+import tarfile
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+
+from stereomamba.data import build_dataset, io
+from stereomamba.data.prepare import scared_prepare, stereomis_prepare
+from stereomamba.geometry import StereoCalibration
+
+W, H = 160, 128
+K1 = np.array([[150.0, 0, 81.3], [0, 149.0, 63.1], [0, 0, 1]])
+K2 = np.array([[151.0, 0, 78.4], [0, 150.5, 65.2], [0, 0, 1]])
+D1 = np.array([[-0.15, 0.03, 0.001, -0.0008, 0.0]])
+D2 = np.array([[-0.13, 0.02, -0.0006, 0.0005, 0.0]])
+R = cv2.Rodrigues(np.array([0.012, -0.018, 0.004]))[0]
+T = np.array([[-4.2], [0.06], [0.08]])  # mm: the right camera sits 4.2 mm to the right
+
+
+def _surfaces(origin, dirs, sphere_centre):
+    """Nearest hit of rays on a tilted plane Z = 70 + 0.3 X + 0.2 Y and a sphere (radius 11 mm)."""
+    n = np.array([-0.3, -0.2, 1.0])
+    t_plane = (70.0 - origin @ n) / (dirs @ n)
+    oc = origin - sphere_centre
+    b = dirs @ oc
+    a = (dirs * dirs).sum(-1)
+    disc = b * b - a * ((oc * oc).sum() - 11.0 ** 2)
+    t_sphere = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    t = np.minimum(t_plane, np.where(t_sphere > 0, t_sphere, np.inf))
+    return origin + t[..., None] * dirs
+
+
+def _rays(K, D):
+    uv = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), -1).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
+    xy = cv2.undistortPoints(uv, K, D, R=np.eye(3), P=np.eye(3), criteria=crit).reshape(H, W, 2)
+    # check the inversion: re-distorting must land back on the pixel centres
+    back, _ = cv2.projectPoints(np.concatenate([xy.reshape(-1, 2), np.ones((H * W, 1))], 1), np.zeros(3),
+                                np.zeros(3), K, D)
+    assert np.abs(back.reshape(H, W, 2) - uv.reshape(H, W, 2)).max() < 1e-6
+    return np.concatenate([xy, np.ones((H, W, 1))], -1)
+
+
+def _texture(points):
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    r = 0.5 + 0.3 * np.sin(1.1 * x + 0.3 * z) * np.cos(0.9 * y)
+    g = 0.5 + 0.3 * np.sin(0.7 * y - 0.5 * x + 1.0)
+    b = 0.5 + 0.3 * np.cos(0.8 * x + 0.6 * y)
+    return np.stack([r, g, b], -1)
+
+
+def _render(sphere_centre):
+    """Raw left/right images and the raw left point map (mm), like one SCARED frame."""
+    left_pts = _surfaces(np.zeros(3), _rays(K1, D1), sphere_centre)
+    # right rays in the left frame: X_right = R X_left + T
+    origin = (-R.T @ T).ravel()
+    right_pts = _surfaces(origin, _rays(K2, D2) @ R, sphere_centre)
+    return _texture(left_pts), _texture(right_pts), left_pts
+
+
+def _analytic_disparity(calib: StereoCalibration, sphere_centre):
+    """For every rectified left pixel: its ray, the surface it hits, and that point's disparity."""
+    m = calib.matrices
+    P1, P2 = m["P1"], m["P2"]
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rect_dirs = np.stack([(u - P1[0, 2]) / P1[0, 0], (v - P1[1, 2]) / P1[1, 1], np.ones_like(u)], -1)
+    pts = _surfaces(np.zeros(3), rect_dirs @ m["R1"], sphere_centre)  # R1^T applied to each ray
+    pr = pts @ m["R1"].T
+    xl = P1[0, 0] * pr[..., 0] / pr[..., 2] + P1[0, 2]
+    xr = (P2[0, 0] * pr[..., 0] + P2[0, 3]) / pr[..., 2] + P2[0, 2]
+    return xl - xr
+
+
+def _write_calibration_yaml(path):
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("K1", K1), ("D1", D1), ("K2", K2), ("D2", D2), ("R", R), ("T", T)):
+        fs.write(key, value)
+    fs.release()
+
+
+SPHERES = (np.array([4.0, -3.0, 52.0]), np.array([-6.0, 4.0, 48.0]))
+
+
+def _scared_keyframe(root, with_video):
+    kf = root / "dataset_8" / "keyframe_2"
+    kf.mkdir(parents=True)
+    _write_calibration_yaml(kf / "endoscope_calibration.yaml")
+    left, right, points = _render(SPHERES[0])
+    points[:, :4] = 0  # an unknown strip, as the structured light leaves
+    io.write_image(kf / "Left_Image.png", left)
+    io.write_image(kf / "Right_Image.png", right)
+    tifffile.imwrite(kf / "left_depth_map.tiff", points.astype(np.float32), photometric="minisblack")
+    if with_video:
+        (kf / "data").mkdir()
+        writer = cv2.VideoWriter(str(kf / "data" / "rgb.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 5, (W, 2 * H))
+        with tarfile.open(kf / "data" / "scene_points.tar.gz", "w:gz") as tar:
+            for i, centre in enumerate(SPHERES):
+                left, right, points = _render(centre)
+                writer.write(np.rint(np.concatenate([left, right], 0)[..., ::-1] * 255).astype(np.uint8))
+                buf = pyio.BytesIO()
+                tifffile.imwrite(buf, points.astype(np.float32), photometric="minisblack")
+                info = tarfile.TarInfo(f"scene_points{i:06d}.tiff")
+                info.size = buf.getbuffer().nbytes
+                buf.seek(0)
+                tar.addfile(info, buf)
+        writer.release()
+    return kf
+
+
+def _warp_error(left, right, disp, mask):
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    warped = cv2.remap(right, xs - disp.astype(np.float32), ys, cv2.INTER_LINEAR)
+    return np.abs(warped - left).max(-1)[mask]
+
+
+def test_scared_prepare_keyframe_matches_analytic_disparity(tmp_path):
+    _scared_keyframe(tmp_path / "raw", with_video=False)
+    scared_prepare(tmp_path / "raw", tmp_path / "out")
+    kf_out = tmp_path / "out" / "test_data" / "dataset_8" / "keyframe_2"
+    calib = StereoCalibration.load(kf_out / "stereo_calib.json")
+    disp = io.read_disparity(kf_out / "data" / "disparity" / "000000.png", "scared")
+    truth = _analytic_disparity(calib, SPHERES[0])
+    defined = disp > 0
+    assert defined.mean() > 0.8
+    err = np.abs(disp - truth)[defined]
+    assert err.max() < 0.1, f"max error {err.max():.3f} px"
+    # the rectified images agree with that disparity (rows aligned, right view shifted by d)
+    left = io.read_image(kf_out / "data" / "left_rectified" / "000000.png")
+    right = io.read_image(kf_out / "data" / "right_rectified" / "000000.png")
+    inner = defined & (truth < np.arange(W)[None, :] - 2)
+    inner[:3], inner[-3:], inner[:, -3:] = False, False, False
+    assert np.median(_warp_error(left, right, truth, inner)) < 0.02
+    coverage = (kf_out / "coverage.csv").read_text().splitlines()
+    assert coverage[0] == "frame,coverage" and coverage[1].startswith("000000,")
+    assert float(coverage[1].split(",")[1]) == pytest.approx(defined.mean(), abs=1e-5)
+    # and the processed tree is what build_dataset("scared") reads
+    ds = build_dataset("scared", tmp_path / "out", split="test", datasets=[8])
+    s = ds[0]
+    assert (s["dataset"], s["keyframe"]) == (8, 2) and s["calib"]["fx"] == pytest.approx(calib.fx)
+
+
+def test_scared_prepare_video_frames_and_splat(tmp_path):
+    _scared_keyframe(tmp_path / "raw", with_video=True)
+    summary = scared_prepare(tmp_path / "raw", tmp_path / "out")
+    assert summary["dataset_8/keyframe_2"]["frames"] == 2
+    kf_out = tmp_path / "out" / "test_data" / "dataset_8" / "keyframe_2"
+    calib = StereoCalibration.load(kf_out / "stereo_calib.json")
+    for i, centre in enumerate(SPHERES):
+        disp = io.read_disparity(kf_out / "data" / "disparity" / f"{i:06d}.png", "scared")
+        defined = disp > 0
+        assert defined.mean() > 0.8
+        assert np.abs(disp - _analytic_disparity(calib, centre))[defined].max() < 0.1
+    left = io.read_image(kf_out / "data" / "left_rectified" / "000001.png")
+    assert left.shape == (H, W, 3)
+    # the toolkit's forward splatting: right where defined up to its pixel rounding
+    scared_prepare(tmp_path / "raw", tmp_path / "splat", method="splat", use_video=False)
+    disp = io.read_disparity(tmp_path / "splat" / "test_data" / "dataset_8" / "keyframe_2" / "data" / "disparity"
+                             / "000000.png", "scared")
+    err = np.abs(disp - _analytic_disparity(calib, SPHERES[0]))[disp > 0]
+    assert (disp > 0).mean() > 0.5 and np.median(err) < 0.1
+
+
+def test_scared_prepare_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="endoscope_calibration.yaml"):
+        scared_prepare(tmp_path, tmp_path / "out")
+
+
+def _stereomis_sequence(root):
+    seq = root / "P2_3"
+    seq.mkdir(parents=True)
+    ini = configparser.ConfigParser()
+    for section, K, D in (("StereoLeft", K1, D1), ("StereoRight", K2, D2)):
+        values = {"fc_x": K[0, 0], "fc_y": K[1, 1], "cc_x": K[0, 2], "cc_y": K[1, 2],
+                  **{f"kc_{i}": (D[0, i] if i < 5 else 0.0) for i in range(8)}, "res_x": W, "res_y": H}
+        ini[section] = {k: repr(float(v)) if not isinstance(v, int) else str(v) for k, v in values.items()}
+    ini["StereoRight"].update({f"R_{i}": repr(float(v)) for i, v in enumerate(R.ravel())})
+    ini["StereoRight"].update({f"T_{i}": repr(float(v)) for i, v in enumerate(T.ravel())})
+    with open(seq / "StereoCalibration.ini", "w") as f:
+        ini.write(f)
+    left, right, _ = _render(SPHERES[1])
+    frame = np.rint(np.concatenate([left, right], 0)[..., ::-1] * 255).astype(np.uint8)
+    writer = cv2.VideoWriter(str(seq / "video.avi"), cv2.VideoWriter_fourcc(*"FFV1"), 5, (W, 2 * H))
+    for _ in range(5):
+        writer.write(frame)
+    writer.release()
+
+
+def test_stereomis_prepare_rectifies_from_the_ini(tmp_path):
+    _stereomis_sequence(tmp_path / "raw")
+    summary = stereomis_prepare(tmp_path / "raw", tmp_path / "out", every=2)
+    assert summary == {"P2_3": 3}
+    seq = tmp_path / "out" / "P2_3"
+    assert sorted(p.name for p in (seq / "left").iterdir()) == ["000000.png", "000002.png", "000004.png"]
+    calib = StereoCalibration.load(seq / "stereo_calib.json")
+    truth = _analytic_disparity(calib, SPHERES[1])
+    left = io.read_image(seq / "left" / "000002.png")
+    right = io.read_image(seq / "right" / "000002.png")
+    mask = (truth < np.arange(W)[None, :] - 2) & (left.sum(-1) > 0)
+    mask[:3], mask[-3:] = False, False
+    err = _warp_error(left, right, truth, mask)
+    # rows aligned and shifted by exactly the analytic disparity (8-bit quantisation aside)
+    assert np.median(err) < 0.02
+    assert np.median(_warp_error(left, right, truth + 1.0, mask)) > 2 * np.median(err)
+    ds = build_dataset("stereomis", tmp_path / "out")
+    assert len(ds) == 3 and ds[0]["calib"]["baseline"] == pytest.approx(float(np.linalg.norm(T)))
