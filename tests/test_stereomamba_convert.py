@@ -1,0 +1,149 @@
+"""Converters from the authors' state dicts and the ``stereomamba convert`` command, end to end."""
+
+from __future__ import annotations
+
+import json
+from collections import OrderedDict
+
+import pytest
+import torch
+
+import stereomamba
+from reference_recipe import official_state_dict, read_tsv
+from stereomamba.checkpoint import CheckpointError
+from stereomamba.cli.main import main
+from stereomamba.models.stereomamba import convert_paper, convert_release
+from stereomamba.registry import model_config
+
+DEAD = ["CrossAttn.cross_attn.downsample.weight", "CrossAttn.cross_attn.downsample.bias"]
+
+
+@pytest.fixture(scope="module")
+def release_state(reference_io) -> OrderedDict:
+    return official_state_dict(reference_io, "B")
+
+
+def _zeros_state(reference_io, version: str) -> OrderedDict:
+    """Official keys and shapes without drawing values (converter tests need only the layout)."""
+    tsv = {"A": "state_dict_A_a39a3ee.tsv", "B": "state_dict_B_09493f6.tsv", "B0": "state_dict_B0_55ddd4a.tsv"}
+    return OrderedDict((k, torch.zeros(s)) for k, s in read_tsv(reference_io / tsv[version]))
+
+
+@pytest.mark.parametrize("version,convert,name,dropped,implied", [
+    ("A", convert_paper, "stereomamba", [], {"right_view_skips_conv": True}),
+    ("B", convert_release, "stereomamba-release", DEAD, {"fusion_shared_upsample": True}),
+    ("B0", convert_release, "stereomamba-release", DEAD, {"fusion_shared_upsample": False}),
+])
+def test_every_official_key_is_mapped_or_dropped(reference_io, version, convert, name, dropped, implied):
+    state = _zeros_state(reference_io, version)
+    got_name, ours, got_dropped, got_implied = convert(state)
+    assert (got_name, got_dropped, got_implied) == (name, dropped, implied)
+    assert len(ours) + len(dropped) == len(state)
+    with torch.device("meta"):  # shapes only: skip allocating and initialising the weights
+        model = stereomamba.create_model(name, **implied)
+    own = model.state_dict()
+    assert set(ours) == set(own)
+    assert all(tuple(own[k].shape) == tuple(v.shape) for k, v in ours.items())
+
+
+def test_b0_and_b_differ_only_in_the_fusion_upsampling(reference_io):
+    b = convert_release(_zeros_state(reference_io, "B"))[1]
+    b0 = convert_release(_zeros_state(reference_io, "B0"))[1]
+    assert set(b0) - set(b) == {"fusion.upsample_f2.weight", "fusion.upsample_f2.bias"}
+    assert set(b) <= set(b0)
+
+
+def test_converted_release_model_counts_the_stated_parameters(reference_io):
+    model = stereomamba.from_official_state_dict(_zeros_state(reference_io, "B"), "release")
+    assert sum(p.numel() for p in model.parameters()) == 30_360_704  # B's 30,623,104 minus the dead conv
+    assert model.config.right_view_skips_conv is True
+    model0 = stereomamba.from_official_state_dict(_zeros_state(reference_io, "B0"), "release")
+    assert sum(p.numel() for p in model0.parameters()) == 31_409_664 - 262_400
+
+
+def test_paper_layout_reproduces_the_quirk_and_takes_overrides(reference_io):
+    model = stereomamba.from_official_state_dict(_zeros_state(reference_io, "A"), "paper", drop_path_rate=0.0)
+    assert model.config.right_view_skips_conv is True and model.config.drop_path_rate == 0.0
+    assert model_config("stereomamba").right_view_skips_conv is False
+    rates = [b.drop_path.rate for s in model.backbone.stages for b in s.blocks]
+    assert rates == [0.0] * 15
+
+
+def test_unknown_missing_and_misshaped_keys_are_all_named(reference_io):
+    state = _zeros_state(reference_io, "B")
+    state["feature_fusion.extra_layer.weight"] = torch.zeros(3)
+    state["CrossAttn.extra.bias"] = torch.zeros(3)
+    with pytest.raises(CheckpointError, match="2 official key.*extra_layer.weight.*CrossAttn.extra.bias"):
+        stereomamba.from_official_state_dict(state, "release")
+
+    state = _zeros_state(reference_io, "B")
+    del state["disparity_head.classif3.2.weight"]
+    state["feature_fusion.fusion_conv.0.bias"] = torch.zeros(255)
+    with pytest.raises(CheckpointError) as err:
+        stereomamba.from_official_state_dict(state, "release")
+    msg = str(err.value)
+    assert "missing (1): head.classif3.2.weight" in msg
+    assert "fusion.fuse.bias: model (256,) vs" in msg and "(255,)" in msg
+
+
+def test_wrong_layout_is_reported(reference_io):
+    with pytest.raises(CheckpointError, match="not a 'release'"):
+        stereomamba.from_official_state_dict(_zeros_state(reference_io, "A"), "release")
+    with pytest.raises(CheckpointError, match="not a 'paper'"):
+        stereomamba.from_official_state_dict(_zeros_state(reference_io, "B"), "paper")
+
+
+def test_prefixed_and_wrapped_checkpoints_are_accepted(reference_io):
+    state = {"module." + k: v for k, v in _zeros_state(reference_io, "B0").items()}
+    model = stereomamba.from_official_state_dict({"state_dict": state}, "release")
+    assert model.config.fusion_shared_upsample is False
+
+
+def test_cli_convert_round_trip(tmp_path, release_state, capsys):
+    ckpt = tmp_path / "official.pth"
+    torch.save({"model": release_state}, ckpt)
+    out = tmp_path / "converted"
+    assert main(["convert", "--from-official", str(ckpt), "--layout", "release", "-o", str(out),
+                 "--set", "drop_path_rate=0.0"]) == 0
+    printed = capsys.readouterr().out
+    assert "stereomamba-release" in printed and "30,360,704" in printed
+    assert "CrossAttn.cross_attn.downsample.weight" in printed  # the dropped dead conv is reported
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["model"]["architecture"] == "stereomamba"
+    assert meta["model"]["mean"] == [0.485, 0.456, 0.406] and meta["model"]["std"] == [0.229, 0.224, 0.225]
+    assert meta["model"]["right_view_skips_conv"] is True and meta["model"]["drop_path_rate"] == 0.0
+    assert meta["dropped_official_keys"] == DEAD
+
+    loaded = stereomamba.load_model(out)
+    reference = stereomamba.from_official_state_dict(release_state, "release", drop_path_rate=0.0)
+    ours, theirs = loaded.state_dict(), reference.state_dict()
+    assert set(ours) == set(theirs)
+    assert all(torch.equal(ours[k], theirs[k]) for k in ours)
+    assert loaded.config == reference.config
+
+
+def test_cli_convert_reads_safetensors(tmp_path, reference_io):
+    from safetensors.torch import save_file
+
+    state = {k: v.contiguous() for k, v in _zeros_state(reference_io, "B0").items()}
+    ckpt = tmp_path / "official.safetensors"
+    save_file(state, str(ckpt))
+    out = tmp_path / "b0"
+    assert main(["convert", "--from-official", str(ckpt), "--layout", "release", "-o", str(out)]) == 0
+    assert stereomamba.load_model(out).config.fusion_shared_upsample is False
+
+
+def test_cli_convert_errors_are_one_line(tmp_path, capsys, reference_io):
+    assert main(["convert", "--from-official", str(tmp_path / "nope.pth"), "--layout", "paper",
+                 "-o", str(tmp_path / "x")]) == 1
+    assert "checkpoint not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.pth"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["convert", "--from-official", str(bad), "--layout", "paper", "-o", str(tmp_path / "x")]) == 1
+    assert "cannot be read" in capsys.readouterr().err
+    ckpt = tmp_path / "a.pth"
+    torch.save(_zeros_state(reference_io, "A"), ckpt)
+    assert main(["convert", "--from-official", str(ckpt), "--layout", "paper", "-o", str(tmp_path / "x"),
+                 "--set", "no_such_field=1"]) == 1
+    assert "no_such_field" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
