@@ -1,0 +1,145 @@
+"""``stereomamba data``: dataset tools.
+
+Sub-actions: ``scared-prepare RAW OUT``, ``stereomis-prepare RAW OUT``, ``sceneflow-lists ROOT``,
+``synthetic OUT --count N`` and ``inspect --dataset NAME --root DIR`` (load a named layout and
+print what it found).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+
+    p = actions.add_parser("scared-prepare", help="rectify raw SCARED keyframes and project their GT to disparity")
+    p.add_argument("raw", type=Path, help="root of dataset_N/keyframe_M/ folders (or one of them)")
+    p.add_argument("out", type=Path, help="output root (test_data/, training_data/ are created)")
+    p.add_argument("--alpha", type=float, default=0.0, help="stereoRectify free scaling (0: valid pixels only)")
+    p.add_argument("--method", choices=("gather", "splat"), default="gather",
+                   help="gather: exact per-ray lookup (default); splat: the community toolkit's rounding")
+    p.add_argument("--keyframe-only", action="store_true", help="ignore data/rgb.mp4: only the keyframe images")
+    p.add_argument("--max-frames", type=int, default=None, help="at most this many frames per keyframe")
+
+    p = actions.add_parser("stereomis-prepare", help="split, rectify and subsample StereoMIS videos")
+    p.add_argument("raw", type=Path, help="folder of sequences, each with a stacked video and StereoCalibration.ini")
+    p.add_argument("out", type=Path)
+    p.add_argument("--every", type=int, default=10, help="keep every k-th frame (paper: 10)")
+    p.add_argument("--alpha", type=float, default=0.0)
+    p.add_argument("--max-frames", type=int, default=None)
+
+    p = actions.add_parser("sceneflow-lists", help="write the paper's SceneFlow split lists from the folders")
+    p.add_argument("root", type=Path, help="folder holding FlyingThings3D/, Monkaa/, Driving/")
+    p.add_argument("--out", type=Path, default=None, help="where to write (default: the package's data/splits/)")
+    p.add_argument("--pass", dest="render_pass", choices=("cleanpass", "finalpass"), default="cleanpass")
+
+    p = actions.add_parser("synthetic", help="write procedural pairs in the folder layout (PNG + PFM)")
+    p.add_argument("out", type=Path)
+    p.add_argument("--count", type=int, default=16)
+    p.add_argument("--size", default="256x512", help="HxW")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-disp", type=float, default=96.0)
+    p.add_argument("--min-disp", type=float, default=1.0)
+    p.add_argument("--distribution", default="mixed", help="mixed, uniform, inverse-depth or near")
+    p.add_argument("--clean", action="store_true", help="no photometric trouble (views agree exactly)")
+
+    p = actions.add_parser("inspect", help="load a dataset by layout name and summarise it")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--root", default=None)
+    p.add_argument("--split", default=None)
+    p.add_argument("--samples", type=int, default=1, help="how many samples to read and describe")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must look like HxW (e.g. 256x512), got {text!r}") from None
+    if h < 8 or w < 8:
+        raise ValueError(f"--size must be at least 8x8, got {text!r}")
+    return h, w
+
+
+def run(args: argparse.Namespace) -> int:
+    return {"scared-prepare": _scared, "stereomis-prepare": _stereomis, "sceneflow-lists": _sceneflow,
+            "synthetic": _synthetic, "inspect": _inspect}[args.action](args)
+
+
+def _scared(args: argparse.Namespace) -> int:
+    from ..data.prepare import scared_prepare
+
+    summary = scared_prepare(args.raw, args.out, alpha=args.alpha, method=args.method,
+                             use_video=not args.keyframe_only, max_frames=args.max_frames)
+    for name, info in summary.items():
+        print(f"{name}: {int(info['frames'])} frames, mean GT coverage {100 * info['mean_coverage']:.1f} %")
+    return 0
+
+
+def _stereomis(args: argparse.Namespace) -> int:
+    from ..data.prepare import stereomis_prepare
+
+    for name, count in stereomis_prepare(args.raw, args.out, every=args.every, alpha=args.alpha,
+                                         max_frames=args.max_frames).items():
+        print(f"{name}: {count} pairs")
+    return 0
+
+
+def _sceneflow(args: argparse.Namespace) -> int:
+    from ..data.layouts import SCENEFLOW_PAPER_COUNTS, write_sceneflow_lists
+
+    out = args.out or Path(__file__).resolve().parents[1] / "data" / "splits"
+    counts = write_sceneflow_lists(args.root, out, args.render_pass)
+    for split, n in counts.items():
+        note = "" if n == SCENEFLOW_PAPER_COUNTS[split] else f" (the paper has {SCENEFLOW_PAPER_COUNTS[split]})"
+        print(f"{split}: {n} pairs{note} -> {out / f'sceneflow_{args.render_pass}_{split}.txt'}")
+    return 0
+
+
+def _synthetic(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from ..data import io
+    from ..data.synthetic import DISTRIBUTIONS, make_pair
+
+    if args.count < 1:
+        raise ValueError(f"--count must be >= 1, got {args.count}")
+    if args.distribution not in DISTRIBUTIONS:
+        raise ValueError(f"--distribution must be one of {', '.join(DISTRIBUTIONS)}, got {args.distribution!r}")
+    import numpy as np
+
+    h, w = parse_size(args.size)
+    for i in tqdm(range(args.count), desc="synthetic pairs", unit="pair"):
+        pair = make_pair(h, w, np.random.default_rng([args.seed, i]), args.max_disp, args.min_disp,
+                         args.distribution, photometric=not args.clean)
+        stem = f"{i:06d}"
+        io.write_image(args.out / "left" / f"{stem}.png", pair.left)
+        io.write_image(args.out / "right" / f"{stem}.png", pair.right)
+        io.write_pfm(args.out / "disparity" / f"{stem}.pfm", pair.disparity)
+        io.write_image(args.out / "occlusion" / f"{stem}.png", pair.occluded.astype(np.float32))
+    meta = {"generator": "stereomamba.data.synthetic", "count": args.count, "size": [h, w], "seed": args.seed,
+            "max_disp": args.max_disp, "min_disp": args.min_disp, "distribution": args.distribution,
+            "photometric": not args.clean}
+    (args.out / "synthetic.json").write_text(json.dumps(meta, indent=2))
+    print(f"wrote {args.count} pairs to {args.out} (left/, right/, disparity/*.pfm, occlusion/)")
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from ..data import build_dataset
+
+    ds = build_dataset(args.dataset, args.root, split=args.split)
+    print(f"{args.dataset}: {len(ds)} pairs")
+    for i in range(min(args.samples, len(ds))):
+        s = ds[i]
+        line = f"  {s['name']}: {tuple(s['left'].shape[1:])}"
+        if "disparity" in s:
+            d = s["disparity"][s["valid"]]
+            line += (f", GT on {100 * float(s['valid'].float().mean()):.1f} % of pixels"
+                     + (f", disparity {float(d.min()):.2f}..{float(d.max()):.2f}" if d.numel() else ""))
+        if "calib" in s:
+            line += f", fx {s['calib']['fx']:.2f}, baseline {s['calib']['baseline']:.3f}"
+        print(line)
+    return 0

@@ -1,0 +1,43 @@
+"""``stereomamba data ...`` end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stereomamba.cli.main import main
+from stereomamba.data import build_dataset
+from stereomamba.data.synthetic import make_pair
+
+
+def test_synthetic_writes_folder_layout(tmp_path, capsys):
+    out = tmp_path / "syn"
+    assert main(["data", "synthetic", str(out), "--count", "2", "--size", "32x48", "--max-disp", "12",
+                 "--seed", "4"]) == 0
+    ds = build_dataset("folder", out)
+    assert len(ds) == 2
+    ref = make_pair(32, 48, np.random.default_rng([4, 1]), 12.0, 1.0, "mixed", photometric=True)
+    np.testing.assert_array_equal(ds[1]["disparity"].numpy(), ref.disparity)  # PFM is lossless
+    assert np.abs(ds[1]["left"].permute(1, 2, 0).numpy() - ref.left).max() <= 0.5 / 255 + 1e-6
+    assert "wrote 2 pairs" in capsys.readouterr().out
+    assert main(["data", "inspect", "--dataset", "folder", "--root", str(out)]) == 0
+    assert "folder: 2 pairs" in capsys.readouterr().out
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
+    assert main(["data", "synthetic", str(tmp_path), "--size", "big"]) == 1
+    err = capsys.readouterr().err
+    assert "--size must look like HxW" in err and err.count("\n") == 1
+    assert main(["data", "scared-prepare", str(tmp_path / "none"), str(tmp_path / "out")]) == 1
+    assert "no such folder" in capsys.readouterr().err
+    assert main(["data", "inspect", "--dataset", "kitti2015", "--root", str(tmp_path)]) == 1
+    assert "image_2" in capsys.readouterr().err
+
+
+def test_sceneflow_lists_command(tmp_path, capsys):
+    from test_data_layouts import _sceneflow_tree
+
+    _sceneflow_tree(tmp_path / "sf")
+    assert main(["data", "sceneflow-lists", str(tmp_path / "sf"), "--out", str(tmp_path / "lists")]) == 0
+    out = capsys.readouterr().out
+    assert "train: 6 pairs (the paper has 35454)" in out and "test: 2 pairs" in out
+    assert (tmp_path / "lists" / "sceneflow_cleanpass_test.txt").read_text().count("\n") == 2
