@@ -24,10 +24,13 @@ TOLERANCE = {
     torch.float32: {"disp": 1e-2, "logits_rel": 1e-3},
 }
 SIZES = ("64x128", "96x160")
-# the float64 runs at 96x160 take ~10 s each on this machine: slow; every other case runs by default
+# float64 3D convs are slow on CPU (5-15 s a case on the shared 2 cores): by default one float64
+# case (g, 64x128) and float32 cases that cover both models and both sizes; --runslow runs all 8
+DEFAULT_CASES = {("gwcnet-g", "64x128", "f64"), ("gwcnet-g", "64x128", "f32"),
+                 ("gwcnet-gc", "64x128", "f32"), ("gwcnet-gc", "96x160", "f32")}
 CASES = [
     pytest.param(layout, size, dtype, id=f"{layout}-{size}-{tag}",
-                 marks=[pytest.mark.slow] if (size, tag) == ("96x160", "f64") else [])
+                 marks=[] if (layout, size, tag) in DEFAULT_CASES else [pytest.mark.slow])
     for layout in ("gwcnet-g", "gwcnet-gc") for size in SIZES
     for dtype, tag in ((torch.float64, "f64"), (torch.float32, "f32"))
 ]
