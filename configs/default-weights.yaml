@@ -12,7 +12,7 @@ model:
 data:
   dataset: synthetic
   crop_size: [128, 256]
-  batch_size: 4
+  batch_size: 2
   synthetic_train_size: 100000
   synthetic_val_size: 16
   synthetic_max_disp: 80.0
@@ -25,12 +25,12 @@ optim:
   grad_clip: 1.0
 schedule:
   name: onecycle
-  max_steps: 3000
+  max_steps: 1400
   pct_start: 0.05
 train:
   seed: 0
   log_every: 10
-  val_every: 250
-  save_every: 250
+  val_every: 100
+  save_every: 100
   keep_checkpoints: 2
-  time_budget_s: 5400
+  time_budget_s: 7200
