@@ -62,7 +62,7 @@ def recipe_value(key: str, shape: tuple[int, ...]) -> np.ndarray:
     return value.astype(np.float32)
 
 
-def official_state_dict(reference_dir: Path, version: str) -> "OrderedDict[str, torch.Tensor]":
+def official_state_dict(reference_dir: Path, version: str) -> OrderedDict[str, torch.Tensor]:
     """The official state dict of ``version`` (A, B, B0, gwcnet-g, gwcnet-gc) under the recipe."""
     rows = read_tsv(reference_dir / TSV[version])
     return OrderedDict((k, torch.from_numpy(recipe_value(k, s))) for k, s in rows)
@@ -77,8 +77,8 @@ def fixture_meta(fixture: dict[str, np.ndarray]) -> dict:
     return json.loads(str(fixture["meta"]))
 
 
-def with_calibrated_bn(state: "OrderedDict[str, torch.Tensor]", fixture: dict[str, np.ndarray],
-                       prefix: str = "") -> "OrderedDict[str, torch.Tensor]":
+def with_calibrated_bn(state: OrderedDict[str, torch.Tensor], fixture: dict[str, np.ndarray],
+                       prefix: str = "") -> OrderedDict[str, torch.Tensor]:
     """Replace running_mean / running_var by the fixture's ``bnstat.*`` arrays (every one must be used)."""
     out = OrderedDict(state)
     used = 0
@@ -97,5 +97,6 @@ def with_calibrated_bn(state: "OrderedDict[str, torch.Tensor]", fixture: dict[st
 
 def load_inputs(reference_dir: Path, fixture: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
     meta = fixture_meta(fixture)
-    inputs = load_fixture(reference_dir / meta["input"])
+    name = meta["input"] if meta["input"].endswith(".npz") else meta["input"] + ".npz"
+    inputs = load_fixture(reference_dir / name)
     return torch.from_numpy(inputs["input_left"]), torch.from_numpy(inputs["input_right"])
