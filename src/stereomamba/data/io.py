@@ -54,10 +54,19 @@ def _read_bytes(path: PathLike) -> bytes:
     return p.read_bytes()
 
 
+def _check_complete(raw: bytes, path: PathLike) -> None:
+    """Refuse PNG / JPEG streams without their end marker: some decoders return a partial image."""
+    if raw.startswith(b"\x89PNG\r\n\x1a\n") and b"IEND" not in raw[-16:]:
+        raise DataFormatError(f"{path}: truncated PNG (no IEND chunk at the end)")
+    if raw.startswith(b"\xff\xd8") and b"\xff\xd9" not in raw.rstrip(b"\x00")[-4:]:
+        raise DataFormatError(f"{path}: truncated JPEG (no end-of-image marker)")
+
+
 def _decode(path: PathLike, flags: int) -> np.ndarray:
     raw = _read_bytes(path)
     if not raw:
         raise DataFormatError(f"{path}: empty file")
+    _check_complete(raw, path)
     try:
         img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), flags)
     except cv2.error as e:  # OpenCV rejects some corrupt headers by raising

@@ -160,9 +160,14 @@ def load_opencv_yaml(path: str | Path) -> StereoCalibration:
     if not text.strip():
         raise CalibrationError(f"{p}: empty calibration file")
     try:
-        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({e})") from None
+        mats = _read_filestorage(p)
+    except (cv2.error, SystemError) as e:  # OpenCV raises both on malformed files
+        raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({str(e).strip().splitlines()[-1]})") from None
+    return _from_matrices(mats, p)
+
+
+def _read_filestorage(p: Path) -> dict[str, np.ndarray]:
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
     try:
         if not fs.isOpened():
             raise CalibrationError(f"{p}: not readable by OpenCV FileStorage")
@@ -174,13 +179,13 @@ def load_opencv_yaml(path: str | Path) -> StereoCalibration:
                 node = fs.getNode(name)
                 if not node.empty():
                     m = node.mat()
-                    if m is None:
-                        raise CalibrationError(f"{p}: '{name}' is not a matrix")
+                    if m is None or not np.isfinite(m).all():
+                        raise CalibrationError(f"{p}: '{name}' is not a finite matrix")
                     mats[key] = np.asarray(m, dtype=np.float64)
                     break
+        return mats
     finally:
         fs.release()
-    return _from_matrices(mats, p)
 
 
 def _from_matrices(mats: dict[str, np.ndarray], path: Path) -> StereoCalibration:
