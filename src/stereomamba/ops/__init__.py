@@ -181,9 +181,14 @@ def ssd(
         dtf = dtf + dt_bias.to(dtype)
     if dt_softplus:
         dtf = F.softplus(dtf)
-    from .ssd_torch import ssd_core_torch
+    if backend == "cpp":
+        from .cpp_kernel import ssd_core_cpp
 
-    y = ssd_core_torch(xf, dtf, A.to(dtype), B.to(dtype), C.to(dtype), chunk_size)
+        y = ssd_core_cpp(xf, dtf, A.to(dtype), B.to(dtype), C.to(dtype))
+    else:
+        from .ssd_torch import ssd_core_torch
+
+        y = ssd_core_torch(xf, dtf, A.to(dtype), B.to(dtype), C.to(dtype), chunk_size)
     if D is not None:
         Df = D.to(dtype)
         y = y + xf * (Df.unsqueeze(-1) if Df.dim() == 1 else Df)

@@ -1,7 +1,7 @@
-"""Our own fused C++ selective-scan kernel for CPU tensors, built on first use.
+"""Our own fused C++ scan kernels (Mamba-1 selective scan, Mamba-2 SSD) for CPU tensors.
 
-Built with ``torch.utils.cpp_extension.load_inline`` from ``csrc/selective_scan.cpp`` and
-cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
+Built on first use with ``torch.utils.cpp_extension.load`` from ``csrc/*.cpp`` (our source,
+two translation units compiled in parallel by ninja) and cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
 first process on a machine pays the ~30 s compile. Where no compiler (or ninja) is available
 the build fails, :func:`status` says why in one line, and the pure-PyTorch backend is used.
 """
@@ -18,7 +18,7 @@ from types import ModuleType
 
 import torch
 
-_SOURCE = Path(__file__).with_name("csrc") / "selective_scan.cpp"
+_SOURCES = [Path(__file__).with_name("csrc") / name for name in ("selective_scan.cpp", "ssd.cpp")]
 # -ffast-math lets gcc vectorise exp (glibc libmvec); the state stays in the input precision
 _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 
@@ -26,13 +26,14 @@ _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 @functools.lru_cache(maxsize=1)
 def _build() -> tuple[ModuleType | None, str]:
     try:
-        from torch.utils.cpp_extension import load_inline
+        from torch.utils.cpp_extension import load
 
-        source = _SOURCE.read_text()
+        source = "".join(path.read_text() for path in _SOURCES)
+        # the name changes with the source and flags, so an edited kernel is never served stale
         tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + torch.__version__).encode())
-        module = load_inline(
+        module = load(
             name=f"stereomamba_scan_{tag.hexdigest()[:10]}",
-            cpp_sources=[source],
+            sources=[str(path) for path in _SOURCES],
             extra_cflags=_CFLAGS,
             extra_ldflags=["-fopenmp"],
             with_cuda=False,
@@ -77,3 +78,26 @@ def scan_core_cpp(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torc
     if u.device.type != "cpu":
         raise RuntimeError(f"the C++ scan kernel needs CPU tensors, got {u.device}")
     return _SelectiveScanCpp.apply(u, delta, A, B, C)
+
+
+class _SsdCpp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, dt, A, B, C):  # type: ignore[override]
+        module, _ = _build()
+        assert module is not None
+        x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
+        ctx.save_for_backward(x, dt, A, B, C)
+        return module.ssd_forward(x, dt, A, B, C)
+
+    @staticmethod
+    def backward(ctx, grad_y):  # type: ignore[override]
+        module, _ = _build()
+        assert module is not None
+        return tuple(module.ssd_backward(*ctx.saved_tensors, grad_y.contiguous()))
+
+
+def ssd_core_cpp(x: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """Same contract as ``ssd_core_torch`` (without chunking): x (b, L, h, P), dt (b, L, h), A (h,), B, C (b, L, g, N)."""
+    if x.device.type != "cpu":
+        raise RuntimeError(f"the C++ SSD kernel needs CPU tensors, got {x.device}")
+    return _SsdCpp.apply(x, dt, A, B, C)

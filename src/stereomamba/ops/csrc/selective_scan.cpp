@@ -156,7 +156,10 @@ std::vector<torch::Tensor> scan_backward(torch::Tensor u, torch::Tensor delta, t
 
 }  // namespace
 
+void register_ssd(pybind11::module& m);  // csrc/ssd.cpp
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  register_ssd(m);
   m.def("forward", &scan_forward, "selective scan forward (CPU)");
   m.def("backward", &scan_backward, "selective scan backward (CPU)");
 }

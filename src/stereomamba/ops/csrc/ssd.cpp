@@ -1,0 +1,186 @@
+// Fused Mamba-2 SSD (scalar decay per head) for CPU tensors: one sequential pass per
+// (batch, head) with the P x N state in cache, forward and backward. Written for stereomamba
+// from the recurrence h_t = exp(dt_t A) h_{t-1} + dt_t x_t B_t^T,  y_t = h_t C_t.
+//
+// Layouts (contiguous, as the public API takes them): x, y: (b, L, h, P); dt: (b, L, h);
+// A: (h,); B, C: (b, L, g, N); head k belongs to group k / (h / g).
+// The backward stores the state every kSegment tokens, then recomputes one segment at a time
+// while walking backwards, so its memory is O(L/kSegment * P * N) per head plus the outputs.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+constexpr int64_t kSegment = 64;
+
+struct Dims {
+  int64_t b, L, h, P, g, N;
+  int64_t per_group() const { return h / g; }
+};
+
+Dims dims_of(const torch::Tensor& x, const torch::Tensor& B) {
+  TORCH_CHECK(x.dim() == 4 && B.dim() == 4, "ssd_cpp: bad ranks");
+  Dims s{x.size(0), x.size(1), x.size(2), x.size(3), B.size(2), B.size(3)};
+  TORCH_CHECK(s.h % s.g == 0, "ssd_cpp: heads not divisible by groups");
+  return s;
+}
+
+// Advance the P x N state of one head by one token; optionally write y_t.
+template <typename T>
+inline void ssd_step(T* H, T a, T dt, const T* x, const T* B, const T* C, T* y, int64_t P, int64_t N) {
+  for (int64_t p = 0; p < P; ++p) {
+    const T xp = dt * x[p];
+    T* Hp = H + p * N;
+    T acc = T(0);
+#pragma omp simd reduction(+ : acc)
+    for (int64_t n = 0; n < N; ++n) {
+      const T hn = a * Hp[n] + xp * B[n];
+      Hp[n] = hn;
+      acc += hn * C[n];
+    }
+    if (y) y[p] = acc;
+  }
+}
+
+template <typename T>
+void forward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch::Tensor& A, const torch::Tensor& B,
+                  const torch::Tensor& C, torch::Tensor& y, const Dims& s) {
+  const T *px = x.data_ptr<T>(), *pdt = dt.data_ptr<T>(), *pA = A.data_ptr<T>();
+  const T *pB = B.data_ptr<T>(), *pC = C.data_ptr<T>();
+  T* py = y.data_ptr<T>();
+  at::parallel_for(0, s.b * s.h, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> H(s.P * s.N);
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t bb = task / s.h, hh = task % s.h, gg = hh / s.per_group();
+      std::fill(H.begin(), H.end(), T(0));
+      for (int64_t t = 0; t < s.L; ++t) {
+        const int64_t tok = bb * s.L + t;
+        const T d = pdt[tok * s.h + hh];
+        const int64_t xo = (tok * s.h + hh) * s.P, bo = (tok * s.g + gg) * s.N;
+        ssd_step<T>(H.data(), std::exp(d * pA[hh]), d, px + xo, pB + bo, pC + bo, py + xo, s.P, s.N);
+      }
+    }
+  });
+}
+
+template <typename T>
+void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch::Tensor& A, const torch::Tensor& B,
+                   const torch::Tensor& C, const torch::Tensor& gy, torch::Tensor& gx, torch::Tensor& gdt,
+                   torch::Tensor& gA_part, torch::Tensor& gB_part, torch::Tensor& gC_part, const Dims& s,
+                   int64_t blocks) {
+  const T *px = x.data_ptr<T>(), *pdt = dt.data_ptr<T>(), *pA = A.data_ptr<T>();
+  const T *pB = B.data_ptr<T>(), *pC = C.data_ptr<T>(), *pgy = gy.data_ptr<T>();
+  T *pgx = gx.data_ptr<T>(), *pgdt = gdt.data_ptr<T>(), *pgA = gA_part.data_ptr<T>();
+  T *pgB = gB_part.data_ptr<T>(), *pgC = gC_part.data_ptr<T>();
+  const int64_t per_group = s.per_group();
+  const int64_t per_block = (per_group + blocks - 1) / blocks;
+  const int64_t PN = s.P * s.N;
+  const int64_t n_seg = (s.L + kSegment - 1) / kSegment;
+  // task = (head block, batch, group): each task owns one slice of the partial B/C gradients
+  at::parallel_for(0, blocks * s.b * s.g, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> ckpt(n_seg * PN), seg((kSegment + 1) * PN), gH(PN), G(PN);
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t blk = task / (s.b * s.g), bb = (task / s.g) % s.b, gg = task % s.g;
+      const int64_t h0 = gg * per_group + blk * per_block;
+      const int64_t h1 = std::min(h0 + per_block, (gg + 1) * per_group);
+      T* gBp = pgB + blk * s.b * s.L * s.g * s.N;
+      T* gCp = pgC + blk * s.b * s.L * s.g * s.N;
+      for (int64_t hh = h0; hh < h1; ++hh) {
+        const T Ah = pA[hh];
+        // pass 1: the state entering every segment
+        std::vector<T> H(PN, T(0));
+        for (int64_t t = 0; t < s.L; ++t) {
+          if (t % kSegment == 0) std::copy(H.begin(), H.end(), ckpt.begin() + (t / kSegment) * PN);
+          const int64_t tok = bb * s.L + t;
+          const T d = pdt[tok * s.h + hh];
+          ssd_step<T>(H.data(), std::exp(d * Ah), d, px + (tok * s.h + hh) * s.P, pB + (tok * s.g + gg) * s.N,
+                      pC + (tok * s.g + gg) * s.N, nullptr, s.P, s.N);
+        }
+        // pass 2: segments in reverse; seg[k] is the state before local step k (seg[0] = checkpoint)
+        std::fill(gH.begin(), gH.end(), T(0));
+        double gA_acc = 0.0;
+        for (int64_t sg = n_seg - 1; sg >= 0; --sg) {
+          const int64_t t0 = sg * kSegment, t1 = std::min(s.L, t0 + kSegment);
+          std::copy(ckpt.begin() + sg * PN, ckpt.begin() + (sg + 1) * PN, seg.begin());
+          for (int64_t t = t0; t < t1; ++t) {
+            const int64_t tok = bb * s.L + t, k = t - t0;
+            const T d = pdt[tok * s.h + hh];
+            std::copy(seg.begin() + k * PN, seg.begin() + (k + 1) * PN, seg.begin() + (k + 1) * PN);
+            ssd_step<T>(seg.data() + (k + 1) * PN, std::exp(d * Ah), d, px + (tok * s.h + hh) * s.P,
+                        pB + (tok * s.g + gg) * s.N, pC + (tok * s.g + gg) * s.N, nullptr, s.P, s.N);
+          }
+          for (int64_t t = t1 - 1; t >= t0; --t) {
+            const int64_t tok = bb * s.L + t, k = t - t0;
+            const T d = pdt[tok * s.h + hh];
+            const T a = std::exp(d * Ah);
+            const int64_t xo = (tok * s.h + hh) * s.P, bo = (tok * s.g + gg) * s.N;
+            const T *xt = px + xo, *gyt = pgy + xo, *Bt = pB + bo, *Ct = pC + bo;
+            const T *Hprev = seg.data() + k * PN, *Ht = seg.data() + (k + 1) * PN;
+            T* gBt = gBp + bo;
+            T* gCt = gCp + bo;
+            T sum_w = T(0), sum_xb = T(0);
+            for (int64_t p = 0; p < s.P; ++p) {
+              const T gyp = gyt[p], xp = xt[p];
+              T* Gp = G.data() + p * s.N;
+              const T* gHp = gH.data() + p * s.N;
+              const T* Hp = Ht + p * s.N;
+              const T* Hq = Hprev + p * s.N;
+              T gxp = T(0), w = T(0);
+#pragma omp simd reduction(+ : gxp, w)
+              for (int64_t n = 0; n < s.N; ++n) {
+                const T g = gHp[n] + gyp * Ct[n];  // dL/dh_t
+                Gp[n] = g;
+                gCt[n] += gyp * Hp[n];
+                gBt[n] += g * d * xp;
+                gxp += g * Bt[n];
+                w += g * Hq[n];
+              }
+              pgx[xo + p] = d * gxp;
+              sum_xb += xp * gxp;
+              sum_w += w;
+            }
+            sum_w *= a;  // dL/d(dt_t A)
+            pgdt[tok * s.h + hh] = sum_xb + sum_w * Ah;
+            gA_acc += double(sum_w * d);
+            for (int64_t i = 0; i < PN; ++i) gH[i] = a * G[i];  // carried to step t-1
+          }
+        }
+        pgA[bb * s.h + hh] = T(gA_acc);
+      }
+    }
+  });
+}
+
+torch::Tensor ssd_forward(torch::Tensor x, torch::Tensor dt, torch::Tensor A, torch::Tensor B, torch::Tensor C) {
+  const Dims s = dims_of(x, B);
+  auto y = torch::empty_like(x);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ssd_cpp_forward", [&] { forward_impl<scalar_t>(x, dt, A, B, C, y, s); });
+  return y;
+}
+
+std::vector<torch::Tensor> ssd_backward(torch::Tensor x, torch::Tensor dt, torch::Tensor A, torch::Tensor B,
+                                        torch::Tensor C, torch::Tensor gy) {
+  const Dims s = dims_of(x, B);
+  const int64_t want = (2 * at::get_num_threads() + s.b * s.g - 1) / (s.b * s.g);
+  const int64_t blocks = std::max<int64_t>(1, std::min<int64_t>(s.per_group(), want));
+  auto gx = torch::empty_like(x);
+  auto gdt = torch::empty_like(dt);
+  auto gA_part = torch::empty({s.b, s.h}, x.options());
+  auto gB_part = torch::zeros({blocks, s.b, s.L, s.g, s.N}, x.options());
+  auto gC_part = torch::zeros({blocks, s.b, s.L, s.g, s.N}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ssd_cpp_backward", [&] {
+    backward_impl<scalar_t>(x, dt, A, B, C, gy, gx, gdt, gA_part, gB_part, gC_part, s, blocks);
+  });
+  return {gx, gdt, gA_part.sum(0), gB_part.sum(0), gC_part.sum(0)};
+}
+
+}  // namespace
+
+void register_ssd(pybind11::module& m) {
+  m.def("ssd_forward", &ssd_forward, "SSD forward (CPU)");
+  m.def("ssd_backward", &ssd_backward, "SSD backward (CPU)");
+}
