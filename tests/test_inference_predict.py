@@ -40,6 +40,8 @@ def test_predictor_returns_full_resolution_float32_and_rejects_unrectified_pairs
         pred(left, right[:, :-2])
     with pytest.raises(ValueError, match="H x W x 3"):
         pred(left[..., 0], right[..., 0])
+    with pytest.raises(ValueError, match="float RGB"):
+        pred((left * 255).astype(np.uint8), (right * 255).astype(np.uint8))
 
 
 def test_predictor_scale_maps_disparity_back_to_full_resolution():
@@ -158,11 +160,23 @@ def test_predict_stereo_video_and_colour_video(tmp_path, layout):
 
 def test_predict_two_videos(tmp_path):
     left, right = positive_shift_pair(H, W, SHIFT)
-    _write_video(tmp_path / "l.avi", [left, left])
+    _write_video(tmp_path / "l.avi", [left, left, left])
+    _write_video(tmp_path / "r.avi", [right, right, right])
+    rc = main(["predict", "--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"),
+               "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(tmp_path / "o"),
+               "--max-frames", "2"])
+    assert rc == 0 and (tmp_path / "o" / "frame_000001_disp.pfm").is_file()
+    assert not (tmp_path / "o" / "frame_000002_disp.pfm").exists()
+    assert json.loads((tmp_path / "o" / "predict.json").read_text())["frames"] == 2
+
+
+def test_two_videos_of_different_length_is_an_error(tmp_path, capsys):
+    left, right = positive_shift_pair(H, W, SHIFT)
+    _write_video(tmp_path / "l.avi", [left, left, left])
     _write_video(tmp_path / "r.avi", [right, right])
     rc = main(["predict", "--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"),
                "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(tmp_path / "o")])
-    assert rc == 0 and (tmp_path / "o" / "frame_000001_disp.pfm").is_file()
+    assert rc == 1 and "same number of frames" in capsys.readouterr().err
 
 
 def test_predict_bad_inputs_fail_with_one_clear_line(tmp_path, capsys):

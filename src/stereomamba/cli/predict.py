@@ -125,12 +125,16 @@ def run(args: argparse.Namespace) -> int:
     opts = OutputOptions(out, args.save_numpy, args.png_scale or png_scale_for(predictor.max_disp * 1.25),
                          vmax, args.colormap, calib, args.ply)
     video = ColorVideoWriter(out / "disparity_color.mp4", source.fps, vmax, args.colormap) if args.save_video else None
-    total = len(source) if args.max_frames is None else min(len(source), args.max_frames)
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    # some video streams do not report their frame count (0): then the bar has no total
+    known = len(source) or None
+    total = args.max_frames if known is None else min(known, args.max_frames or known)
     times: list[float] = []
     bar = tqdm(total=total, desc="predict", unit="pair")
     try:
         for index, frame in enumerate(source):
-            if index >= total:
+            if args.max_frames is not None and index >= args.max_frames:
                 break
             start = time.perf_counter()
             disp = predictor(frame.left, frame.right)

@@ -108,6 +108,9 @@ class Predictor:
         for name, img in (("left", left), ("right", right)):
             if img.ndim != 3 or img.shape[2] != 3:
                 raise ValueError(f"{name} image must be H x W x 3 RGB, got shape {img.shape}")
+            if not np.issubdtype(img.dtype, np.floating):
+                raise ValueError(f"{name} image must be float RGB in [0, 1] (e.g. from data.io.read_image), "
+                                 f"got dtype {img.dtype}")
         if left.shape != right.shape:
             raise ValueError(f"left image is {left.shape[1]}x{left.shape[0]} but right is "
                              f"{right.shape[1]}x{right.shape[0]}: a stereo pair must be rectified to one size")
