@@ -193,7 +193,10 @@ RELEASE = ModelConfig(
     depths=(2, 2, 9), dims=(96, 192, 384), fusion="mff-release", fusion_channels=256, fusion_branch_channels=128,
     fusion_shared_upsample=True, feature_batchnorm=True, cross_d_model=256, cross_patch_size=0,
     right_view_skips_conv=True, num_groups=32)
-BASE = ModelConfig(fusion="proj")
+# Ablation without MFF (our definition, docs/models.md): only f[0] is used, so only the backbone up to
+# f[0] is built (stage 1 and its downsample; a zero-block last stage). The deeper stages of the paper
+# backbone would not change the output at all, so building them would only add dead parameters.
+BASE = ModelConfig(depths=(2, 0), dims=(96, 192), fusion="proj")
 # Small enough for CPU training: one forward+backward at 256x512, batch 1, in about a second.
 TINY = ModelConfig(
     depths=(1, 1, 2, 1), dims=(16, 32, 64, 128), d_state=1, mlp_ratio=2.0, drop_path_rate=0.0,
@@ -207,7 +210,7 @@ register_model(ModelEntry(
     "stereomamba-release", build_stereomamba, RELEASE, size_multiple=16,
     description="layout of the authors' 2026 released weights (3 stages, BN, right-view quirk on)"))
 register_model(ModelEntry(
-    "stereomamba-base", build_stereomamba, BASE, size_multiple=32,
+    "stereomamba-base", build_stereomamba, BASE, size_multiple=16,
     description="ablation without MFF: f[0] upsampled x2 + 1x1 projection to 384 ch"))
 register_model(ModelEntry(
     "stereomamba-tiny", build_stereomamba, TINY, size_multiple=32,
