@@ -394,8 +394,9 @@ def _render_view(scene: list[Layer], bank: np.ndarray, height: int, width: int, 
         if c0 >= c1 or r0 >= r1:
             surface.append(None)
             continue
-        xs, ys = np.broadcast_arrays(np.arange(c0, c1, dtype=np.float32)[None, :],
-                                     np.arange(r0, r1, dtype=np.float32)[:, None])
+        # 1-D row/column vectors: the separable parts of d(x, y) cost nothing at full size
+        xs = np.arange(c0, c1, dtype=np.float32)[None, :]
+        ys = np.arange(r0, r1, dtype=np.float32)[:, None]
         sx = layer.surface_x(xs, ys) if right else xs
         disp = layer.disparity(sx, ys)
         mask = layer.covers(sx, ys) & (disp > zbuf[r0:r1, c0:c1])
@@ -409,8 +410,13 @@ def _render_view(scene: list[Layer], bank: np.ndarray, height: int, width: int, 
             continue
         r0, r1, c0, c1, sx, ys = where
         shown = ids[r0:r1, c0:c1] == index
-        if shown.any():
-            image[r0:r1, c0:c1][shown] = layer.colour_at(sx[shown], ys[shown], bank)
+        fraction = shown.mean()
+        if fraction > 0.35:  # mostly visible: texturing the whole window beats gathering pixels
+            full_x, full_y = np.broadcast_arrays(sx, ys)
+            np.copyto(image[r0:r1, c0:c1], layer.colour(full_x, full_y, bank), where=shown[..., None])
+        elif fraction > 0:
+            image[r0:r1, c0:c1][shown] = layer.colour_at(np.broadcast_to(sx, shown.shape)[shown],
+                                                         np.broadcast_to(ys, shown.shape)[shown], bank)
     return image, zbuf, ids
 
 
@@ -420,21 +426,24 @@ def _occlusion(scene: list[Layer], disp: np.ndarray, ids: np.ndarray) -> np.ndar
     xs = np.arange(width, dtype=np.float32)[None, :]
     xr_all = xs - disp
     occluded = xr_all < 0  # d > 0 keeps xr < width
+    d_min, d_max = float(disp.min()), float(disp.max())
     for index, layer in enumerate(scene):
         if index == 0:
             continue  # the background is the farthest surface everywhere it matters
         r0, r1 = _window(layer.bbox[2], layer.bbox[3], height)
-        if r0 >= r1:
-            continue
-        xr = xr_all[r0:r1]
-        ys = np.broadcast_to(np.arange(r0, r1, dtype=np.float32)[:, None], xr.shape)
         x_lo, x_hi = layer.bbox[0] - layer.d_range[1] - 2, layer.bbox[1] - layer.d_range[0] + 2
-        near = (xr > x_lo) & (xr < x_hi) & (ids[r0:r1] != index)
+        # left pixels whose right-view point xr = x - d can fall on this layer's right-view extent
+        c0, c1 = _window(x_lo + d_min, x_hi + d_max, width)
+        if r0 >= r1 or c0 >= c1:
+            continue
+        xr = xr_all[r0:r1, c0:c1]
+        ys = np.broadcast_to(np.arange(r0, r1, dtype=np.float32)[:, None], xr.shape)
+        near = (xr > x_lo) & (xr < x_hi) & (ids[r0:r1, c0:c1] != index)
         if not near.any():
             continue
         sx = layer.surface_x(xr[near], ys[near])
-        hidden = layer.covers(sx, ys[near]) & (layer.disparity(sx, ys[near]) > disp[r0:r1][near] + 1e-4)
-        block = occluded[r0:r1]
+        hidden = layer.covers(sx, ys[near]) & (layer.disparity(sx, ys[near]) > disp[r0:r1, c0:c1][near] + 1e-4)
+        block = occluded[r0:r1, c0:c1]
         block[near] |= hidden
     return occluded
 
@@ -449,6 +458,13 @@ def _add_blob(img: np.ndarray, cx: float, cy: float, sigma: float, amp: float) -
     gx = np.exp(-((np.arange(c0, c1, dtype=np.float32) - cx) ** 2) / (2 * sigma * sigma))
     gy = np.exp(-((np.arange(r0, r1, dtype=np.float32) - cy) ** 2) / (2 * sigma * sigma))
     img[r0:r1, c0:c1] += (amp * gy[:, None] * gx[None, :])[..., None]
+
+
+def _gamma(img: np.ndarray, gamma: float, levels: int = 4096) -> np.ndarray:
+    """``img ** gamma`` for img in [0, 1] through a lookup table (4x cheaper than pow)."""
+    table = (np.arange(levels, dtype=np.float32) / np.float32(levels - 1)) ** np.float32(gamma)
+    index = (img * np.float32(levels - 1) + np.float32(0.5)).astype(np.int16)
+    return table[index]
 
 
 def _photometric(left: np.ndarray, right: np.ndarray, disp: np.ndarray, rng: np.random.Generator
@@ -473,8 +489,10 @@ def _photometric(left: np.ndarray, right: np.ndarray, disp: np.ndarray, rng: np.
         r2 = ((xs[None, :] - cx) ** 2 + (ys[:, None] - cy) ** 2) * norm
         gain = (1.0 - np.float32(rng.uniform(0.0, 0.5)) * r2)[..., None]
         tint = (np.exp(rng.normal(0, 0.04, size=3)) * rng.uniform(0.8, 1.2)).astype(np.float32)
-        img = np.clip(img * (gain * tint) + np.float32(rng.normal(0, 0.03)), 0, 1)
-        img = cv2.pow(img, float(np.exp(rng.normal(0, 0.1))))
+        img *= gain * tint
+        img += np.float32(rng.normal(0, 0.03))
+        np.clip(img, 0, 1, out=img)
+        img = _gamma(img, float(np.exp(rng.normal(0, 0.1))))
         if rng.random() < 0.3:
             img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.0))
         # sensor noise: uniform (4x cheaper to draw than Gaussian), std up to 0.02
