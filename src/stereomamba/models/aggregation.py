@@ -204,18 +204,19 @@ def _regress_tiled(logits: torch.Tensor, max_disp: int, h_out: int, w_out: int,
     mat_h = linear_interp_matrix(h_in, h_out, dt, dev)  # (H, h)
     mat_w = linear_interp_matrix(w_in, w_out, dt, dev)  # (W, w)
     levels = torch.arange(max_disp, dtype=dt, device=dev).view(max_disp, 1)
-    rows_per_tile = max(1, max_tile_elements // (max_disp * w_out))
-    out = logits.new_empty((b, h_out, w_out))
-    for i in range(b):
-        cost = logits[i, 0]  # (d, h, w)
-        for y0 in range(0, h_out, rows_per_tile):
-            y1 = min(h_out, y0 + rows_per_tile)
-            band = torch.matmul(mat_h[y0:y1], cost)  # (d, rows, w)
-            band = torch.matmul(band, mat_w.t())  # (d, rows, W)
-            band = torch.matmul(mat_d, band.reshape(d_in, -1))  # (D, rows * W)
-            prob = torch.softmax(band, dim=0)
-            out[i, y0:y1] = (prob * levels).sum(dim=0).view(y1 - y0, w_out)
-    return out
+    # the whole batch goes through each band together: no Python loop over the batch, so an
+    # exported (traced) graph keeps a dynamic batch dimension
+    rows_per_tile = max(1, max_tile_elements // (b * max_disp * w_out))
+    cost = logits[:, 0]  # (b, d, h, w)
+    bands = []
+    for y0 in range(0, h_out, rows_per_tile):
+        y1 = min(h_out, y0 + rows_per_tile)
+        band = torch.matmul(mat_h[y0:y1], cost)  # (b, d, rows, w)
+        band = torch.matmul(band, mat_w.t())  # (b, d, rows, W)
+        band = torch.matmul(mat_d, band.flatten(2))  # (b, D, rows * W)
+        prob = torch.softmax(band, dim=1)
+        bands.append((prob * levels).sum(dim=1).unflatten(1, (y1 - y0, w_out)))
+    return torch.cat(bands, dim=1) if len(bands) > 1 else bands[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,6 +271,6 @@ class GwcAggregation(nn.Module):
             return regress_disparity_tiled(logits, self.max_disp, out_size, self.max_tile_elements)
         # training regresses through the same separable (matmul) interpolation in one band per image:
         # identical maths to F.interpolate, and its backward is 3-4x faster on CPU
-        full = self.max_disp * int(out_size[0]) * int(out_size[1])
-        return [regress_disparity_tiled(getattr(self, f"classif{i}")(s), self.max_disp, out_size, full)
+        one_band = 2**62
+        return [regress_disparity_tiled(getattr(self, f"classif{i}")(s), self.max_disp, out_size, one_band)
                 for i, s in enumerate(stages)]

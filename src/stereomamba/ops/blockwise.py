@@ -17,24 +17,32 @@ import torch
 StepFn = Callable[[torch.Tensor | None, list[torch.Tensor], list[torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]
 
 
+def _forward_blocks(step: StepFn, seq: Sequence[torch.Tensor], seq_dims: Sequence[int],
+                    static: Sequence[torch.Tensor], out_dim: int, block_len: int
+                    ) -> tuple[torch.Tensor, list[int], list[torch.Tensor | None]]:
+    """Run the blocks in order; returns (output, block starts, incoming state of each block)."""
+    length = seq[0].shape[seq_dims[0]]
+    starts = list(range(0, length, block_len))
+    outs, boundaries = [], []
+    state: torch.Tensor | None = None
+    for start in starts:
+        boundaries.append(state)
+        blocks = [t.narrow(dim, start, min(block_len, length - start)) for t, dim in zip(seq, seq_dims)]
+        out, state = step(state, blocks, list(static))
+        outs.append(out)
+    return (torch.cat(outs, dim=out_dim) if len(outs) > 1 else outs[0]), starts, boundaries
+
+
 class _Blockwise(torch.autograd.Function):
     @staticmethod
     def forward(ctx, step, seq_dims, out_dim, block_len, n_seq, *tensors):  # type: ignore[override]
         seq, static = list(tensors[:n_seq]), list(tensors[n_seq:])
-        length = seq[0].shape[seq_dims[0]]
-        starts = list(range(0, length, block_len))
-        outs, boundaries = [], []
-        state: torch.Tensor | None = None
-        for start in starts:
-            boundaries.append(state)
-            blocks = [t.narrow(dim, start, min(block_len, length - start)) for t, dim in zip(seq, seq_dims)]
-            out, state = step(state, blocks, static)
-            outs.append(out)
+        out, starts, boundaries = _forward_blocks(step, seq, seq_dims, static, out_dim, block_len)
         ctx.step, ctx.seq_dims, ctx.out_dim, ctx.block_len, ctx.n_seq = step, seq_dims, out_dim, block_len, n_seq
-        ctx.starts, ctx.length = starts, length
+        ctx.starts, ctx.length = starts, seq[0].shape[seq_dims[0]]
         ctx.has_state = [s is not None for s in boundaries]
         ctx.save_for_backward(*tensors, *[s for s in boundaries if s is not None])
-        return torch.cat(outs, dim=out_dim) if len(outs) > 1 else outs[0]
+        return out
 
     @staticmethod
     def backward(ctx, grad_out):  # type: ignore[override]
@@ -95,4 +103,9 @@ def run_blockwise(
     """
     if block_len < 1:
         raise ValueError(f"block_len must be >= 1, got {block_len}")
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (*seq, *static))
+    if torch.jit.is_tracing() or not needs_grad:
+        # no backward to save memory for; tracing (ONNX export) must see plain tensor ops,
+        # not a Python autograd.Function it cannot export
+        return _forward_blocks(step, seq, seq_dims, static, out_dim, block_len)[0]
     return _Blockwise.apply(step, tuple(seq_dims), out_dim, block_len, len(seq), *seq, *static)
