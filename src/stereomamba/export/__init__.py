@@ -1,1 +1,5 @@
-"""stereomamba.export"""
+"""Export of the pure-PyTorch models (ONNX, and from there TensorRT)."""
+
+from .onnx import OnnxStereoModel, export_onnx
+
+__all__ = ["OnnxStereoModel", "export_onnx"]

@@ -1,0 +1,63 @@
+"""``stereomamba export``: ONNX of a model's eval-mode forward, checked with onnxruntime."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must look like HxW (e.g. 256x512), got {text!r}") from None
+    if h <= 0 or w <= 0:
+        raise ValueError(f"--size must be positive, got {text!r}")
+    return h, w
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--model", help="registered model name (e.g. default, stereomamba-tiny)")
+    src.add_argument("--weights", help="model directory in our format (weights.safetensors + config.json)")
+    parser.add_argument("--format", default="onnx", choices=["onnx"], help="export format (default onnx)")
+    parser.add_argument("--size", required=True, help="input size HxW fixed in the graph, e.g. 256x512")
+    parser.add_argument("-o", "--output", required=True, help="output .onnx file (a .onnx.json sidecar is written too)")
+    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    parser.add_argument("--max-disp", type=int, default=None, help="rebuild with another disparity range")
+    parser.add_argument("--no-verify", action="store_true",
+                        help="skip the onnxruntime-vs-PyTorch check on a random input")
+
+
+def verify(model, path, height: int, width: int) -> float:  # type: ignore[no-untyped-def]
+    """max |Δ disparity| between onnxruntime and PyTorch on one random normalised pair."""
+    import torch
+
+    from stereomamba.export import OnnxStereoModel
+
+    g = torch.Generator().manual_seed(0)
+    left, right = torch.randn(1, 3, height, width, generator=g), torch.randn(1, 3, height, width, generator=g)
+    with torch.no_grad():
+        ref = model.eval()(left, right)
+    got = OnnxStereoModel(path)(left, right)
+    return float((ref - got).abs().max())
+
+
+def run(args: argparse.Namespace) -> int:
+    from stereomamba.export import export_onnx
+    from stereomamba.inference.predictor import load_model_for_inference
+
+    height, width = parse_size(args.size)
+    if not args.output.endswith(".onnx"):
+        raise ValueError(f"-o must name a .onnx file, got {args.output!r}")
+    model = load_model_for_inference(args.model, args.weights, max_disp=args.max_disp)
+    t0 = time.perf_counter()
+    path = export_onnx(model, args.output, height, width, opset=args.opset)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s; "
+          f"input {height}x{width}, batch dynamic, opset {args.opset}")
+    if not args.no_verify:
+        diff = verify(model, path, height, width)
+        print(f"onnxruntime vs PyTorch: max |Δ disparity| = {diff:.2e} px")
+        if diff > 1e-2:
+            raise RuntimeError(f"exported graph disagrees with PyTorch by {diff:.3g} px (> 0.01 px)")
+    return 0

@@ -1,0 +1,122 @@
+"""ONNX export of a model's eval-mode forward, and an onnxruntime runner that behaves like a model.
+
+The exported graph takes and returns exactly what ``model(left, right)`` does in eval mode:
+two normalised ``B×3×H×W`` float32 images in, ``B×H×W`` disparity out. The scans are traced
+through the pure-PyTorch backend (standard ONNX operators only, no custom ops). Loops over
+scan chunks and disparity levels are unrolled by the tracer, so H and W are fixed at export
+time; the batch dimension stays dynamic.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+
+from ..config import ModelConfig, from_dict, to_dict
+
+DEFAULT_OPSET = 17
+
+
+@contextmanager
+def _scan_backend(name: str):  # type: ignore[no-untyped-def]
+    """Force the scan backend for the duration of the export (C++ kernels do not trace)."""
+    from ..ops.backends import ENV_VAR
+
+    old = os.environ.get(ENV_VAR)
+    os.environ[ENV_VAR] = name
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(ENV_VAR, None)
+        else:
+            os.environ[ENV_VAR] = old
+
+
+def _sidecar(path: Path) -> Path:
+    return path.with_suffix(path.suffix + ".json")
+
+
+def export_onnx(model: nn.Module, path: str | Path, height: int, width: int, batch: int = 1,
+                opset: int = DEFAULT_OPSET, check: bool = True) -> Path:
+    """Trace ``model`` (eval mode) at ``height×width`` and write ``path`` plus ``path.json``.
+
+    The sidecar JSON records the model config (normalisation statistics, max_disp) and the fixed
+    input size, so :class:`OnnxStereoModel` can run the file without any other input.
+    """
+    cfg = getattr(model, "config", None)
+    if not isinstance(cfg, ModelConfig):
+        raise ValueError("the model has no ModelConfig in .config (build it with create_model / load_model)")
+    if cfg.architecture == "sgbm":
+        raise ValueError("sgbm is OpenCV code, not a network: it cannot be exported to ONNX")
+    if height < 1 or width < 1:
+        raise ValueError(f"export size must be positive, got {height}x{width}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = model.eval().float().cpu()
+    left = torch.randn(batch, 3, height, width)
+    right = torch.randn(batch, 3, height, width)
+    import warnings
+
+    with _scan_backend("torch"), torch.no_grad(), warnings.catch_warnings():
+        # the tracer warns about every Python-level shape check it folds into constants
+        warnings.simplefilter("ignore", category=torch.jit.TracerWarning)
+        torch.onnx.export(
+            model, (left, right), str(path),
+            input_names=["left", "right"], output_names=["disparity"],
+            dynamic_axes={"left": {0: "batch"}, "right": {0: "batch"}, "disparity": {0: "batch"}},
+            opset_version=opset, dynamo=False, do_constant_folding=True,
+        )
+    if check:
+        import onnx
+
+        onnx.checker.check_model(str(path))
+    meta = {"model": to_dict(cfg), "height": height, "width": width, "opset": opset,
+            "inputs": "left, right: normalised float32 Bx3xHxW", "output": "disparity: float32 BxHxW"}
+    _sidecar(path).write_text(json.dumps(meta, indent=2) + "\n")
+    return path
+
+
+class OnnxStereoModel(nn.Module):
+    """An exported model run by onnxruntime, usable wherever a model is (eval mode only)."""
+
+    def __init__(self, path: str | Path, providers: list[str] | None = None) -> None:
+        super().__init__()
+        try:
+            import onnxruntime as ort
+        except ImportError as e:
+            raise RuntimeError("onnxruntime is not installed: pip install 'stereomamba[onnx]'") from e
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"ONNX file not found: {self.path}")
+        side = _sidecar(self.path)
+        if not side.is_file():
+            raise FileNotFoundError(f"{side}: missing; it is written by `stereomamba export` beside the .onnx file")
+        meta: dict[str, Any] = json.loads(side.read_text())
+        self.config = from_dict(ModelConfig, meta["model"])
+        self.height, self.width = int(meta["height"]), int(meta["width"])
+        try:
+            self.session = ort.InferenceSession(str(self.path), providers=providers or ["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for corrupt files
+            raise RuntimeError(f"{self.path}: onnxruntime cannot load it ({e})") from None
+        self.eval()
+
+    def train(self, mode: bool = True) -> OnnxStereoModel:
+        if mode:
+            raise RuntimeError("an ONNX model runs in eval mode only")
+        return super().train(False)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        for name, t in (("left", left), ("right", right)):
+            if t.dim() != 4 or t.shape[1] != 3 or tuple(t.shape[2:]) != (self.height, self.width):
+                raise ValueError(f"{name} must be Bx3x{self.height}x{self.width} (the size {self.path.name} was "
+                                 f"exported at), got {tuple(t.shape)}; re-export with --size or use --scale")
+        out = self.session.run(["disparity"], {"left": left.detach().float().cpu().numpy(),
+                                               "right": right.detach().float().cpu().numpy()})[0]
+        return torch.from_numpy(out).to(left.device)

@@ -1,0 +1,90 @@
+"""ONNX export: the graph computes what the PyTorch eval forward computes (onnxruntime on CPU)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+pytest.importorskip("onnx")
+pytest.importorskip("onnxruntime")
+
+import stereomamba as sm  # noqa: E402
+from stereomamba.cli.main import main  # noqa: E402
+from stereomamba.export import OnnxStereoModel, export_onnx  # noqa: E402
+
+
+def _max_diff(model, path, batch: int, h: int, w: int) -> float:
+    g = torch.Generator().manual_seed(1)
+    left, right = torch.randn(batch, 3, h, w, generator=g), torch.randn(batch, 3, h, w, generator=g)
+    with torch.no_grad():
+        ref = model(left, right)
+    got = OnnxStereoModel(path)(left, right)
+    assert got.shape == ref.shape == (batch, h, w)
+    return float((ref - got).abs().max())
+
+
+@pytest.fixture(scope="module")
+def tiny_onnx(tmp_path_factory):
+    torch.manual_seed(0)
+    model = sm.create_model("stereomamba-tiny").eval()
+    path = export_onnx(model, tmp_path_factory.mktemp("onnx") / "tiny.onnx", 64, 96)
+    return model, path
+
+
+def test_tiny_parity_with_dynamic_batch(tiny_onnx):
+    model, path = tiny_onnx
+    # exported at batch 1; batch 3 must run through the same graph
+    assert _max_diff(model, path, 1, 64, 96) <= 1e-2
+    assert _max_diff(model, path, 3, 64, 96) <= 1e-2
+
+
+def test_graph_has_only_standard_ops(tiny_onnx):
+    import onnx
+
+    _, path = tiny_onnx
+    graph = onnx.load(str(path)).graph
+    domains = {node.domain for node in graph.node}
+    assert domains <= {"", "ai.onnx"}, f"custom op domains in the graph: {domains}"
+    assert [i.name for i in graph.input] == ["left", "right"] and [o.name for o in graph.output] == ["disparity"]
+
+
+def test_wrong_input_size_is_refused(tiny_onnx):
+    _, path = tiny_onnx
+    with pytest.raises(ValueError, match="exported at"):
+        OnnxStereoModel(path)(torch.zeros(1, 3, 64, 128), torch.zeros(1, 3, 64, 128))
+
+
+def test_corrupt_or_missing_files(tmp_path, tiny_onnx):
+    _, path = tiny_onnx
+    with pytest.raises(FileNotFoundError, match="not found"):
+        OnnxStereoModel(tmp_path / "none.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a protobuf")
+    (tmp_path / "bad.onnx.json").write_text(path.with_suffix(".onnx.json").read_text())
+    with pytest.raises(RuntimeError, match="cannot load"):
+        OnnxStereoModel(bad)
+    lonely = tmp_path / "lonely.onnx"
+    lonely.write_bytes(path.read_bytes())
+    with pytest.raises(FileNotFoundError, match="sidecar|missing"):
+        OnnxStereoModel(lonely)
+
+
+def test_sgbm_cannot_be_exported(tmp_path):
+    with pytest.raises(ValueError, match="cannot be exported"):
+        export_onnx(sm.create_model("sgbm"), tmp_path / "s.onnx", 64, 96)
+
+
+def test_cli_export_verifies(tmp_path, capsys):
+    out = tmp_path / "m.onnx"
+    assert main(["export", "--model", "stereomamba-tiny", "--size", "32x64", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert out.is_file() and "max |Δ disparity|" in text
+    assert main(["export", "--model", "stereomamba-tiny", "--size", "32by64", "-o", str(out)]) == 1
+
+
+@pytest.mark.slow
+def test_paper_model_parity_small(tmp_path):
+    torch.manual_seed(0)
+    model = sm.create_model("stereomamba").eval()
+    path = export_onnx(model, tmp_path / "paper.onnx", 64, 128)
+    assert _max_diff(model, path, 1, 64, 128) <= 1e-2
