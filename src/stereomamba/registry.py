@@ -98,8 +98,11 @@ def create_model(name: str, pretrained: bool = False, **overrides: Any) -> nn.Mo
                              + ", ".join(n for n, e in sorted(_REGISTRY.items()) if e.pretrained_dir))
         if overrides:
             raise ValueError("overrides cannot be combined with pretrained=True: the weights fix the config")
-        from .checkpoint import load_model
+        from .checkpoint import WEIGHTS_NAME, load_model
 
+        if not (entry.pretrained_dir / WEIGHTS_NAME).is_file():
+            raise FileNotFoundError(f"the bundled weights of {name!r} are missing from {entry.pretrained_dir} "
+                                    "(an incomplete install: reinstall stereomamba)")
         return load_model(entry.pretrained_dir)
     cfg = model_config(name, **overrides)
     model = entry.builder(cfg)

@@ -1,4 +1,4 @@
 """Model definitions; importing this package registers every model in the registry."""
 
-# each module registers its entries on import: gwcnet-g/-gc, sgbm, the StereoMamba variants
-from . import gwcnet, sgbm, stereomamba  # noqa: F401
+# each module registers its entries on import: gwcnet-g/-gc, sgbm, the StereoMamba variants, default
+from . import gwcnet, pretrained, sgbm, stereomamba  # noqa: F401
