@@ -92,13 +92,15 @@ def _pattern(rng: np.random.Generator, size: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=4)
 def texture_bank(seed: int, count: int = TEXTURE_COUNT, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """``count`` periodic textures, float32 count×size×size×2 in [0, 1] (pattern, shading)."""
+    """``count`` periodic textures, float32 count×size×size×3 in [0, 1]: pattern t, shading s and
+    their product t·s (stored so that a layer's colour is one affine map of the sampled texels)."""
     rng = np.random.default_rng([seed, 7919])
-    bank = np.empty((count, size, size, 2), dtype=np.float32)
+    bank = np.empty((count, size, size, 3), dtype=np.float32)
     for i in range(count):
         bank[i, ..., 0] = _pattern(rng, size)
         shade = _lowpass(rng.standard_normal((size, size)), rng.uniform(6, 30))
         bank[i, ..., 1] = (shade - shade.min()) / max(np.ptp(shade), 1e-6)
+        bank[i, ..., 2] = bank[i, ..., 0] * bank[i, ..., 1]
     bank.setflags(write=False)
     return bank
 
@@ -228,10 +230,20 @@ class Layer:
         u = m[0, 0] * x32 + m[0, 1] * y32 + m[0, 2]
         v = m[1, 0] * x32 + m[1, 1] * y32 + m[1, 2]
         tex = cv2.remap(bank[self.texture], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        pattern = np.float32(0.5 - 0.5 * self.contrast) + np.float32(self.contrast) * tex[..., 0]
-        shading = np.float32(1.0 - self.shade) + np.float32(self.shade) * tex[..., 1]
-        c0, c1, _ = self.colors
-        return (c0 + (c1 - c0) * pattern[..., None]) * shading[..., None]
+        return cv2.transform(tex, self.colour_matrix())
+
+    def colour_matrix(self) -> np.ndarray:
+        """3×4 affine map from texels (t, s, t·s) to RGB.
+
+        colour = (c0 + (c1 - c0) (alpha + k t)) (beta + h s), with alpha = (1 - k) / 2 and
+        beta = 1 - h, expanded into terms in t, s, t·s and a constant.
+        """
+        c0, c1, _ = self.colors.astype(np.float64)
+        k, h = self.contrast, self.shade
+        alpha, beta = 0.5 - 0.5 * k, 1.0 - h
+        base = c0 + (c1 - c0) * alpha
+        m = np.stack([(c1 - c0) * k * beta, base * h, (c1 - c0) * k * h, base * beta], axis=1)
+        return m.astype(np.float32)
 
 
 def _bbox_of(shape: str, p: dict[str, Any], x0: float, y0: float) -> float:
@@ -460,13 +472,6 @@ def _add_blob(img: np.ndarray, cx: float, cy: float, sigma: float, amp: float) -
     img[r0:r1, c0:c1] += (amp * gy[:, None] * gx[None, :])[..., None]
 
 
-def _gamma(img: np.ndarray, gamma: float, levels: int = 4096) -> np.ndarray:
-    """``img ** gamma`` for img in [0, 1] through a lookup table (4x cheaper than pow)."""
-    table = (np.arange(levels, dtype=np.float32) / np.float32(levels - 1)) ** np.float32(gamma)
-    index = (img * np.float32(levels - 1) + np.float32(0.5)).astype(np.int16)
-    return table[index]
-
-
 def _photometric(left: np.ndarray, right: np.ndarray, disp: np.ndarray, rng: np.random.Generator
                  ) -> tuple[np.ndarray, np.ndarray]:
     height, width = disp.shape
@@ -487,12 +492,13 @@ def _photometric(left: np.ndarray, right: np.ndarray, disp: np.ndarray, rng: np.
         # vignetting, slightly off-centre and different per view
         cx, cy = width * rng.uniform(0.4, 0.6), height * rng.uniform(0.4, 0.6)
         r2 = ((xs[None, :] - cx) ** 2 + (ys[:, None] - cy) ** 2) * norm
-        gain = (1.0 - np.float32(rng.uniform(0.0, 0.5)) * r2)[..., None]
-        tint = (np.exp(rng.normal(0, 0.04, size=3)) * rng.uniform(0.8, 1.2)).astype(np.float32)
-        img *= gain * tint
-        img += np.float32(rng.normal(0, 0.03))
-        np.clip(img, 0, 1, out=img)
-        img = _gamma(img, float(np.exp(rng.normal(0, 0.1))))
+        img *= (1.0 - np.float32(rng.uniform(0.0, 0.5)) * r2)[..., None]
+        # the sensor: per-view tint, gain, bias and gamma, read out at 8 bits (one table lookup)
+        tint = np.exp(rng.normal(0, 0.04, size=3)) * rng.uniform(0.8, 1.2)
+        bias, gamma = rng.normal(0, 0.03), float(np.exp(rng.normal(0, 0.1)))
+        levels = np.arange(256, dtype=np.float64)[:, None] / 255.0
+        table = (np.clip(levels * tint[None, :] + bias, 0, 1) ** gamma).astype(np.float32).reshape(1, 256, 3)
+        img = cv2.LUT(cv2.convertScaleAbs(img, alpha=255.0), table)
         if rng.random() < 0.3:
             img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.0))
         # sensor noise: uniform (4x cheaper to draw than Gaussian), std up to 0.02
