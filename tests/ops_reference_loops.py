@@ -58,3 +58,21 @@ def ssd_loop(x, dt, A, B, C, D=None, dt_bias=None, dt_softplus=False):
         Dd = D.double()
         y = y + x * (Dd[:, None] if Dd.dim() == 1 else Dd)
     return y
+
+
+def backend_variants() -> list[str]:
+    """Every scan implementation these tests can reach on CPU.
+
+    "torch-chunked" is the pure-PyTorch chunked (log-depth) formulation that CUDA tensors use;
+    on CPU the torch backend normally steps token by token, so the tests switch it on here.
+    """
+    from stereomamba.ops import backends
+
+    return ["torch", "torch-chunked"] + (["cpp"] if backends.cpp_status()[0] else [])
+
+
+def use_backend(monkeypatch, variant: str) -> None:
+    from stereomamba.ops import backends, selective_scan_torch
+
+    monkeypatch.setenv(backends.ENV_VAR, "torch" if variant.startswith("torch") else variant)
+    monkeypatch.setattr(selective_scan_torch, "STEPWISE_ON_CPU", variant != "torch-chunked")

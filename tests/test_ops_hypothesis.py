@@ -20,11 +20,11 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ops_reference_loops import selective_scan_loop, ssd_loop
+from ops_reference_loops import backend_variants, selective_scan_loop, ssd_loop, use_backend
 from stereomamba import ops
-from stereomamba.ops import backends, selective_scan_torch, ssd_torch
+from stereomamba.ops import selective_scan_torch, ssd_torch
 
-BACKENDS = ["torch"] + (["cpp"] if backends.cpp_status()[0] else [])
+BACKENDS = backend_variants()
 # STEREOMAMBA_HYPOTHESIS_EXAMPLES raises the example count for a thorough run
 SETTINGS = settings(
     max_examples=int(os.environ.get("STEREOMAMBA_HYPOTHESIS_EXAMPLES", "20")),
@@ -126,7 +126,7 @@ def _grads(out: torch.Tensor, leaves: list[torch.Tensor], grad: torch.Tensor) ->
 @SETTINGS
 @given(case=selective_case())
 def test_selective_scan_float32_dangerous_range(backend, monkeypatch, case):
-    monkeypatch.setenv(backends.ENV_VAR, backend)
+    use_backend(monkeypatch, backend)
     ref_in = {k: v.clone().requires_grad_() for k, v in case.items()}
     f32_in = {k: v.float().requires_grad_() for k, v in case.items()}
     # the loop sees exactly the float32-rounded values, so only the computation is compared
@@ -146,7 +146,7 @@ def test_selective_scan_float32_dangerous_range(backend, monkeypatch, case):
 @SETTINGS
 @given(case=ssd_case())
 def test_ssd_float32_dangerous_range(backend, monkeypatch, case):
-    monkeypatch.setenv(backends.ENV_VAR, backend)
+    use_backend(monkeypatch, backend)
     tensors, chunk = case
     f32_in = {k: v.float().requires_grad_() for k, v in tensors.items()}
     ref_in = {k: v.float().double().requires_grad_() for k, v in tensors.items()}
@@ -164,7 +164,7 @@ def test_ssd_float32_dangerous_range(backend, monkeypatch, case):
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_half_precision_inputs(backend, dtype, monkeypatch):
-    monkeypatch.setenv(backends.ENV_VAR, backend)
+    use_backend(monkeypatch, backend)
     gen = torch.Generator().manual_seed(1)
     sel = dict(
         u=torch.randn(2, 8, 150, generator=gen), delta=torch.rand(2, 8, 150, generator=gen) * 2,

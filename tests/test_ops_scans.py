@@ -5,16 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ops_reference_loops import selective_scan_loop, ssd_loop
+from ops_reference_loops import backend_variants, selective_scan_loop, ssd_loop, use_backend
 from stereomamba import ops
 from stereomamba.ops import backends, selective_scan_torch, ssd_torch
 
-CPU_BACKENDS = ["torch"] + (["cpp"] if backends.cpp_status()[0] else [])
 
-
-@pytest.fixture(params=CPU_BACKENDS)
+@pytest.fixture(params=backend_variants())
 def backend(request, monkeypatch) -> str:
-    monkeypatch.setenv(backends.ENV_VAR, request.param)
+    use_backend(monkeypatch, request.param)
     return request.param
 
 

@@ -3,10 +3,13 @@
 Numerics: every decay is a product of factors exp(delta*A) <= 1, so nothing overflows whatever
 A*delta is (no division by cumulated decays; underflow to 0 is the correct limit).
 
-Inside a chunk of ``chunk`` tokens the recurrence is solved by a log-depth (Hillis-Steele)
-scan over (decay, input) pairs, vectorised over every chunk at once; the state is then carried
-across chunks with one multiply-add per chunk. Blocks of chunks are differentiated by
-recomputation (see blockwise.py), so memory stays linear in L.
+On accelerators, inside a chunk of ``chunk`` tokens the recurrence is solved by a log-depth
+(Hillis-Steele) scan over (decay, input) pairs, vectorised over every chunk at once; the state
+is then carried across chunks with one multiply-add per chunk. On CPU, where that scan's extra
+memory traffic costs more than it saves (measured: slower than a plain loop), a block is
+stepped token by token instead. Either way blocks are differentiated by recomputation (see
+blockwise.py), so memory stays linear in L. The compiled C++ kernel is the fast CPU path;
+this module is the fallback where no compiler exists, and the default on CUDA.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from .blockwise import run_blockwise
 
 # tokens per block: bounds the (batch, dim, N, block) temporaries kept for one block's backward
 _BLOCK_ELEMENTS = 1 << 22
+# CPU tensors step token by token (see above); tests switch this off to cover the chunked path
+STEPWISE_ON_CPU = True
 
 
 def _inclusive_scan(decay: torch.Tensor, inp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -29,6 +34,26 @@ def _inclusive_scan(decay: torch.Tensor, inp: torch.Tensor) -> tuple[torch.Tenso
         decay = torch.cat([decay[..., :step], decay[..., step:] * decay[..., :-step]], -1)
         step *= 2
     return decay, inp
+
+
+def _scan_block_stepwise(
+    state: torch.Tensor | None, seq: list[torch.Tensor], static: list[torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    u, delta, B, C = seq
+    (A,) = static
+    b, d, length = u.shape
+    groups, n = B.shape[1], A.shape[1]
+    per_group = d // groups
+    A4 = A.view(groups, per_group, n)
+    h = state.view(b, groups, per_group, n) if state is not None else u.new_zeros(b, groups, per_group, n)
+    du = (delta * u).view(b, groups, per_group, length)
+    dl = delta.view(b, groups, per_group, length)
+    ys = []
+    # unbind once: indexing a token per step would make the backward rebuild full-size gradients
+    for dt, x, Bt, Ct in zip(dl.unbind(-1), du.unbind(-1), B.unbind(-1), C.unbind(-1)):
+        h = torch.addcmul(x.unsqueeze(-1) * Bt.unsqueeze(2), torch.exp(dt.unsqueeze(-1) * A4), h)
+        ys.append((h * Ct.unsqueeze(2)).sum(-1))
+    return torch.stack(ys, -1).reshape(b, d, length), h.reshape(b, d, n)
 
 
 def _scan_block(
@@ -71,6 +96,8 @@ def scan_core_torch(
     block = max(chunk, (_BLOCK_ELEMENTS // max(1, b * d * n)) // chunk * chunk)
 
     def step(state, blocks, stat):
+        if u.device.type == "cpu" and STEPWISE_ON_CPU:
+            return _scan_block_stepwise(state, blocks, stat)
         return _scan_block(state, blocks, stat, chunk)
 
     return run_blockwise(step, [u, delta, B, C], [2, 2, 3, 3], [A], out_dim=2, block_len=block)

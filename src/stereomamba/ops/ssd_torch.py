@@ -76,6 +76,9 @@ def ssd_core_torch(
 ) -> torch.Tensor:
     """x (b, L, h, P); dt (b, L, h) (final, after bias/softplus); A (h,); B, C (b, L, g, N) -> (b, L, h, P)."""
     b, _, heads, _ = x.shape
+    if x.device.type == "cpu":
+        # on CPU the (chunk x chunk) work dominates beyond 64; the result does not depend on it
+        chunk = min(chunk, 64)
     chunks_per_block = max(1, _BLOCK_ELEMENTS // max(1, b * heads * chunk * chunk))
     block = chunk * chunks_per_block
 
