@@ -34,6 +34,14 @@ def _valid_files(tmp_path_factory):
         fs.write(k, np.zeros((1, 5)))
     fs.write("T", np.array([[-4.0], [0.0], [0.0]]))
     fs.release()
+    fs = cv2.FileStorage(str(d / "stereo_calib.json"), cv2.FILE_STORAGE_WRITE)
+    fs.write("P1", np.array([[100.0, 0, 7, 0], [0, 100, 5, 0], [0, 0, 1, 0]]))
+    fs.write("P2", np.array([[100.0, 0, 7, -400], [0, 100, 5, 0], [0, 0, 1, 0]]))
+    fs.release()
+    (d / "calib.ini").write_text("[StereoLeft]\nfc_x = 100\nfc_y = 100\ncc_x = 7\ncc_y = 5\n"
+                                 "[StereoRight]\nfc_x = 100\nfc_y = 100\ncc_x = 7\ncc_y = 5\n"
+                                 + "".join(f"R_{i} = {float(i % 4 == 0)}\n" for i in range(9))
+                                 + "T_0 = -4\nT_1 = 0\nT_2 = 0\n")
     (d / "calib.txt").write_text("cam0=[100 0 7; 0 100 5; 0 0 1]\ncam1=[100 0 9; 0 100 5; 0 0 1]\n"
                                  "doffs=2\nbaseline=176.25\nwidth=20\nheight=24\n")
     return {p.name: p.read_bytes() for p in d.iterdir()}
@@ -54,6 +62,8 @@ READERS = {
     "disp.npy": lambda p: io.read_disparity(p, "npy"),
     "calib.yaml": lambda p: StereoCalibration.load(p),
     "calib.txt": lambda p: StereoCalibration.load(p),
+    "stereo_calib.json": lambda p: StereoCalibration.load(p),
+    "calib.ini": lambda p: StereoCalibration.load(p),
 }
 EXPECTED_ERRORS = (io.DataFormatError, CalibrationError)
 
@@ -65,7 +75,10 @@ def _check(name, path, original_shape):
         assert path.name in str(e), f"error does not name the file: {e}"
         return
     if isinstance(out, StereoCalibration):
-        return  # a flipped digit can still be a valid calibration
+        # a flipped digit can still be a valid calibration, but never a non-finite or degenerate one
+        assert np.isfinite([out.fx, out.fy, out.cx, out.cy, out.baseline]).all()
+        assert out.fx > 0 and out.baseline > 0
+        return
     # a result must be complete: the original shape, float32, no NaN leaking into disparities
     assert isinstance(out, np.ndarray) and out.dtype == np.float32
     if original_shape is not None:
@@ -89,7 +102,7 @@ def test_truncated_and_flipped(tmp_path, valid, name, data):
             raw[i] ^= 1 << data.draw(st.integers(0, 7))
     path = tmp_path / f"fuzzed_{name}"
     path.write_bytes(bytes(raw))
-    shape = None if name.startswith("calib") else (24, 20)
+    shape = None if "calib" in name else (24, 20)
     # bit flips may legally change a size field: then a full array of another size is fine
     _check(name, path, shape if mode == "truncate" else None)
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import yaml
 
 MATRIX_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q")
 
@@ -100,15 +101,25 @@ class StereoCalibration:
         if not p.is_file():
             raise FileNotFoundError(f"{p}: no such calibration file")
         suffix = p.suffix.lower()
-        if suffix == ".json":
-            return load_opencv_json(p)
-        if suffix in (".yaml", ".yml", ".xml"):
-            return load_opencv_yaml(p)
-        if suffix == ".txt":
-            return load_middlebury_calib(p)
-        if suffix == ".ini":
-            return load_stereomis_ini(p)
-        raise CalibrationError(f"{p}: unknown calibration format '{suffix}' (expected .json, .yaml, calib.txt or .ini)")
+        loaders = {".json": load_opencv_json, ".yaml": load_opencv_yaml, ".yml": load_opencv_yaml,
+                   ".xml": load_opencv_yaml, ".txt": load_middlebury_calib, ".ini": load_stereomis_ini}
+        if suffix not in loaders:
+            raise CalibrationError(f"{p}: unknown calibration format '{suffix}' (expected .json, .yaml, calib.txt or .ini)")
+        return loaders[suffix](p).validated()
+
+    def validated(self) -> StereoCalibration:
+        """Raise unless the pinhole numbers and all matrices are finite, focal and baseline positive."""
+        where = self.source or "calibration"
+        numbers = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "baseline": self.baseline,
+                   "doffs": self.doffs}
+        bad = [k for k, v in numbers.items() if not np.isfinite(v)]
+        bad += [k for k, v in self.matrices.items() if not np.isfinite(np.asarray(v, dtype=np.float64)).all()]
+        if bad:
+            raise CalibrationError(f"{where}: non-finite values in {', '.join(bad)}")
+        for key in ("fx", "fy", "baseline"):
+            if numbers[key] <= 0:
+                raise CalibrationError(f"{where}: {key} must be positive, got {numbers[key]}")
+        return self
 
 
 # ---------------------------------------------------------------------------------------------
@@ -117,7 +128,10 @@ class StereoCalibration:
 
 def _matrix_from_json(node: Any, key: str, path: Path) -> np.ndarray:
     if isinstance(node, list):
-        return np.asarray(node, dtype=np.float64)
+        try:
+            return np.asarray(node, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise CalibrationError(f"{path}: matrix '{key}' is malformed ({e})") from None
     if not isinstance(node, dict) or not {"rows", "cols", "data"} <= set(node):
         raise CalibrationError(f"{path}: '{key}' is not an OpenCV matrix "
                                "({'type_id', 'rows', 'cols', 'dt', 'data'})")
@@ -126,7 +140,7 @@ def _matrix_from_json(node: Any, key: str, path: Path) -> np.ndarray:
         data = np.asarray(node["data"], dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise CalibrationError(f"{path}: matrix '{key}' is malformed ({e})") from None
-    if data.size != rows * cols:
+    if rows < 1 or cols < 1 or data.ndim != 1 or data.size != rows * cols:
         raise CalibrationError(f"{path}: matrix '{key}' declares {rows}×{cols} but has {data.size} values")
     return data.reshape(rows, cols)
 
@@ -155,15 +169,55 @@ def load_opencv_json(path: str | Path) -> StereoCalibration:
 
 
 def load_opencv_yaml(path: str | Path) -> StereoCalibration:
+    """OpenCV YAML (``!!opencv-matrix`` nodes) parsed in Python; ``.xml`` through ``cv2.FileStorage``.
+
+    YAML is not handed to OpenCV because some corrupt files abort the process inside FileStorage.
+    """
     p = Path(path)
-    text = p.read_bytes()
-    if not text.strip():
+    raw = p.read_bytes()
+    if not raw.strip():
         raise CalibrationError(f"{p}: empty calibration file")
-    try:
-        mats = _read_filestorage(p)
-    except (cv2.error, SystemError) as e:  # OpenCV raises both on malformed files
-        raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({str(e).strip().splitlines()[-1]})") from None
+    if p.suffix.lower() == ".xml":
+        try:
+            mats = _read_filestorage(p)
+        except (cv2.error, SystemError) as e:  # OpenCV raises both on malformed files
+            raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({str(e).strip().splitlines()[-1]})") from None
+    else:
+        mats = _read_opencv_yaml(raw, p)
     return _from_matrices(mats, p)
+
+
+class _OpenCVYamlLoader(yaml.SafeLoader):
+    """SafeLoader that understands OpenCV's ``!!opencv-matrix`` tag."""
+
+
+def _construct_matrix(loader: yaml.SafeLoader, node: yaml.Node) -> dict[str, Any]:
+    if not isinstance(node, yaml.MappingNode):
+        raise yaml.constructor.ConstructorError(None, None, "!!opencv-matrix must be a mapping", node.start_mark)
+    return loader.construct_mapping(node, deep=True)
+
+
+_OpenCVYamlLoader.add_constructor("tag:yaml.org,2002:opencv-matrix", _construct_matrix)
+_ALIASES = {"K1": ("K1", "M1"), "K2": ("K2", "M2")}  # SCARED releases name the intrinsics either way
+
+
+def _read_opencv_yaml(raw: bytes, p: Path) -> dict[str, np.ndarray]:
+    try:
+        text = raw.decode("utf-8")
+        # OpenCV writes a "%YAML:1.0" / "%YAML 1.2" directive that PyYAML does not accept
+        lines = [line for line in text.splitlines() if not line.startswith("%YAML")]
+        data = yaml.load("\n".join(lines), Loader=_OpenCVYamlLoader)  # a SafeLoader subclass
+    except (UnicodeDecodeError, yaml.YAMLError, RecursionError) as e:
+        raise CalibrationError(f"{p}: not valid OpenCV YAML ({type(e).__name__})") from None
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{p}: expected a mapping of OpenCV matrices")
+    mats = {}
+    for key in MATRIX_KEYS:
+        for name in _ALIASES.get(key, (key,)):
+            if name in data:
+                mats[key] = _matrix_from_json(data[name], name, p)
+                break
+    return mats
 
 
 def _read_filestorage(p: Path) -> dict[str, np.ndarray]:
@@ -172,10 +226,8 @@ def _read_filestorage(p: Path) -> dict[str, np.ndarray]:
         if not fs.isOpened():
             raise CalibrationError(f"{p}: not readable by OpenCV FileStorage")
         mats: dict[str, np.ndarray] = {}
-        # SCARED's files name the intrinsics M1/M2 in some releases and K1/K2 in others
-        aliases = {"K1": ("K1", "M1"), "K2": ("K2", "M2")}
         for key in MATRIX_KEYS:
-            for name in aliases.get(key, (key,)):
+            for name in _ALIASES.get(key, (key,)):
                 node = fs.getNode(name)
                 if not node.empty():
                     m = node.mat()
