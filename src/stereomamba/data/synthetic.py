@@ -85,7 +85,7 @@ def _pattern(rng: np.random.Generator, size: int) -> np.ndarray:
         yy, xx = np.mgrid[0:size, 0:size]
         period = int(rng.choice([8, 16, 32, 64]))
         pat = ((xx // period + yy // period) % 2).astype(float)
-    pat = _lowpass(pat, 0.8)  # band-limit so that bilinear sampling stays accurate
+    pat = _lowpass(pat, 0.55)  # band-limit so that bilinear sampling stays accurate
     lo, hi = np.percentile(pat, [1, 99])
     return np.clip((pat - lo) / max(hi - lo, 1e-6), 0, 1)
 
@@ -300,8 +300,8 @@ def _random_colours(rng: np.random.Generator) -> np.ndarray:
 
 
 def _texture_mapping(rng: np.random.Generator, size: int) -> np.ndarray:
-    # magnification only (<= 0.8 texel per pixel) so the rendered views stay band-limited
-    s = rng.uniform(0.15, 0.8)
+    # magnification only (<= 1 texel per pixel) so the rendered views stay band-limited
+    s = rng.uniform(0.15, 1.0)
     angle = rng.uniform(0, 2 * np.pi)
     c, si = np.cos(angle) * s, np.sin(angle) * s
     return np.array([[c, -si, rng.uniform(0, size)], [si, c, rng.uniform(0, size)]])
