@@ -55,7 +55,20 @@ def test_color_augment_shared_vs_asymmetric():
     assert asym["left"].min() >= 0 and asym["left"].max() <= 1
 
 
-def test_train_augment_reproducible():
+def test_train_augment_reproducible_and_keyed_by_sample():
     a, b = T.TrainAugment((8, 8), seed=5), T.TrainAugment((8, 8), seed=5)
     s = _sample()
     assert torch.equal(a(s)["left"], b(s)["left"])
+    # two workers' copies on their first call: different samples must not get the same change
+    other = dict(s, name="y")
+    assert not torch.equal(T.TrainAugment(None, seed=5)(s)["left"], T.TrainAugment(None, seed=5)(other)["left"])
+
+
+def test_normalize_for_model_config():
+    from stereomamba.config import ModelConfig
+
+    cfg = ModelConfig(mean=(0.5339, 0.3666, 0.4537), std=(0.2006, 0.1978, 0.2128))
+    img = torch.rand(3, 4, 4)
+    assert torch.allclose(T.normalize_for(img, cfg)[1], (img[1] - 0.3666) / 0.1978)
+    with pytest.raises(ValueError, match="mean/std"):
+        T.normalize_for(img, object())

@@ -8,6 +8,7 @@ photometric ones touch only the images. Randomness comes from an explicit
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -39,6 +40,14 @@ def normalize(img: torch.Tensor, mean: Sequence[float], std: Sequence[float]) ->
 def denormalize(img: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
     """Inverse of :func:`normalize`."""
     return img * _stats(std, img, "std") + _stats(mean, img, "mean")
+
+
+def normalize_for(img: torch.Tensor, config: Any) -> torch.Tensor:
+    """Normalise with the statistics a model carries (``model.config`` or a ModelConfig)."""
+    cfg = getattr(config, "config", config)
+    if not (hasattr(cfg, "mean") and hasattr(cfg, "std")):
+        raise ValueError(f"normalize_for: {type(config).__name__} carries no mean/std statistics")
+    return normalize(img, cfg.mean, cfg.std)
 
 
 def normalize_sample(sample: Sample, mean: Sequence[float], std: Sequence[float]) -> Sample:
@@ -138,8 +147,9 @@ class TrainAugment:
         self.calls = 0
 
     def __call__(self, sample: Sample) -> Sample:
-        # a fresh stream per call: reproducible for a given seed and call order
-        rng = np.random.default_rng([self.seed, self.calls])
+        # a fresh stream per call, keyed by the sample's name too: DataLoader workers each hold a
+        # copy of this object (and its counter), and must not replay each other's augmentations
+        rng = np.random.default_rng([self.seed, zlib.crc32(str(sample.get("name", "")).encode()), self.calls])
         self.calls += 1
         if self.crop_size is not None:
             sample = random_crop(sample, self.crop_size, rng)
