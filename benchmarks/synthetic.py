@@ -24,6 +24,8 @@ def main() -> None:
     parser.add_argument("--count", type=int, default=100)
     parser.add_argument("--max-disp", type=float, default=96.0)
     parser.add_argument("--clean", action="store_true", help="without the photometric stage")
+    parser.add_argument("--sgbm", type=int, default=0, metavar="N",
+                        help="also score OpenCV SGBM on N pairs (how hard the data is)")
     args = parser.parse_args()
     h, w = (int(v) for v in args.size.split("x"))
     t0 = time.perf_counter()
@@ -58,6 +60,31 @@ def main() -> None:
     print(f"{args.count} pairs at {h}x{w}, max_disp {args.max_disp}: {args.count / wall:.1f} pairs/s wall, "
           f"{args.count / cpu:.1f} pairs/s per CPU-second (goal >= 20)")
     print("per pair: " + ", ".join(f"{k} {1000 * v / args.count:.1f} ms" for k, v in stages.items()))
+    if args.sgbm:
+        score_sgbm(args.sgbm, h, w, args.max_disp)
+
+
+def score_sgbm(count: int, h: int, w: int, max_disp: float) -> None:
+    """Bad3 / EPE of OpenCV SGBM (semi-global, 5x5 blocks) on clean and photometric pairs."""
+    import cv2
+
+    num = int(np.ceil(max_disp / 16) * 16)
+    sgbm = cv2.StereoSGBM_create(0, num, 5, P1=8 * 3 * 25, P2=32 * 3 * 25, uniquenessRatio=10,
+                                 speckleWindowSize=100, speckleRange=2, disp12MaxDiff=1,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    for photometric in (False, True):
+        bad3, epe, density = [], [], []
+        for i in range(count):
+            pair = S.make_pair(h, w, np.random.default_rng([1, i]), max_disp, photometric=photometric)
+            grey = [np.rint(v * 255).astype(np.uint8) for v in (pair.left, pair.right)]
+            pred = sgbm.compute(grey[0], grey[1]).astype(np.float32) / 16.0
+            ok = ~pair.occluded & (pred > 0)
+            err = np.abs(pred - pair.disparity)[ok]
+            bad3.append(100 * float((err > 3).mean()))
+            epe.append(float(err.mean()))
+            density.append(100 * float(ok.sum() / (~pair.occluded).sum()))
+        print(f"SGBM on {count} {'photometric' if photometric else 'clean'} pairs (non-occluded, where SGBM "
+              f"answers): Bad3 {np.mean(bad3):.1f} %, EPE {np.mean(epe):.2f} px, density {np.mean(density):.1f} %")
 
 
 if __name__ == "__main__":
