@@ -50,7 +50,9 @@ class StereoCalibration:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (matrices as nested lists)."""
-        out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "matrices"}
+        # unknown sizes are left out rather than None, so that torch's default collate accepts it
+        out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)
+                               if f.name != "matrices" and getattr(self, f.name) is not None}
         out["matrices"] = {k: np.asarray(v).tolist() for k, v in self.matrices.items()}
         return out
 
