@@ -66,7 +66,10 @@ def test_ss2d_matches_the_written_out_four_direction_scan():
     m = SS2D(dim=6, d_state=3, ssm_ratio=2.0).double()
     _randomise(m)
     x = torch.randn(2, 3, 5, 6, dtype=torch.float64)
-    torch.testing.assert_close(m(x), ss2d_reference(m, x), rtol=1e-9, atol=1e-10)
+    want = ss2d_reference(m, x)
+    torch.testing.assert_close(m(x), want, rtol=1e-9, atol=1e-10)  # autograd path: one batched scan
+    with torch.no_grad():  # inference path: one direction at a time
+        torch.testing.assert_close(m(x), want, rtol=1e-9, atol=1e-10)
 
 
 def cross_reference(m: CrossMamba2, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

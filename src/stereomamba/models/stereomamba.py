@@ -138,7 +138,10 @@ class StereoMamba(nn.Module):
         return StereoFeatures(back_l, back_r, fused_l, fused_r, tok_l, attn_l, attn_r, final_l, final_r)
 
     def _backbone_pair(self, left: torch.Tensor, right: torch.Tensor) -> tuple[list[torch.Tensor], ...]:
-        # LayerNorm only: batching both views is exact and halves the per-op overhead
+        # LayerNorm only, so batching both views is exact: it halves the per-op overhead that
+        # dominates small inputs; large inputs without autograd go one view at a time (half the peak memory)
+        if not torch.is_grad_enabled() and left.shape[-2] * left.shape[-1] > BATCH_VIEWS_MAX_PIXELS:
+            return self.backbone(left), self.backbone(right)
         feats = self.backbone(torch.cat([left, right], dim=0))
         b = left.shape[0]
         return [f[:b] for f in feats], [f[b:] for f in feats]
@@ -159,11 +162,18 @@ class StereoMamba(nn.Module):
         left_p = _pad_to_multiple(left, multiple, self.config.pad_mode)
         right_p = _pad_to_multiple(right, multiple, self.config.pad_mode)
         feats = self.extract(left_p, right_p)
-        volume = build_gwc_volume(feats.final_left, feats.final_right, self.levels, self.config.num_groups)
+        final_left, final_right = feats.final_left, feats.final_right
+        del feats  # the backbone and fusion maps are not needed by the head: free them first
+        volume = build_gwc_volume(final_left, final_right, self.levels, self.config.num_groups)
+        del final_left, final_right
         out = self.head(volume, tuple(left_p.shape[-2:]))
         if isinstance(out, torch.Tensor):
             return out[:, :h, :w]
         return [o[:, :h, :w] for o in out]
+
+
+# above this many pixels per image an inference pass runs the backbone on one view at a time
+BATCH_VIEWS_MAX_PIXELS = 512 * 512
 
 
 def _validate(cfg: ModelConfig) -> None:

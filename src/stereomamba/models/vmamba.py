@@ -110,22 +110,31 @@ class SS2D(nn.Module):
         # the authors force float32 here whatever the input dtype; float64 stays float64
         dtype = torch.promote_types(x.dtype, torch.float32)
         xs = cross_scan(x.to(dtype))  # (B, K, d, L)
-        proj = torch.einsum("bkdl,kcd->bkcl", xs, self.x_proj_weight.to(dtype).view(k, r + 2 * n, d))
-        dt_raw, bs, cs = torch.split(proj, [r, n, n], dim=2)
-        dts = torch.einsum("bkrl,kdr->bkdl", dt_raw, self.dt_proj_weight.to(dtype).view(k, d, r))
-        ys = selective_scan(
-            xs.reshape(b, k * d, length),
-            dts.reshape(b, k * d, length),
-            -torch.exp(self.A_log.to(dtype)),
-            bs.contiguous(),  # (B, K, N, L): one B/C group per direction
-            cs.contiguous(),
-            D=self.D.to(dtype),
-            delta_bias=self.dt_bias.to(dtype).reshape(-1),
-            delta_softplus=True,
-        )
+        x_proj = self.x_proj_weight.to(dtype).view(k, r + 2 * n, d)
+        dt_proj = self.dt_proj_weight.to(dtype).view(k, d, r)
+        a = -torch.exp(self.A_log.to(dtype)).view(k, d, n)
+        skip = self.D.to(dtype).view(k, d)
+        bias = self.dt_bias.to(dtype)
+        if torch.is_grad_enabled():
+            # training: one scan call over all four directions (fewest ops for autograd)
+            dt_raw, bs, cs = torch.split(torch.einsum("bkdl,kcd->bkcl", xs, x_proj), [r, n, n], dim=2)
+            dts = torch.einsum("bkrl,kdr->bkdl", dt_raw, dt_proj)
+            ys = selective_scan(xs.reshape(b, k * d, length), dts.reshape(b, k * d, length), a.reshape(k * d, n),
+                                bs.contiguous(), cs.contiguous(),  # (B, K, N, L): one B/C group per direction
+                                D=skip.reshape(-1), delta_bias=bias.reshape(-1), delta_softplus=True)
+        else:
+            # inference: one direction at a time, so the scan's temporaries exist for a quarter of
+            # the channels only (the directions are independent: same result)
+            ys = torch.empty_like(xs)
+            for i in range(k):
+                dt_raw, bs, cs = torch.split(torch.einsum("bdl,cd->bcl", xs[:, i], x_proj[i]), [r, n, n], dim=1)
+                dts = torch.einsum("brl,dr->bdl", dt_raw, dt_proj[i])
+                ys[:, i] = selective_scan(xs[:, i], dts, a[i], bs.contiguous(), cs.contiguous(), D=skip[i],
+                                          delta_bias=bias[i], delta_softplus=True)
+                del dt_raw, bs, cs, dts
         y = cross_merge(ys.view(b, k, d, h, w))  # (B, d, L)
-        y = y.transpose(1, 2).to(x.dtype)
-        return self.out_norm(y)
+        del xs, ys
+        return self.out_norm(y.transpose(1, 2).to(x.dtype))
 
 
 class MLP(nn.Module):
