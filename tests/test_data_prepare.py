@@ -41,7 +41,11 @@ def _surfaces(origin, dirs, sphere_centre):
 def _rays(K, D):
     uv = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), -1).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
-    xy = cv2.undistortPoints(uv, K, D, R=np.eye(3), P=np.eye(3), criteria=crit).reshape(H, W, 2)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4
+        xy = cv2.undistortPointsIter(uv, K, D, np.eye(3), np.eye(3), crit)
+    else:  # OpenCV 5 folded the criteria into undistortPoints
+        xy = cv2.undistortPoints(uv, K, D, R=np.eye(3), P=np.eye(3), criteria=crit)
+    xy = xy.reshape(H, W, 2)
     # check the inversion: re-distorting must land back on the pixel centres
     back, _ = cv2.projectPoints(np.concatenate([xy.reshape(-1, 2), np.ones((H * W, 1))], 1), np.zeros(3),
                                 np.zeros(3), K, D)
