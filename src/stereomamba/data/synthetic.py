@@ -121,7 +121,8 @@ def _cdf_table(distribution: str, min_disp: float, max_disp: float) -> tuple[np.
     elif distribution == "near":
         pdf = grid - min_disp + 1.0
     elif distribution == "mixed":
-        pdf = uniform / uniform.sum() + inverse / inverse.sum()
+        # mostly uniform, with a far-heavy quarter (uniform in depth) so small disparities stay common
+        pdf = 0.75 * uniform / uniform.sum() + 0.25 * inverse / inverse.sum()
     else:
         raise ValueError(f"unknown disparity distribution {distribution!r}; expected one of {DISTRIBUTIONS}")
     cdf = np.concatenate([[0.0], np.cumsum((pdf[1:] + pdf[:-1]) / 2)])
