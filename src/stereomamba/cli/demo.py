@@ -32,8 +32,8 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from stereomamba.cli.export import parse_size
     from stereomamba.data.synthetic import make_pair
+    from stereomamba.inference.benchmark import parse_size
     from stereomamba.inference.outputs import (
         DepthCalibration,
         OutputOptions,

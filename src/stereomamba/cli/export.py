@@ -6,16 +6,6 @@ import argparse
 import time
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--size must look like HxW (e.g. 256x512), got {text!r}") from None
-    if h <= 0 or w <= 0:
-        raise ValueError(f"--size must be positive, got {text!r}")
-    return h, w
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--model", help="registered model name (e.g. default, stereomamba-tiny)")
@@ -45,6 +35,7 @@ def verify(model, path, height: int, width: int) -> float:  # type: ignore[no-un
 
 def run(args: argparse.Namespace) -> int:
     from stereomamba.export import export_onnx
+    from stereomamba.inference.benchmark import parse_size
     from stereomamba.inference.predictor import load_model_for_inference
 
     height, width = parse_size(args.size)
