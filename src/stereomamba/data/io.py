@@ -56,8 +56,13 @@ def _read_bytes(path: PathLike) -> bytes:
 
 def _check_complete(raw: bytes, path: PathLike) -> None:
     """Refuse PNG / JPEG streams without their end marker: some decoders return a partial image."""
-    if raw.startswith(b"\x89PNG\r\n\x1a\n") and b"IEND" not in raw[-16:]:
-        raise DataFormatError(f"{path}: truncated PNG (no IEND chunk at the end)")
+    if raw.startswith(b"\x89PNG\r\n\x1a\n"):
+        if b"IEND" not in raw[-16:]:
+            raise DataFormatError(f"{path}: truncated PNG (no IEND chunk at the end)")
+        # a corrupt header can claim gigapixels: refuse before the decoder allocates them
+        width, height = int.from_bytes(raw[16:20], "big"), int.from_bytes(raw[20:24], "big")
+        if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
+            raise DataFormatError(f"{path}: implausible PNG size {width}x{height}")
     if raw.startswith(b"\xff\xd8") and b"\xff\xd9" not in raw.rstrip(b"\x00")[-4:]:
         raise DataFormatError(f"{path}: truncated JPEG (no end-of-image marker)")
 
