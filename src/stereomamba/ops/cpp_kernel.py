@@ -86,14 +86,18 @@ class _SsdCpp(torch.autograd.Function):
         module, _ = _build()
         assert module is not None
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
-        ctx.save_for_backward(x, dt, A, B, C)
-        return module.ssd_forward(x, dt, A, B, C)
+        needs_grad = any(ctx.needs_input_grad)
+        y, checkpoints = module.ssd_forward(x, dt, A, B, C, needs_grad)
+        if needs_grad:
+            ctx.save_for_backward(x, dt, A, B, C, checkpoints)
+        return y
 
     @staticmethod
     def backward(ctx, grad_y):  # type: ignore[override]
         module, _ = _build()
         assert module is not None
-        return tuple(module.ssd_backward(*ctx.saved_tensors, grad_y.contiguous()))
+        x, dt, A, B, C, checkpoints = ctx.saved_tensors
+        return tuple(module.ssd_backward(x, dt, A, B, C, grad_y.contiguous(), checkpoints))
 
 
 def ssd_core_cpp(x: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor) -> torch.Tensor:

@@ -4,8 +4,9 @@
 //
 // Layouts (contiguous, as the public API takes them): x, y: (b, L, h, P); dt: (b, L, h);
 // A: (h,); B, C: (b, L, g, N); head k belongs to group k / (h / g).
-// The backward stores the state every kSegment tokens, then recomputes one segment at a time
-// while walking backwards, so its memory is O(L/kSegment * P * N) per head plus the outputs.
+// The forward keeps the state entering every kSegment-token segment (when a backward will
+// follow); the backward recomputes one segment at a time from it while walking backwards, so
+// the extra memory is O(L/kSegment * P * N) per head.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -46,22 +47,69 @@ inline void ssd_step(T* H, T a, T dt, const T* x, const T* B, const T* C, T* y, 
   }
 }
 
+// Advance by two tokens in one sweep over the state (half the state traffic of two single
+// steps); H1, if given, receives the state between the two tokens.
+template <typename T>
+inline void ssd_step2(T* H, T* H1, T a0, T d0, const T* x0, const T* B0, const T* C0, T* y0, T a1, T d1,
+                      const T* x1, const T* B1, const T* C1, T* y1, int64_t P, int64_t N) {
+  for (int64_t p = 0; p < P; ++p) {
+    const T xp0 = d0 * x0[p], xp1 = d1 * x1[p];
+    T* Hp = H + p * N;
+    T* Hq = H1 ? H1 + p * N : nullptr;
+    T acc0 = T(0), acc1 = T(0);
+    if (Hq) {
+#pragma omp simd reduction(+ : acc0, acc1)
+      for (int64_t n = 0; n < N; ++n) {
+        const T h0 = a0 * Hp[n] + xp0 * B0[n];
+        Hq[n] = h0;
+        acc0 += h0 * C0[n];
+        const T h1 = a1 * h0 + xp1 * B1[n];
+        Hp[n] = h1;
+        acc1 += h1 * C1[n];
+      }
+    } else {
+#pragma omp simd reduction(+ : acc0, acc1)
+      for (int64_t n = 0; n < N; ++n) {
+        const T h0 = a0 * Hp[n] + xp0 * B0[n];
+        acc0 += h0 * C0[n];
+        const T h1 = a1 * h0 + xp1 * B1[n];
+        Hp[n] = h1;
+        acc1 += h1 * C1[n];
+      }
+    }
+    if (y0) y0[p] = acc0;
+    if (y1) y1[p] = acc1;
+  }
+}
+
 template <typename T>
 void forward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch::Tensor& A, const torch::Tensor& B,
-                  const torch::Tensor& C, torch::Tensor& y, const Dims& s) {
+                  const torch::Tensor& C, torch::Tensor& y, T* ckpt, const Dims& s) {
   const T *px = x.data_ptr<T>(), *pdt = dt.data_ptr<T>(), *pA = A.data_ptr<T>();
   const T *pB = B.data_ptr<T>(), *pC = C.data_ptr<T>();
   T* py = y.data_ptr<T>();
+  const int64_t PN = s.P * s.N, n_seg = (s.L + kSegment - 1) / kSegment;
   at::parallel_for(0, s.b * s.h, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> H(s.P * s.N);
+    std::vector<T> H(PN);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t bb = task / s.h, hh = task % s.h, gg = hh / s.per_group();
       std::fill(H.begin(), H.end(), T(0));
-      for (int64_t t = 0; t < s.L; ++t) {
-        const int64_t tok = bb * s.L + t;
-        const T d = pdt[tok * s.h + hh];
-        const int64_t xo = (tok * s.h + hh) * s.P, bo = (tok * s.g + gg) * s.N;
-        ssd_step<T>(H.data(), std::exp(d * pA[hh]), d, px + xo, pB + bo, pC + bo, py + xo, s.P, s.N);
+      const auto xo = [&](int64_t t) { return ((bb * s.L + t) * s.h + hh) * s.P; };
+      const auto bo = [&](int64_t t) { return ((bb * s.L + t) * s.g + gg) * s.N; };
+      const auto dt_at = [&](int64_t t) { return pdt[(bb * s.L + t) * s.h + hh]; };
+      int64_t t = 0;
+      for (; t + 1 < s.L; t += 2) {
+        // kSegment is even, so a segment boundary never falls between the two tokens
+        if (ckpt && t % kSegment == 0) std::copy(H.begin(), H.end(), ckpt + (task * n_seg + t / kSegment) * PN);
+        const T d0 = dt_at(t), d1 = dt_at(t + 1);
+        ssd_step2<T>(H.data(), nullptr, std::exp(d0 * pA[hh]), d0, px + xo(t), pB + bo(t), pC + bo(t), py + xo(t),
+                     std::exp(d1 * pA[hh]), d1, px + xo(t + 1), pB + bo(t + 1), pC + bo(t + 1), py + xo(t + 1), s.P,
+                     s.N);
+      }
+      if (t < s.L) {
+        if (ckpt && t % kSegment == 0) std::copy(H.begin(), H.end(), ckpt + (task * n_seg + t / kSegment) * PN);
+        const T d = dt_at(t);
+        ssd_step<T>(H.data(), std::exp(d * pA[hh]), d, px + xo(t), pB + bo(t), pC + bo(t), py + xo(t), s.P, s.N);
       }
     }
   });
@@ -70,8 +118,9 @@ void forward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch::
 template <typename T>
 void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch::Tensor& A, const torch::Tensor& B,
                    const torch::Tensor& C, const torch::Tensor& gy, torch::Tensor& gx, torch::Tensor& gdt,
-                   torch::Tensor& gA_part, torch::Tensor& gB_part, torch::Tensor& gC_part, const Dims& s,
-                   int64_t blocks) {
+                   torch::Tensor& gA_part, torch::Tensor& gB_part, torch::Tensor& gC_part, const torch::Tensor& ckpt,
+                   const Dims& s, int64_t blocks) {
+  const T* pck = ckpt.data_ptr<T>();
   const T *px = x.data_ptr<T>(), *pdt = dt.data_ptr<T>(), *pA = A.data_ptr<T>();
   const T *pB = B.data_ptr<T>(), *pC = C.data_ptr<T>(), *pgy = gy.data_ptr<T>();
   T *pgx = gx.data_ptr<T>(), *pgdt = gdt.data_ptr<T>(), *pgA = gA_part.data_ptr<T>();
@@ -82,7 +131,7 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
   const int64_t n_seg = (s.L + kSegment - 1) / kSegment;
   // task = (head block, batch, group): each task owns one slice of the partial B/C gradients
   at::parallel_for(0, blocks * s.b * s.g, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> ckpt(n_seg * PN), seg((kSegment + 1) * PN), gH(PN), G(PN);
+    std::vector<T> seg((kSegment + 1) * PN), gH(PN);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t blk = task / (s.b * s.g), bb = (task / s.g) % s.b, gg = task % s.g;
       const int64_t h0 = gg * per_group + blk * per_block;
@@ -91,21 +140,13 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
       T* gCp = pgC + blk * s.b * s.L * s.g * s.N;
       for (int64_t hh = h0; hh < h1; ++hh) {
         const T Ah = pA[hh];
-        // pass 1: the state entering every segment
-        std::vector<T> H(PN, T(0));
-        for (int64_t t = 0; t < s.L; ++t) {
-          if (t % kSegment == 0) std::copy(H.begin(), H.end(), ckpt.begin() + (t / kSegment) * PN);
-          const int64_t tok = bb * s.L + t;
-          const T d = pdt[tok * s.h + hh];
-          ssd_step<T>(H.data(), std::exp(d * Ah), d, px + (tok * s.h + hh) * s.P, pB + (tok * s.g + gg) * s.N,
-                      pC + (tok * s.g + gg) * s.N, nullptr, s.P, s.N);
-        }
-        // pass 2: segments in reverse; seg[k] is the state before local step k (seg[0] = checkpoint)
+        // segments in reverse; seg[k] is the state before local step k (seg[0] = the forward's checkpoint)
+        const T* ckpt_head = pck + (bb * s.h + hh) * n_seg * PN;
         std::fill(gH.begin(), gH.end(), T(0));
         double gA_acc = 0.0;
         for (int64_t sg = n_seg - 1; sg >= 0; --sg) {
           const int64_t t0 = sg * kSegment, t1 = std::min(s.L, t0 + kSegment);
-          std::copy(ckpt.begin() + sg * PN, ckpt.begin() + (sg + 1) * PN, seg.begin());
+          std::copy(ckpt_head + sg * PN, ckpt_head + (sg + 1) * PN, seg.begin());
           for (int64_t t = t0; t < t1; ++t) {
             const int64_t tok = bb * s.L + t, k = t - t0;
             const T d = pdt[tok * s.h + hh];
@@ -125,15 +166,14 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
             T sum_w = T(0), sum_xb = T(0);
             for (int64_t p = 0; p < s.P; ++p) {
               const T gyp = gyt[p], xp = xt[p];
-              T* Gp = G.data() + p * s.N;
-              const T* gHp = gH.data() + p * s.N;
+              T* gHp = gH.data() + p * s.N;
               const T* Hp = Ht + p * s.N;
               const T* Hq = Hprev + p * s.N;
               T gxp = T(0), w = T(0);
 #pragma omp simd reduction(+ : gxp, w)
               for (int64_t n = 0; n < s.N; ++n) {
                 const T g = gHp[n] + gyp * Ct[n];  // dL/dh_t
-                Gp[n] = g;
+                gHp[n] = a * g;                    // carried to step t-1
                 gCt[n] += gyp * Hp[n];
                 gBt[n] += g * d * xp;
                 gxp += g * Bt[n];
@@ -146,7 +186,6 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
             sum_w *= a;  // dL/d(dt_t A)
             pgdt[tok * s.h + hh] = sum_xb + sum_w * Ah;
             gA_acc += double(sum_w * d);
-            for (int64_t i = 0; i < PN; ++i) gH[i] = a * G[i];  // carried to step t-1
           }
         }
         pgA[bb * s.h + hh] = T(gA_acc);
@@ -155,16 +194,23 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
   });
 }
 
-torch::Tensor ssd_forward(torch::Tensor x, torch::Tensor dt, torch::Tensor A, torch::Tensor B, torch::Tensor C) {
+std::vector<torch::Tensor> ssd_forward(torch::Tensor x, torch::Tensor dt, torch::Tensor A, torch::Tensor B,
+                                       torch::Tensor C, bool keep_checkpoints) {
   const Dims s = dims_of(x, B);
   auto y = torch::empty_like(x);
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ssd_cpp_forward", [&] { forward_impl<scalar_t>(x, dt, A, B, C, y, s); });
-  return y;
+  const int64_t n_seg = (s.L + kSegment - 1) / kSegment;
+  // the state entering every kSegment-token segment, for the backward's recomputation
+  auto ckpt = torch::empty({keep_checkpoints ? s.b * s.h * n_seg : 0, s.P, s.N}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ssd_cpp_forward", [&] {
+    forward_impl<scalar_t>(x, dt, A, B, C, y, keep_checkpoints ? ckpt.data_ptr<scalar_t>() : nullptr, s);
+  });
+  return {y, ckpt};
 }
 
 std::vector<torch::Tensor> ssd_backward(torch::Tensor x, torch::Tensor dt, torch::Tensor A, torch::Tensor B,
-                                        torch::Tensor C, torch::Tensor gy) {
+                                        torch::Tensor C, torch::Tensor gy, torch::Tensor ckpt) {
   const Dims s = dims_of(x, B);
+  TORCH_CHECK(ckpt.size(0) == s.b * s.h * ((s.L + kSegment - 1) / kSegment), "ssd_cpp: checkpoints missing");
   const int64_t want = (2 * at::get_num_threads() + s.b * s.g - 1) / (s.b * s.g);
   const int64_t blocks = std::max<int64_t>(1, std::min<int64_t>(s.per_group(), want));
   auto gx = torch::empty_like(x);
@@ -173,7 +219,7 @@ std::vector<torch::Tensor> ssd_backward(torch::Tensor x, torch::Tensor dt, torch
   auto gB_part = torch::zeros({blocks, s.b, s.L, s.g, s.N}, x.options());
   auto gC_part = torch::zeros({blocks, s.b, s.L, s.g, s.N}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ssd_cpp_backward", [&] {
-    backward_impl<scalar_t>(x, dt, A, B, C, gy, gx, gdt, gA_part, gB_part, gC_part, s, blocks);
+    backward_impl<scalar_t>(x, dt, A, B, C, gy, gx, gdt, gA_part, gB_part, gC_part, ckpt, s, blocks);
   });
   return {gx, gdt, gA_part.sum(0), gB_part.sum(0), gC_part.sum(0)};
 }
