@@ -150,11 +150,12 @@ def markdown_table(results: list[BenchResult]) -> str:
         return "(no results)\n"
     first = results[0]
     lines = [f"Device: {first.device}; dtype {first.dtype}; {first.threads} torch thread(s); batch 1; "
-             f"{first.warmup} warm-up + {first.runs} timed runs, synchronised; I/O not included; "
-             f"memory = {first.memory_kind}.", "",
-             "| model | parameters | input HxW | median ms | min–max ms | IQR ms | FPS | peak memory MB |",
-             "|---|---:|---|---:|---:|---:|---:|---:|"]
+             f"device-synchronised; I/O not included; memory = {first.memory_kind}.", "",
+             "| model | parameters | input HxW | warm-up + timed runs | median ms | min–max ms | IQR ms | FPS "
+             "| peak memory MB |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
-        lines.append(f"| {r.model} | {r.parameters:,} | {r.height}x{r.width} | {r.median_ms:.1f} | "
-                     f"{r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | {r.fps:.3g} | {r.peak_memory_mb:.0f} |")
+        lines.append(f"| {r.model} | {r.parameters:,} | {r.height}x{r.width} | {r.warmup} + {r.runs} | "
+                     f"{r.median_ms:.1f} | {r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | {r.fps:.3g} | "
+                     f"{r.peak_memory_mb:.0f} |")
     return "\n".join(lines) + "\n"
