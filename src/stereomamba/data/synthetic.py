@@ -92,7 +92,7 @@ def _pattern(rng: np.random.Generator, size: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=4)
 def texture_bank(seed: int, count: int = TEXTURE_COUNT, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """``count`` periodic textures, float32 count×size×size×3 in [0, 1]: pattern t, shading s and
+    """``count`` periodic textures, float32 count×(size+1)×(size+1)×3 in [0, 1]: pattern t, shading s and
     their product t·s (stored so that a layer's colour is one affine map of the sampled texels)."""
     rng = np.random.default_rng([seed, 7919])
     bank = np.empty((count, size, size, 3), dtype=np.float32)
@@ -101,8 +101,12 @@ def texture_bank(seed: int, count: int = TEXTURE_COUNT, size: int = TEXTURE_SIZE
         shade = _lowpass(rng.standard_normal((size, size)), rng.uniform(6, 30))
         bank[i, ..., 1] = (shade - shade.min()) / max(np.ptp(shade), 1e-6)
         bank[i, ..., 2] = bank[i, ..., 0] * bank[i, ..., 1]
-    bank.setflags(write=False)
-    return bank
+    # one wrapped row and column more, so that bilinear sampling of coordinates already wrapped
+    # into [0, size) never needs OpenCV's (slow) border handling
+    padded = np.concatenate([bank, bank[:, :1]], axis=1)
+    padded = np.concatenate([padded, padded[:, :, :1]], axis=2)
+    padded.setflags(write=False)
+    return padded
 
 
 # ---------------------------------------------------------------------------------------------
@@ -227,10 +231,12 @@ class Layer:
         """RGB (h×w×3) of the surface at left coordinates (x, y) (float arrays of one shape)."""
         m = self.tex_affine.astype(np.float32)
         x32, y32 = x.astype(np.float32), y.astype(np.float32)
-        # the textures are periodic: BORDER_WRAP tiles them (coordinates stay far below 2^15)
-        u = m[0, 0] * x32 + m[0, 1] * y32 + m[0, 2]
-        v = m[1, 0] * x32 + m[1, 1] * y32 + m[1, 2]
-        tex = cv2.remap(bank[self.texture], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        size = np.float32(bank.shape[1] - 1)
+        # the textures are periodic: wrap the coordinates into [0, size) (the bank's extra row and
+        # column hold the wrapped neighbours)
+        u = _wrap(m[0, 0] * x32 + m[0, 1] * y32 + m[0, 2], size)
+        v = _wrap(m[1, 0] * x32 + m[1, 1] * y32 + m[1, 2], size)
+        tex = cv2.remap(bank[self.texture], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return cv2.transform(tex, self.colour_matrix())
 
     def colour_matrix(self) -> np.ndarray:
@@ -245,6 +251,13 @@ class Layer:
         base = c0 + (c1 - c0) * alpha
         m = np.stack([(c1 - c0) * k * beta, base * h, (c1 - c0) * k * h, base * beta], axis=1)
         return m.astype(np.float32)
+
+
+def _wrap(coord: np.ndarray, size: np.float32) -> np.ndarray:
+    """``coord mod size`` by floor (20x faster than np.mod on float arrays)."""
+    turns = np.floor(coord * (np.float32(1) / size))
+    turns *= size
+    return coord - turns
 
 
 def _bbox_of(shape: str, p: dict[str, Any], x0: float, y0: float) -> float:
