@@ -217,16 +217,6 @@ class Layer:
             inside[edge_zone] = rho2[edge_zone] < edge * edge
         return inside
 
-    def colour_at(self, x: np.ndarray, y: np.ndarray, bank: np.ndarray) -> np.ndarray:
-        """RGB (N×3) at 1-D coordinate arrays (laid out as rows for OpenCV's size limits)."""
-        n = x.size
-        cols = 1024
-        rows = -(-n // cols)
-        xp = np.zeros(rows * cols, dtype=np.float32)
-        yp = np.zeros(rows * cols, dtype=np.float32)
-        xp[:n], yp[:n] = x, y
-        return self.colour(xp.reshape(rows, cols), yp.reshape(rows, cols), bank).reshape(-1, 3)[:n]
-
     def colour(self, x: np.ndarray, y: np.ndarray, bank: np.ndarray) -> np.ndarray:
         """RGB (h×w×3) of the surface at left coordinates (x, y) (float arrays of one shape)."""
         m = self.tex_affine.astype(np.float32)
@@ -427,7 +417,7 @@ def _render_view(scene: list[Layer], bank: np.ndarray, height: int, width: int, 
         disp = layer.disparity(sx, ys)
         mask = layer.covers(sx, ys) & (disp > zbuf[r0:r1, c0:c1])
         np.copyto(zbuf[r0:r1, c0:c1], disp, where=mask)
-        ids[r0:r1, c0:c1][mask] = index
+        np.copyto(ids[r0:r1, c0:c1], np.int16(index), where=mask)
         surface.append((r0, r1, c0, c1, sx, ys))
     # pass 2: texture only the pixels each layer finally shows
     image = np.zeros((height, width, 3), dtype=np.float32)
@@ -436,13 +426,14 @@ def _render_view(scene: list[Layer], bank: np.ndarray, height: int, width: int, 
             continue
         r0, r1, c0, c1, sx, ys = where
         shown = ids[r0:r1, c0:c1] == index
-        fraction = shown.mean()
-        if fraction > 0.35:  # mostly visible: texturing the whole window beats gathering pixels
-            full_x, full_y = np.broadcast_arrays(sx, ys)
-            np.copyto(image[r0:r1, c0:c1], layer.colour(full_x, full_y, bank), where=shown[..., None])
-        elif fraction > 0:
-            image[r0:r1, c0:c1][shown] = layer.colour_at(np.broadcast_to(sx, shown.shape)[shown],
-                                                         np.broadcast_to(ys, shown.shape)[shown], bank)
+        rows, cols = np.flatnonzero(shown.any(axis=1)), np.flatnonzero(shown.any(axis=0))
+        if rows.size == 0:
+            continue
+        # texture the tight box around the visible pixels densely (vector ops beat gathering)
+        a, b, c, d = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        full_x, full_y = np.broadcast_arrays(sx, ys)
+        rgb = layer.colour(full_x[a:b, c:d], full_y[a:b, c:d], bank)
+        np.copyto(image[r0 + a:r0 + b, c0 + c:c0 + d], rgb, where=shown[a:b, c:d, None])
     return image, zbuf, ids
 
 
