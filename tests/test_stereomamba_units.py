@@ -214,3 +214,18 @@ def test_invalid_configs_are_rejected():
         create_model("stereomamba-tiny", num_groups=7)
     with pytest.raises(ValueError, match="4-stage"):
         create_model("stereomamba-tiny", depths=(1, 1, 1), dims=(16, 32, 64))
+
+
+def test_frugal_eval_head_path_equals_the_heads_own_eval():
+    """The model's eval path through the head frees each stage early; the result must not change."""
+    from stereomamba.models.aggregation import build_gwc_volume
+
+    torch.manual_seed(0)
+    model = create_model("stereomamba-tiny").eval()
+    left, right = torch.randn(1, 3, 64, 96), torch.randn(1, 3, 64, 96)
+    with torch.no_grad():
+        feats = model.extract(left, right)
+        volume = build_gwc_volume(feats.final_left, feats.final_right, model.levels, model.config.num_groups)
+        want = model.head(volume, (64, 96))
+        got = model(left, right)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
