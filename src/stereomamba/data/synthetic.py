@@ -550,6 +550,9 @@ class SyntheticStereo(Dataset):
         self.height, self.width, self.length, self.seed = height, width, length, seed
         self.max_disp, self.min_disp, self.distribution = max_disp, min_disp, distribution
         self.photometric, self.layers, self.transform = photometric, layers, transform
+        # build the texture bank now: DataLoader workers forked later inherit it instead of
+        # each spending a second or two on it
+        texture_bank(0)
 
     def __len__(self) -> int:
         return self.length
