@@ -110,7 +110,9 @@ def _scared_keyframe(root, with_video):
                 left, right, points = _render(centre)
                 writer.write(np.rint(np.concatenate([left, right], 0)[..., ::-1] * 255).astype(np.uint8))
                 buf = pyio.BytesIO()
-                tifffile.imwrite(buf, points.astype(np.float32), photometric="minisblack")
+                # the second frame's map stacks left over right points, as some releases do
+                stacked = points if i == 0 else np.concatenate([points, np.zeros_like(points)], 0)
+                tifffile.imwrite(buf, stacked.astype(np.float32), photometric="minisblack")
                 info = tarfile.TarInfo(f"scene_points{i:06d}.tiff")
                 info.size = buf.getbuffer().nbytes
                 buf.seek(0)

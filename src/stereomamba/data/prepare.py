@@ -189,6 +189,9 @@ def _point_maps(archive: Path) -> Iterator[tuple[int, np.ndarray]]:
 
 
 def _check_points(points: np.ndarray, shape: tuple[int, int], source: str) -> np.ndarray:
+    if points.ndim == 3 and points.shape[0] == 2 * shape[0] and points.shape[1] == shape[1]:
+        # per-frame point maps may stack the left view's points over the right's, like the video
+        points = points[: shape[0]]
     if points.ndim != 3 or points.shape[2] < 3 or points.shape[:2] != shape:
         raise io.DataFormatError(f"{source}: expected an H×W×3 point map of size {shape}, got {points.shape}")
     return points[..., :3].astype(np.float64)
