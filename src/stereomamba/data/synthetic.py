@@ -328,7 +328,9 @@ def random_scene(rng: np.random.Generator, height: int, width: int, min_disp: fl
     xs_bg = np.linspace(0, width - 1 + max_disp, 17)
     ys_bg = np.linspace(0, height - 1, 9)
     span = max_disp - min_disp
-    bg = Layer(c=sample_disparity(rng, distribution, min_disp, max_disp, high=min_disp + 0.6 * span),
+    # usually a far background; sometimes a close-up whose background is itself near (surgery)
+    reach = 1.0 if rng.random() < 0.15 else 0.6
+    bg = Layer(c=sample_disparity(rng, distribution, min_disp, max_disp, high=min_disp + reach * span),
                a=rng.uniform(-0.2, 0.2), b=rng.uniform(-0.3, 0.3), q=0.0,
                x0=width / 2, y0=height / 2, r=float(max(height, width)), shape="all")
     if rng.random() < curved:
