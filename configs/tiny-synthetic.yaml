@@ -1,14 +1,16 @@
-# The learning check: stereomamba-tiny on procedural pairs, on a CPU, in minutes.
-# stereomamba train configs/tiny-synthetic.yaml --out runs/tiny
+# The learning check: stereomamba-tiny on procedural pairs, on a CPU, in minutes; validation EPE
+# at least halves from its value before training (tests/test_engine_learning.py, run with --runslow).
+#   stereomamba train configs/tiny-synthetic.yaml --out runs/tiny
+# Stops after 19 minutes at the latest (time_budget_s), validating and saving its last weights.
 model_name: stereomamba-tiny
 model:
   max_disp: 64
 data:
   dataset: synthetic
-  crop_size: [64, 128]
+  crop_size: [64, 96]
   batch_size: 4
   synthetic_train_size: 4000
-  synthetic_val_size: 8
+  synthetic_val_size: 16
   synthetic_max_disp: 40.0
   val_size: [64, 128]
   color_augment: true
@@ -17,7 +19,7 @@ optim:
   grad_clip: 1.0
 schedule:
   name: onecycle
-  max_steps: 300
+  max_steps: 500
   pct_start: 0.1
 train:
   seed: 0
@@ -25,3 +27,4 @@ train:
   val_every: 50
   save_every: 100
   keep_checkpoints: 2
+  time_budget_s: 1140

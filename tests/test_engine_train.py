@@ -161,3 +161,11 @@ def test_cli_trains_and_reports_errors_in_one_line(tmp_path: Path, capsys: pytes
     assert "already exists" in err and len(err.strip().splitlines()) == 1
     assert main(["train", str(cfg), "--out", str(tmp_path / "x"), "--set", "optim.lrr=1"]) == 1
     assert "optim.lrr" in capsys.readouterr().err
+
+
+def test_time_budget_stops_with_a_checkpoint_and_a_final_validation(tmp_path: Path) -> None:
+    summary = train(tiny_config("train.time_budget_s=0.001", "train.val_at_start=false"), tmp_path / "budget")
+    assert summary["step"] == 1 and summary["reason"].startswith("stopped")
+    assert (tmp_path / "budget" / "checkpoints" / "latest").read_text().strip() == "step_000001"
+    last = read_metrics(tmp_path / "budget")[-1]
+    assert last["step"] == 1 and math.isfinite(last["val_epe"])

@@ -430,7 +430,8 @@ class Trainer:
                         record["it_s"] = window_steps / (now - window_t) if now > window_t else None
                         window_loss, window_n, window_steps, window_t = 0.0, 0, 0, now
                     improved = False
-                    if self._due(t.val_every) or done:
+                    # a stopped run validates too, so its last metrics describe its last weights
+                    if self._due(t.val_every) or done or stop:
                         record = record or self._record(loss)
                         improved = self._validate_and_record(record)
                         last_val = record["val_epe"]
