@@ -42,6 +42,8 @@ def _valid_files(tmp_path_factory):
                                  "[StereoRight]\nfc_x = 100\nfc_y = 100\ncc_x = 7\ncc_y = 5\n"
                                  + "".join(f"R_{i} = {float(i % 4 == 0)}\n" for i in range(9))
                                  + "T_0 = -4\nT_1 = 0\nT_2 = 0\n")
+    (d / "kitti_calib.txt").write_text("P2: 721.5 0 609.6 44.9 0 721.5 172.9 0.2 0 0 1 0.003\n"
+                                       "P3: 721.5 0 609.6 -339.5 0 721.5 172.9 2.2 0 0 1 0.003\n")
     (d / "calib.txt").write_text("cam0=[100 0 7; 0 100 5; 0 0 1]\ncam1=[100 0 9; 0 100 5; 0 0 1]\n"
                                  "doffs=2\nbaseline=176.25\nwidth=20\nheight=24\n")
     return {p.name: p.read_bytes() for p in d.iterdir()}
@@ -64,6 +66,7 @@ READERS = {
     "calib.txt": lambda p: StereoCalibration.load(p),
     "stereo_calib.json": lambda p: StereoCalibration.load(p),
     "calib.ini": lambda p: StereoCalibration.load(p),
+    "kitti_calib.txt": lambda p: StereoCalibration.load(p),
 }
 EXPECTED_ERRORS = (io.DataFormatError, CalibrationError)
 

@@ -103,8 +103,17 @@ def test_kitti(tmp_path, year, names):
         _img(tr / names[0] / f"{i:06d}_11.png")
         io.write_disparity_png(tr / names[2] / f"{i:06d}_10.png", np.full((H, W), 10.5), 256)
         io.write_disparity_png(tr / names[3] / f"{i:06d}_10.png", np.full((H, W), 3.0), 256)
+    # KITTI 2015 training 000000's rectified projections (2012 files name them P2 / P3)
+    p_left = "7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03"
+    p_right = "7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03"
+    folder, keys = ("calib_cam_to_cam", ("P_rect_02", "P_rect_03")) if year == "kitti2015" else ("calib", ("P2", "P3"))
+    (tr / folder).mkdir()
+    (tr / folder / "000000.txt").write_text(f"calib_time: 09-Jan-2012 13:57:47\n{keys[0]}: {p_left}\n{keys[1]}: {p_right}\n")
     ds = build_dataset(year, tmp_path)
     assert len(ds) == 3 and float(ds[0]["disparity"][2, 2]) == 10.5
+    calib = ds[0]["calib"]
+    assert calib["fx"] == 721.5377 and calib["baseline"] == pytest.approx((44.85728 + 339.5242) / 721.5377)
+    assert "calib" not in ds[1]
     assert float(build_dataset(year, tmp_path, occ=False)[1]["disparity"][2, 2]) == 3.0
     with pytest.raises(LayoutError, match=names[0]):
         build_dataset(year, tmp_path / "training")

@@ -81,6 +81,14 @@ def test_opencv_json_errors(tmp_path):
         StereoCalibration.load(p)
 
 
+def test_kitti_calib_by_content(tmp_path):
+    (tmp_path / "000000.txt").write_text("P0: 7.0e+02 0 6.0e+02 0 0 7.0e+02 1.7e+02 0 0 0 1 0\n"
+                                         "P2: 7.0e+02 0 6.0e+02 4.9e+01 0 7.0e+02 1.7e+02 0 0 0 1 0\n"
+                                         "P3: 7.0e+02 0 6.0e+02 -3.36e+02 0 7.0e+02 1.7e+02 0 0 0 1 0\n")
+    c = StereoCalibration.load(tmp_path / "000000.txt")
+    assert c.fx == 700 and c.baseline == pytest.approx(0.55) and c.units == "m"
+
+
 def test_stereomis_ini(tmp_path):
     rig = _rig()
     lines = ["[StereoLeft]"]

@@ -218,8 +218,20 @@ def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ:
         if not left.stem.endswith("_10"):
             continue  # the _11 frames are the flow partners, without disparity
         disp = disp_dir / left.name
-        entries.append(PairEntry(left.stem, left, right_dir / left.name, disp if disp.is_file() else None, "kitti"))
+        entries.append(PairEntry(left.stem, left, right_dir / left.name, disp if disp.is_file() else None, "kitti",
+                                 calib=_kitti_calib(base, left.stem[:6])))
     return entries
+
+
+def _kitti_calib(base: Path, frame: str) -> dict[str, Any] | None:
+    """The pair's rectified calibration (``calib_cam_to_cam/`` 2015, ``calib/`` 2012), where present."""
+    from ..geometry.calibration import load_kitti_calib
+
+    for folder in ("calib_cam_to_cam", "calib"):
+        path = base / folder / f"{frame}.txt"
+        if path.is_file():
+            return load_kitti_calib(path).to_dict()
+    return None
 
 
 def kitti2015_layout(root: Path, split: str | None = None, occ: bool = True, **_: Any) -> list[PairEntry]:

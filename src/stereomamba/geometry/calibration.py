@@ -85,8 +85,8 @@ class StereoCalibration:
         fx = P1[0, 0]
         if fx <= 0:
             raise CalibrationError(f"{source}: P1[0,0] (fx) must be positive, got {fx}")
-        # P2[0,3] = -fx * Tx for a right camera at +Tx
-        baseline = abs(P2[0, 3] / P2[0, 0])
+        # P[0,3] = -fx * Tx for a camera at +Tx (KITTI's left P is not at the origin either)
+        baseline = abs((P1[0, 3] - P2[0, 3]) / P2[0, 0])
         if baseline == 0:
             raise CalibrationError(f"{source}: P2 has no horizontal baseline (P2[0,3] = 0)")
         mats = {"P1": P1, "P2": P2, **{k: np.asarray(v, np.float64) for k, v in matrices.items()}}
@@ -107,6 +107,8 @@ class StereoCalibration:
                    ".xml": load_opencv_yaml, ".txt": load_middlebury_calib, ".ini": load_stereomis_ini}
         if suffix not in loaders:
             raise CalibrationError(f"{p}: unknown calibration format '{suffix}' (expected .json, .yaml, calib.txt or .ini)")
+        if suffix == ".txt" and _looks_like_kitti(p):
+            return load_kitti_calib(p).validated()
         return loaders[suffix](p).validated()
 
     def validated(self) -> StereoCalibration:
@@ -315,6 +317,42 @@ def _text_matrix(text: str, key: str, path: Path) -> np.ndarray:
     if rows is None or len(rows) != 3 or any(len(r) != 3 for r in rows):
         raise CalibrationError(f"{path}: {key} must look like [f 0 cx; 0 f cy; 0 0 1], got {text!r}")
     return np.asarray(rows, dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# KITTI calibration files
+
+
+def _looks_like_kitti(p: Path) -> bool:
+    try:
+        head = p.read_bytes()[:4096]
+    except OSError:
+        return False
+    return b"cam0" not in head and (b"P_rect_02:" in head or b"\nP2:" in b"\n" + head)
+
+
+def load_kitti_calib(path: str | Path, left: str = "P_rect_02", right: str = "P_rect_03") -> StereoCalibration:
+    """Rectified projections from a KITTI calib file (2015 ``calib_cam_to_cam``: ``P_rect_02``,
+    ``P_rect_03``; 2012 ``calib``: ``P2``, ``P3``, found automatically). Baseline in metres."""
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise CalibrationError(f"{p}: not a text calibration file ({e})") from None
+    rows: dict[str, list[float]] = {}
+    for line in lines:
+        key, _, rest = line.partition(":")
+        try:
+            rows[key.strip()] = [float(v) for v in rest.split()]
+        except ValueError:
+            continue  # other entries (e.g. calib_time) are not matrices
+    if left not in rows and "P2" in rows:
+        left, right = "P2", "P3"
+    for key in (left, right):
+        if len(rows.get(key, [])) != 12:
+            raise CalibrationError(f"{p}: expected a 3×4 projection '{key}' (12 numbers)")
+    return StereoCalibration.from_rectified(np.reshape(rows[left], (3, 4)), np.reshape(rows[right], (3, 4)),
+                                            source=str(p), units="m")
 
 
 # ---------------------------------------------------------------------------------------------
