@@ -33,6 +33,8 @@ SETTINGS = settings(
 F32_BOUND = 1e-4
 # half-precision inputs: the result is rounded to the input dtype, so the bound is a few output ulps
 HALF_BOUND = {torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
+# scan_core_torch's default chunk: lengths run over several chunks plus a remainder
+TORCH_SCAN_CHUNK = 32
 
 
 def _log_uniform(gen: torch.Generator, shape, lo: float, hi: float) -> torch.Tensor:
@@ -58,7 +60,7 @@ def _close_grads(names, got, want) -> None:
 
 @st.composite
 def selective_case(draw):
-    chunk = selective_scan_torch_chunk()
+    chunk = TORCH_SCAN_CHUNK
     length = draw(st.integers(1, 3 * chunk + chunk - 1))
     n = draw(st.integers(1, 64))
     groups = draw(st.sampled_from([0, 1, 2]))
@@ -85,10 +87,6 @@ def selective_case(draw):
     if use_z:
         tensors["z"] = torch.randn(b, d, length, generator=gen, dtype=torch.float64)
     return tensors
-
-
-def selective_scan_torch_chunk() -> int:
-    return 32  # scan_core_torch's default chunk: lengths run over several chunks plus a remainder
 
 
 @st.composite
