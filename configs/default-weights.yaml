@@ -25,7 +25,7 @@ optim:
   grad_clip: 1.0
 schedule:
   name: onecycle
-  max_steps: 1400
+  max_steps: 1200
   pct_start: 0.05
 train:
   seed: 0
@@ -33,4 +33,4 @@ train:
   val_every: 100
   save_every: 100
   keep_checkpoints: 2
-  time_budget_s: 7200
+  time_budget_s: 5400
