@@ -168,3 +168,20 @@ def test_evaluate_cli_photometric_on_synthetic_reports_lpips_status(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_evaluated"] == 2 and 0 < summary["overall"]["ssim"] <= 1
     assert summary["lpips"].startswith(("skipped: ", "computed"))
+
+
+def test_evaluate_cli_compares_models_side_by_side(tmp_path, capsys):
+    from stereomamba.cli.main import main
+
+    out = tmp_path / "cmp"
+    common = ["--device", "cpu", "--dataset", "synthetic", "--dataset-option", "height=40",
+              "--dataset-option", "width=160", "--dataset-option", "length=1", "--dataset-option", "max_disp=20",
+              "--max-disp", "48", "--out", str(out)]
+    assert main(["evaluate", "--model", "sgbm", "--model", "stereomamba-tiny", *common]) == 0
+    table = (out / "comparison.md").read_text()
+    for label in ("sgbm", "stereomamba-tiny"):
+        summary = json.loads((out / label / "summary.json").read_text())
+        assert f"| {label} | 1 | {summary['overall']['epe']:.4f} |" in table
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm", *common]) == 1
+    assert "distinct names" in capsys.readouterr().err
+    assert main(["evaluate", *common]) == 1

@@ -9,7 +9,7 @@ from .predict import add_model_arguments, build_predictor
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    add_model_arguments(parser)
+    add_model_arguments(parser, multiple=True)
     parser.add_argument("--dataset", required=True,
                         help="dataset layout name (folder, synthetic, scared, ...: see stereomamba.data.dataset_names)")
     parser.add_argument("--root", default=None, help="dataset root folder (not needed for synthetic)")
@@ -32,20 +32,37 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from stereomamba.config import parse_override
     from stereomamba.data import build_dataset
-    from stereomamba.inference.evaluation import EvalOptions, evaluate, write_reports
+    from stereomamba.inference.evaluation import EvalOptions, comparison_markdown, evaluate, write_reports
 
+    targets = [(name, name, None) for name in args.model] + [(Path(w).name, None, w) for w in args.weights]
+    if not targets:
+        raise ValueError("give at least one --model NAME or --weights DIR")
+    labels = [t[0] for t in targets]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"models to compare must have distinct names, got {labels}")
     opts = EvalOptions(args.protocol, args.gt_max_disp, args.min_gt_fraction, args.quantize_even, args.limit)
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
     options = dict(parse_override(item) for item in args.dataset_option)
     dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
-    predictor = build_predictor(args)
-    rows, summary = evaluate(predictor, dataset, opts)
-    summary.update({"dataset": args.dataset, "root": str(args.root), "split": args.split,
-                    "model": args.model, "weights": args.weights, "device": str(predictor.device),
-                    "dtype": predictor.dtype_name, "scale": predictor.scale,
-                    "title": f"{args.model or args.weights} on {args.dataset} ({args.protocol})"})
-    paths = write_reports(Path(args.out), rows, summary)
-    print(paths["markdown"].read_text(), end="")
-    print(f"wrote {paths['csv']}, {paths['json']}, {paths['markdown']}")
+    out = Path(args.out)
+    summaries = {}
+    for label, model_name, weights in targets:
+        predictor = build_predictor(args, model_name, weights)
+        rows, summary = evaluate(predictor, dataset, opts)
+        summary.update({"dataset": args.dataset, "root": None if args.root is None else str(args.root),
+                        "split": args.split, "model": model_name, "weights": weights,
+                        "device": str(predictor.device), "dtype": predictor.dtype_name, "scale": predictor.scale,
+                        "title": f"{label} on {args.dataset} ({args.protocol})"})
+        # one model: reports straight in --out; several: one sub-folder each plus a comparison
+        paths = write_reports(out if len(targets) == 1 else out / label, rows, summary)
+        print(paths["markdown"].read_text(), end="")
+        print(f"wrote {paths['csv']}, {paths['json']}, {paths['markdown']}")
+        summaries[label] = summary
+        del predictor
+    if len(targets) > 1:
+        table = comparison_markdown(summaries)
+        (out / "comparison.md").write_text(table)
+        print(table, end="")
+        print(f"wrote {out / 'comparison.md'}")
     return 0

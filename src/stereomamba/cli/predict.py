@@ -8,11 +8,17 @@ import time
 from pathlib import Path
 
 
-def add_model_arguments(parser: argparse.ArgumentParser) -> None:
-    """--model/--weights and the run settings shared by predict and evaluate."""
-    which = parser.add_mutually_exclusive_group(required=True)
-    which.add_argument("--model", help="registered model name (see `stereomamba models`), e.g. sgbm")
-    which.add_argument("--weights", help="model directory in our format (weights.safetensors + config.json)")
+def add_model_arguments(parser: argparse.ArgumentParser, multiple: bool = False) -> None:
+    """--model/--weights and the run settings shared by predict, evaluate (``multiple``: repeatable)."""
+    if multiple:
+        parser.add_argument("--model", action="append", default=[],
+                            help="registered model name (repeatable: models are compared side by side)")
+        parser.add_argument("--weights", action="append", default=[],
+                            help="model directory in our format (repeatable)")
+    else:
+        which = parser.add_mutually_exclusive_group(required=True)
+        which.add_argument("--model", help="registered model name (see `stereomamba models`), e.g. sgbm")
+        which.add_argument("--weights", help="model directory in our format (weights.safetensors + config.json)")
     parser.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a model config field, e.g. sgbm_block_size=7 (repeatable)")
     parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 or auto (default)")
@@ -23,12 +29,16 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the network on images resized by this factor (memory); disparity is mapped back")
 
 
-def build_predictor(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def build_predictor(args: argparse.Namespace, model_name: str | None = None,
+                    weights: str | None = None):  # type: ignore[no-untyped-def]
+    """The Predictor for ``model_name``/``weights`` (default: ``args.model``/``args.weights``)."""
     from stereomamba.config import parse_override
     from stereomamba.inference.predictor import Predictor, load_model_for_inference
 
+    if model_name is None and weights is None:
+        model_name, weights = args.model, args.weights
     overrides = dict(parse_override(item) for item in args.model_set)
-    model = load_model_for_inference(args.model, args.weights, max_disp=args.max_disp, overrides=overrides)
+    model = load_model_for_inference(model_name, weights, max_disp=args.max_disp, overrides=overrides)
     return Predictor(model, device=args.device, dtype=args.dtype, scale=args.scale)
 
 

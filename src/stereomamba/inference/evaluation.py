@@ -198,3 +198,18 @@ def markdown_summary(summary: dict[str, Any]) -> str:
     for name, values in rows:
         lines.append(f"| {name or '(root)'} | {values['frames']} | " + " | ".join(_fmt(values[m]) for m in metrics) + " |")
     return "\n".join(lines) + "\n"
+
+
+def comparison_markdown(summaries: dict[str, dict[str, Any]]) -> str:
+    """Overall metrics of several models on one dataset and protocol, one row per model."""
+    first = next(iter(summaries.values()))
+    metrics = list(dict.fromkeys(m for s in summaries.values() for m in s["metrics"]))
+    lines = [f"### {first['protocol']} on {first.get('dataset', '?')}: models side by side", "",
+             f"Overall values ({'unweighted mean of group means' if first['overall_mean_over'] == 'groups' else 'mean over frames'}); "
+             f"invalid predictions: {first['invalid_predictions']}.", "",
+             "| model | frames | " + " | ".join(metrics) + " |", "|---|---:|" + "---:|" * len(metrics)]
+    for label, s in summaries.items():
+        values = s["overall"]
+        lines.append(f"| {label} | {s['frames_evaluated']} | "
+                     + " | ".join(_fmt(values.get(m, float("nan"))) for m in metrics) + " |")
+    return "\n".join(lines) + "\n"
