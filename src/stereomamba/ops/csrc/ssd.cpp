@@ -47,6 +47,18 @@ inline void ssd_step(T* H, T a, T dt, const T* x, const T* B, const T* C, T* y, 
   }
 }
 
+// dst = one token's update of src, without the output contraction (the backward's recompute).
+template <typename T>
+inline void ssd_advance(const T* src, T* dst, T a, T dt, const T* x, const T* B, int64_t P, int64_t N) {
+  for (int64_t p = 0; p < P; ++p) {
+    const T xp = dt * x[p];
+    const T* sp = src + p * N;
+    T* dp = dst + p * N;
+#pragma omp simd
+    for (int64_t n = 0; n < N; ++n) dp[n] = a * sp[n] + xp * B[n];
+  }
+}
+
 // Advance by two tokens in one sweep over the state (half the state traffic of two single
 // steps); H1, if given, receives the state between the two tokens.
 template <typename T>
@@ -150,9 +162,8 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
           for (int64_t t = t0; t < t1; ++t) {
             const int64_t tok = bb * s.L + t, k = t - t0;
             const T d = pdt[tok * s.h + hh];
-            std::copy(seg.begin() + k * PN, seg.begin() + (k + 1) * PN, seg.begin() + (k + 1) * PN);
-            ssd_step<T>(seg.data() + (k + 1) * PN, std::exp(d * Ah), d, px + (tok * s.h + hh) * s.P,
-                        pB + (tok * s.g + gg) * s.N, pC + (tok * s.g + gg) * s.N, nullptr, s.P, s.N);
+            ssd_advance<T>(seg.data() + k * PN, seg.data() + (k + 1) * PN, std::exp(d * Ah), d,
+                           px + (tok * s.h + hh) * s.P, pB + (tok * s.g + gg) * s.N, s.P, s.N);
           }
           for (int64_t t = t1 - 1; t >= t0; --t) {
             const int64_t tok = bb * s.L + t, k = t - t0;
