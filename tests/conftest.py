@@ -53,15 +53,15 @@ def reference_io() -> Path:
 def make_shifted_pair(h: int, w: int, shift: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A textured RGB pair in [0, 1] whose true left disparity is ``shift`` everywhere.
 
-    The right image is the left texture sampled ``shift`` pixels further right, so
-    ``left(x) == right(x - shift)`` exactly for ``x >= shift``.
+    The right image is the texture moved ``shift`` pixels to the left, so
+    ``left(x) == right(x - shift)`` exactly for ``x >= shift`` (x_right = x_left - d).
     """
     rng = np.random.default_rng(seed)
     wide = rng.random((h, w + shift, 3), dtype=np.float32)
     # smooth a little so the texture is image-like rather than white noise
     wide = (wide + np.roll(wide, 1, 0) + np.roll(wide, 1, 1) + np.roll(wide, (1, 1), (0, 1))) / 4
-    left = wide[:, shift:, :]
-    right = wide[:, :w, :]
+    left = wide[:, :w, :]
+    right = wide[:, shift:, :]
     return np.ascontiguousarray(left), np.ascontiguousarray(right)
 
 

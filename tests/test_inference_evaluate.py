@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from inference_pairs import positive_shift_pair
+from conftest import make_shifted_pair
 from stereomamba.inference.evaluation import EvalOptions, evaluate, write_reports
 from stereomamba.inference.predictor import Predictor, load_model_for_inference
 
@@ -98,7 +98,7 @@ def test_protocol_input_errors():
 
 
 def test_photometric_protocols_reward_the_right_disparity():
-    left, right = positive_shift_pair(40, 256, 6)
+    left, right = make_shifted_pair(40, 256, 6)
     data = [_sample("p", np.zeros((40, 256)), left, right)]
     good_std, summary = evaluate(_constant(6.0), data, EvalOptions("photometric"), progress=False)
     bad_std, _ = evaluate(_constant(0.0), data, EvalOptions("photometric"), progress=False)
@@ -114,7 +114,7 @@ def test_photometric_protocols_reward_the_right_disparity():
 
 
 def test_evaluate_with_sgbm_predictor_on_a_shifted_pair():
-    left, right = positive_shift_pair(40, 256, 6)
+    left, right = make_shifted_pair(40, 256, 6)
     gt = np.full((40, 256), 6.0)
     predictor = Predictor(load_model_for_inference("sgbm", max_disp=32), device="cpu")
     rows, summary = evaluate(predictor, [_sample("s", gt, left, right)], EvalOptions("disparity"), progress=False)
@@ -129,7 +129,7 @@ def test_evaluate_cli_on_a_folder_dataset_with_calibration(tmp_path, capsys):
     from stereomamba.data.io import write_image, write_pfm
 
     for i, shift in enumerate((5, 9)):
-        left, right = positive_shift_pair(40, 224, shift, seed=i)
+        left, right = make_shifted_pair(40, 224, shift, seed=i)
         write_image(tmp_path / "ds" / "left" / f"{i:02d}.png", left)
         write_image(tmp_path / "ds" / "right" / f"{i:02d}.png", right)
         write_pfm(tmp_path / "ds" / "disparity" / f"{i:02d}.pfm", np.full((40, 224), float(shift), np.float32))

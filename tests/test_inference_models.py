@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from inference_pairs import positive_shift_pair
+from conftest import make_shifted_pair
 from stereomamba.checkpoint import save_model
 from stereomamba.cli.main import main
 from stereomamba.data.io import read_pfm, write_image
@@ -25,7 +25,7 @@ def tiny_dir(tmp_path_factory):
 
 
 def test_predict_with_weights_dir_matches_the_model_run_by_hand(tmp_path, tiny_dir):
-    left, right = positive_shift_pair(37, 75, 3)  # not a multiple of the network's 32
+    left, right = make_shifted_pair(37, 75, 3)  # not a multiple of the network's 32
     write_image(tmp_path / "l.png", left)
     write_image(tmp_path / "r.png", right)
     rc = main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--weights", str(tiny_dir),
@@ -61,7 +61,7 @@ def test_max_disp_rebuilds_the_model_with_the_same_weights(tiny_dir):
 
 
 def test_bf16_and_scale_keep_full_resolution_float32(tiny_dir):
-    left, right = positive_shift_pair(64, 96, 4)
+    left, right = make_shifted_pair(64, 96, 4)
     model = load_model_for_inference(weights=tiny_dir)
     full = Predictor(model, "cpu")(left, right)
     bf16 = Predictor(model, "cpu", dtype="bf16")(left, right)

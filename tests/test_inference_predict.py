@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from inference_pairs import positive_shift_pair
+from conftest import make_shifted_pair
 from stereomamba.cli.main import main
 from stereomamba.data.io import read_pfm, write_image
 from stereomamba.inference.outputs import colorize_disparity
@@ -19,7 +19,7 @@ H, W, SHIFT = 40, 256, 6
 
 
 def _write_pair(folder, name="pair", h=H, w=W, shift=SHIFT, seed=0):
-    left, right = positive_shift_pair(h, w, shift, seed)
+    left, right = make_shifted_pair(h, w, shift, seed)
     folder.mkdir(parents=True, exist_ok=True)
     write_image(folder / f"{name}_L.png", left)
     write_image(folder / f"{name}_R.png", right)
@@ -31,7 +31,7 @@ def _sgbm_predictor(**kw):
 
 
 def test_predictor_returns_full_resolution_float32_and_rejects_unrectified_pairs():
-    left, right = positive_shift_pair(H, W, SHIFT)
+    left, right = make_shifted_pair(H, W, SHIFT)
     pred = _sgbm_predictor()
     disp = pred(left, right)
     assert disp.shape == (H, W) and disp.dtype == np.float32
@@ -45,7 +45,7 @@ def test_predictor_returns_full_resolution_float32_and_rejects_unrectified_pairs
 
 
 def test_predictor_scale_maps_disparity_back_to_full_resolution():
-    left, right = positive_shift_pair(64, 384, 12)
+    left, right = make_shifted_pair(64, 384, 12)
     disp = _sgbm_predictor(scale=0.5)(left, right)
     assert disp.shape == (64, 384)
     # the network saw a 6 px shift; the answer is reported in full-resolution pixels
@@ -118,7 +118,7 @@ def test_predict_depth_from_a_stereo_calib_json(tmp_path):
 
 def test_predict_folders_with_numpy_output(tmp_path):
     for i in range(2):
-        left, right = positive_shift_pair(H, W, SHIFT, seed=i)
+        left, right = make_shifted_pair(H, W, SHIFT, seed=i)
         write_image(tmp_path / "L" / f"{i:03d}.png", left)
         write_image(tmp_path / "R" / f"{i:03d}.png", right)
     rc = main(["predict", "--left-dir", str(tmp_path / "L"), "--right-dir", str(tmp_path / "R"),
@@ -142,7 +142,7 @@ def _write_video(path, frames):
 
 @pytest.mark.parametrize("layout", ["stacked", "side-by-side"])
 def test_predict_stereo_video_and_colour_video(tmp_path, layout):
-    left, right = positive_shift_pair(H, W, SHIFT)
+    left, right = make_shifted_pair(H, W, SHIFT)
     frame = np.concatenate([left, right], axis=0 if layout == "stacked" else 1)
     _write_video(tmp_path / "v.avi", [frame, frame, frame])
     out = tmp_path / "o"
@@ -159,7 +159,7 @@ def test_predict_stereo_video_and_colour_video(tmp_path, layout):
 
 
 def test_predict_two_videos(tmp_path):
-    left, right = positive_shift_pair(H, W, SHIFT)
+    left, right = make_shifted_pair(H, W, SHIFT)
     _write_video(tmp_path / "l.avi", [left, left, left])
     _write_video(tmp_path / "r.avi", [right, right, right])
     rc = main(["predict", "--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"),
@@ -171,7 +171,7 @@ def test_predict_two_videos(tmp_path):
 
 
 def test_two_videos_of_different_length_is_an_error(tmp_path, capsys):
-    left, right = positive_shift_pair(H, W, SHIFT)
+    left, right = make_shifted_pair(H, W, SHIFT)
     _write_video(tmp_path / "l.avi", [left, left, left])
     _write_video(tmp_path / "r.avi", [right, right])
     rc = main(["predict", "--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"),

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from inference_pairs import positive_shift_pair
+from conftest import make_shifted_pair
 from stereomamba.cli.main import main
 from stereomamba.data.io import read_image, write_image
 from stereomamba.inference.predictor import Predictor, load_model_for_inference
@@ -28,7 +28,7 @@ def _make_keyframe(root, dataset, keyframe, shifts):
     kf.mkdir(parents=True)
     (kf / "stereo_calib.json").write_text(json.dumps(calib))
     for i, shift in enumerate(shifts):
-        left, right = positive_shift_pair(32, 224, shift, seed=10 * keyframe + i)
+        left, right = make_shifted_pair(32, 224, shift, seed=10 * keyframe + i)
         write_image(kf / "data" / "left_rectified" / f"{i:06d}.png", left)
         write_image(kf / "data" / "right_rectified" / f"{i:06d}.png", right)
         gt = np.full((32, 224), shift * 128, np.uint16)

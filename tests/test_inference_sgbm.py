@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from inference_pairs import positive_shift_pair
+from conftest import make_shifted_pair
 from stereomamba.registry import create_model, list_models
 
 
@@ -25,7 +25,7 @@ def test_sgbm_is_registered_without_parameters():
 
 
 def test_sgbm_recovers_a_constant_shift_and_marks_holes_zero():
-    left, right = positive_shift_pair(48, 288, 7)
+    left, right = make_shifted_pair(48, 288, 7)
     model = create_model("sgbm").eval()
     disp = model(_normalised(left, model), _normalised(right, model))
     assert disp.shape == (1, 48, 288) and disp.dtype == torch.float32
@@ -51,7 +51,7 @@ def test_sgbm_config_fields_reach_opencv_and_are_validated():
 
 
 def test_sgbm_batches_and_refuses_train_mode():
-    left, right = positive_shift_pair(32, 224, 5)
+    left, right = make_shifted_pair(32, 224, 5)
     model = create_model("sgbm", max_disp=16).eval()
     lt, rt = _normalised(left, model), _normalised(right, model)
     both = model(torch.cat([lt, rt.flip(-1)]), torch.cat([rt, lt.flip(-1)]))

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import make_shifted_pair as _make_pair
+from conftest import make_shifted_pair
 from stereomamba.metrics import (
     depth_from_disparity,
     depth_mae,
@@ -26,16 +26,6 @@ from stereomamba.metrics import (
 )
 from stereomamba.metrics.lpips_metric import lpips_unavailable_reason
 from stereomamba.metrics.photometric import PAPER_C2
-
-
-def make_shifted_pair(h: int, w: int, shift: int) -> tuple[np.ndarray, np.ndarray]:
-    """A pair with true left disparity +shift: left(x) == right(x - shift).
-
-    conftest's helper returns left(x) == right(x + shift) (a negative disparity, despite its
-    docstring), so its two images are swapped here to get the stereo convention.
-    """
-    first, second = _make_pair(h, w, shift)
-    return second, first
 
 
 def test_epe_and_bad_rates_by_hand():
