@@ -147,3 +147,18 @@ def test_cli_convert_errors_are_one_line(tmp_path, capsys, reference_io):
                  "--set", "no_such_field=1"]) == 1
     assert "no_such_field" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("layout", ["gwcnet-g", "gwcnet-gc"])
+def test_cli_convert_gwcnet_layouts(tmp_path, reference_io, layout):
+    from stereomamba.registry import list_models
+
+    if layout not in list_models():
+        pytest.skip(f"{layout} is not registered in this checkout")
+    rows = read_tsv(reference_io / f"state_dict_{layout}_0987074.tsv")
+    ckpt = tmp_path / "gwc.pth"
+    torch.save(OrderedDict((k, torch.zeros(s)) for k, s in rows), ckpt)
+    assert main(["convert", "--from-official", str(ckpt), "--layout", layout, "-o", str(tmp_path / "out")]) == 0
+    model = stereomamba.load_model(tmp_path / "out")
+    assert model.config.architecture == layout
+    assert len(model.state_dict()) == len(rows)

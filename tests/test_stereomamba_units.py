@@ -229,3 +229,15 @@ def test_frugal_eval_head_path_equals_the_heads_own_eval():
         want = model.head(volume, (64, 96))
         got = model(left, right)
     torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
+def test_bf16_autocast_trains_and_returns_float32_maps():
+    """Mixed precision (the trainer's amp option): scans stay in float32, maps come back finite."""
+    torch.manual_seed(0)
+    model = create_model("stereomamba-tiny").train()
+    left, right = torch.randn(1, 3, 64, 96), torch.randn(1, 3, 64, 96)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        maps = model(left, right)
+    assert all(m.dtype == torch.float32 and bool(torch.isfinite(m).all()) for m in maps)
+    sum(m.mean() for m in maps).backward()
+    assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in model.parameters())
