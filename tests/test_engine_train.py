@@ -169,3 +169,26 @@ def test_time_budget_stops_with_a_checkpoint_and_a_final_validation(tmp_path: Pa
     assert (tmp_path / "budget" / "checkpoints" / "latest").read_text().strip() == "step_000001"
     last = read_metrics(tmp_path / "budget")[-1]
     assert last["step"] == 1 and math.isfinite(last["val_epe"])
+
+
+class _ConstantDisparity(torch.nn.Module):
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.value = value
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        return torch.full(left.shape[:1] + left.shape[2:], self.value)
+
+
+def test_validation_metrics_match_hand_computed_errors(tmp_path: Path) -> None:
+    trainer = Trainer.new(tiny_config("data.synthetic_val_size=3", "train.val_images=0"), tmp_path / "val")
+    trainer.model = _ConstantDisparity(10.0)
+    got = trainer.validate()
+    epes, bads = [], []
+    for i in range(3):
+        gt = trainer.val_view.dataset[i]["disparity"]
+        err = (gt - 10.0).abs()[(gt > 0) & (gt < 64)]
+        epes.append(float(err.mean()))
+        bads.append(100.0 * float((err > 3).sum()) / err.numel())
+    assert got["val_epe"] == pytest.approx(sum(epes) / 3, rel=1e-6)
+    assert got["val_bad3"] == pytest.approx(sum(bads) / 3, rel=1e-6)

@@ -370,10 +370,11 @@ class Trainer:
 
     # -- the loop -----------------------------------------------------------------------------------------
 
-    def _validate_and_record(self, record: dict[str, Any]) -> bool:
+    def _validate_and_record(self, record: dict[str, Any], counts_for_best: bool = True) -> bool:
         metrics = self.validate()
         record.update(metrics)
-        improved = metrics["val_epe"] < self.best_val_epe
+        # the untrained model has no checkpoint, so it never holds `best`
+        improved = counts_for_best and metrics["val_epe"] < self.best_val_epe
         if improved:
             self.best_val_epe = metrics["val_epe"]
         return improved
@@ -388,7 +389,8 @@ class Trainer:
         start_step = self.step
         stop_requested = {"flag": False}
         previous_handler = None
-        if ctx.is_main and hasattr(signal, "SIGTERM"):
+        # every rank listens (torchrun forwards SIGTERM to all); the flag is agreed on via any_rank
+        if hasattr(signal, "SIGTERM"):
             try:
                 previous_handler = signal.signal(signal.SIGTERM, lambda *_: stop_requested.update(flag=True))
             except ValueError:  # not the main thread
@@ -400,7 +402,7 @@ class Trainer:
         try:
             if self.step == 0 and t.val_at_start:
                 record = self._record(None)
-                self._validate_and_record(record)
+                self._validate_and_record(record, counts_for_best=False)
                 last_val = record["val_epe"]
                 if self.log is not None:
                     self.log.write(record)
