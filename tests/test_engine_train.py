@@ -192,3 +192,39 @@ def test_validation_metrics_match_hand_computed_errors(tmp_path: Path) -> None:
         bads.append(100.0 * float((err > 3).sum()) / err.numel())
     assert got["val_epe"] == pytest.approx(sum(epes) / 3, rel=1e-6)
     assert got["val_bad3"] == pytest.approx(sum(bads) / 3, rel=1e-6)
+
+
+def test_tensorboard_receives_the_logged_scalars_when_installed(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    import types
+
+    written: list[tuple[str, float, int]] = []
+
+    class RecordingWriter:
+        def __init__(self, log_dir: str) -> None:
+            assert log_dir.endswith("tensorboard")
+
+        def add_scalar(self, tag: str, value: float, step: int) -> None:
+            written.append((tag, value, step))
+
+        def close(self) -> None:
+            pass
+
+    # stands in for the optional tensorboard package, which is not installed here
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard",
+                        types.SimpleNamespace(SummaryWriter=RecordingWriter))
+    train(tiny_config("schedule.max_steps=2", "train.val_every=0"), tmp_path / "tb")
+    for record in read_metrics(tmp_path / "tb"):
+        for key in ("loss", "lr", "val_epe"):
+            if record.get(key) is not None:
+                assert (key, record[key], record["step"]) in written
+
+
+def test_bf16_autocast_trains_on_cpu_and_fp16_is_refused_without_cuda(tmp_path: Path) -> None:
+    summary = train(tiny_config("train.amp=bf16", "schedule.max_steps=2", "train.val_at_start=false"),
+                    tmp_path / "bf16")
+    assert summary["step"] == 2
+    assert all(math.isfinite(r["loss"]) for r in read_metrics(tmp_path / "bf16"))
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="fp16 needs CUDA"):
+            Trainer.new(tiny_config("train.amp=fp16"), tmp_path / "fp16")
