@@ -4,7 +4,8 @@
 
 Rows: SS2D stage 1 (batch 1, 4 directions x 192 channels = 768, N 16, B/C in 4 groups) and the
 cross SSD (16 heads x 16, N 64, one group, chunk 256). Columns: ms per call forward and
-forward+backward (median of --repeats), the per-step loop measured in the same run, the
+forward+backward (best of --repeats: other jobs only ever slow a call down), the per-step loop
+measured in the same run the same way, the
 speed-ups, and the peak resident memory added by one forward+backward (Linux VmHWM after
 resetting it). Each row runs in a fresh process so that one row's freed memory cannot hide
 the next row's peak. Rows use the automatic backend choice, plus the pure-PyTorch backend up
@@ -20,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import time
@@ -53,13 +53,14 @@ def _peak_mib(fn: Callable[[], object]) -> float:
     return (_rss_kib("VmHWM") - before) / 1024
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+def _best_ms(fn: Callable[[], object], repeats: int) -> float:
+    """Fastest of ``repeats`` calls: other jobs on a shared machine only ever slow a call down."""
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
+    return min(times)
 
 
 def ss2d_inputs(length: int) -> dict[str, torch.Tensor]:
@@ -155,14 +156,14 @@ def measure(kind: str, length: int, backend: str, repeats: int, loop_steps: int)
     _fwd_bwd(ours, _truncate(kind, inputs, min(length, 64)))()  # warm-up (loads the C++ kernel)
     row: dict[str, object] = dict(kind=kind, L=length, backend=chosen)
     row["peak_fwdbwd_mib"] = _peak_mib(_fwd_bwd(ours, inputs))
-    row["fwd_ms"] = _median_ms(_forward(ours, inputs), repeats)
-    row["fwdbwd_ms"] = _median_ms(_fwd_bwd(ours, inputs), repeats)
+    row["fwd_ms"] = _best_ms(_forward(ours, inputs), repeats)
+    row["fwdbwd_ms"] = _best_ms(_fwd_bwd(ours, inputs), repeats)
     steps = min(length, loop_steps)
     loop = ss2d_loop if kind == "ss2d" else ssd_loop
     short = _truncate(kind, inputs, steps)
     scale = length / steps
-    row["loop_fwd_ms"] = _median_ms(_forward(loop, short), 1) * scale
-    row["loop_fwdbwd_ms"] = _median_ms(_fwd_bwd(loop, short), 1) * scale
+    row["loop_fwd_ms"] = _best_ms(_forward(loop, short), repeats) * scale
+    row["loop_fwdbwd_ms"] = _best_ms(_fwd_bwd(loop, short), max(1, repeats - 1)) * scale
     row["loop_extrapolated"] = steps < length
     return row
 
