@@ -228,3 +228,32 @@ def test_bf16_autocast_trains_on_cpu_and_fp16_is_refused_without_cuda(tmp_path: 
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="fp16 needs CUDA"):
             Trainer.new(tiny_config("train.amp=fp16"), tmp_path / "fp16")
+
+
+def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    import yaml
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    run = tmp_path / "term"
+    proc = subprocess.Popen([sys.executable, "-m", "stereomamba", "train", str(cfg), "--out", str(run),
+                             "--set", "schedule.max_steps=1000", "--set", "train.val_at_start=false",
+                             "--set", "train.val_every=0", "--set", "train.save_every=0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (run / "metrics.jsonl").is_file() or not (run / "metrics.jsonl").read_text().strip():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["reason"].startswith("stopped") and 1 <= summary["step"] < 1000
+    assert (run / "checkpoints" / "latest").read_text().strip() == f"step_{summary['step']:06d}"
