@@ -26,6 +26,8 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--split", action="store_true",
+                        help="also time the features (backbone, fusion, cross branch) and the 3D head apart")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     h, w = (int(v) for v in args.size.split("x"))
@@ -50,7 +52,33 @@ def main() -> int:
     print(f"{args.model} ({n:,} parameters) {args.size} batch {args.batch}, {args.threads} threads: "
           f"forward+backward median {statistics.median(total):.2f} s (best {min(total):.2f} s; "
           f"forward {statistics.median(fwd):.2f} s, backward {statistics.median(bwd):.2f} s)")
+    if args.split and hasattr(model, "extract"):
+        feats_s, head_s = split_times(model, left, right, args.repeats)
+        print(f"  features forward+backward median {feats_s:.2f} s, 3D head forward+backward median {head_s:.2f} s")
     return 0
+
+
+def split_times(model, left, right, repeats: int) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Median seconds of the StereoMamba feature part and of the head, each with its own backward."""
+    import torch
+
+    from stereomamba.models.aggregation import build_gwc_volume
+
+    feats_t, head_t = [], []
+    for _ in range(repeats):
+        model.zero_grad(set_to_none=True)
+        t0 = time.perf_counter()
+        f = model.extract(left, right)
+        (f.final_left.mean() + f.final_right.mean()).backward()
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            volume = build_gwc_volume(f.final_left, f.final_right, model.levels, model.config.num_groups)
+        t2 = time.perf_counter()
+        maps = model.head(volume.requires_grad_(), tuple(left.shape[-2:]))
+        sum(m.mean() for m in maps).backward()
+        feats_t.append(t1 - t0)
+        head_t.append(time.perf_counter() - t2)
+    return statistics.median(feats_t), statistics.median(head_t)
 
 
 if __name__ == "__main__":
