@@ -99,7 +99,7 @@ def test_eval_returns_one_map_in_range(name, built):
     assert float(disp.min()) >= 0.0 and float(disp.max()) <= model.config.max_disp - 1
 
 
-@pytest.mark.parametrize("name", list_models())
+@pytest.mark.parametrize("name", LEARNED)
 def test_bad_inputs_raise_clear_errors(name, built):
     model = _model(built, name).eval()
     left, right = _pair()
@@ -115,10 +115,16 @@ def test_bad_inputs_raise_clear_errors(name, built):
         model(nan, finite)
 
 
-def test_sgbm_is_parameter_free():
+def test_sgbm_is_parameter_free_and_rejects_bad_shapes():
     if "sgbm" not in list_models():
         pytest.skip("sgbm is not registered in this checkout")
-    assert n_params(create_model("sgbm")) == 0
+    model = create_model("sgbm").eval()
+    assert n_params(model) == 0
+    left, right = torch.zeros(1, 3, 32, 256), torch.zeros(1, 3, 32, 256)
+    with pytest.raises(ValueError, match=r"\(1, 3, 32, 256\).*\(1, 3, 32, 255\)"):
+        model(left, right[..., :-1])
+    with pytest.raises(ValueError, match=r"\(1, 1, 32, 256\)"):
+        model(left[:, :1], right[:, :1])
 
 
 def test_models_command_lists_every_model(capsys):
