@@ -205,7 +205,6 @@ def test_eval_with_recipe_bn_statistics(version, reference_io, models_64):
         assert_matches("disp_eval_recipestats", model(left, right), fixture)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("version", ["A", "B"])
 def test_96x160_finals_and_backbone(version, reference_io, monkeypatch):
     """Odd grids (3x5 at H/32 for A) and a partial last SSD chunk (960 tokens)."""
