@@ -88,3 +88,22 @@ def test_paper_model_parity_small(tmp_path):
     model = sm.create_model("stereomamba").eval()
     path = export_onnx(model, tmp_path / "paper.onnx", 64, 128)
     assert _max_diff(model, path, 1, 64, 128) <= 1e-2
+
+
+def test_predict_and_benchmark_run_the_onnx_file(tmp_path, tiny_onnx, capsys):
+    import cv2
+    import numpy as np
+
+    from conftest import make_shifted_pair
+
+    model, path = tiny_onnx
+    left, right = make_shifted_pair(50, 80, 4)  # not the exported 64x96: the predictor resizes
+    for name, img in (("l.png", left), ("r.png", right)):
+        cv2.imwrite(str(tmp_path / name), (img[..., ::-1] * 255).round().astype(np.uint8))
+    out = tmp_path / "pred"
+    assert main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--onnx", str(path),
+                 "--out", str(out), "--save-numpy"]) == 0
+    disp = np.load(next(out.glob("*_disp.npy")))
+    assert disp.shape == (50, 80) and np.isfinite(disp).all()
+    assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--runs", "2", "--warmup", "0"]) == 0
+    assert "onnxruntime" in capsys.readouterr().out

@@ -8,9 +8,11 @@ from pathlib import Path
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", action="append", required=True,
+    parser.add_argument("--model", action="append", default=[],
                         help="registered model name (repeat to compare), e.g. --model stereomamba --model sgbm")
     parser.add_argument("--weights", action="append", default=[], help="also time a model directory (repeatable)")
+    parser.add_argument("--onnx", action="append", default=[],
+                        help="also time an exported .onnx file on onnxruntime (CPU; only at its exported size)")
     parser.add_argument("--size", action="append", default=None, help="input HxW (repeatable; default 256x512)")
     parser.add_argument("--runs", type=int, default=30, help="timed runs per model and size (default 30)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed warm-up runs (default 10)")
@@ -33,12 +35,24 @@ def run(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
+    if not (args.model or args.weights or args.onnx):
+        raise ValueError("name at least one --model, --weights or --onnx to benchmark")
     targets = [(name, dict(model_name=name)) for name in args.model]
     targets += [(Path(w).name, dict(weights=w)) for w in args.weights]
+    targets += [(f"{Path(f).name} (onnxruntime)", dict(onnx=f)) for f in args.onnx]
     results = []
     for label, source in targets:
-        model = load_model_for_inference(max_disp=args.max_disp, **source)
+        if "onnx" in source:
+            from stereomamba.export import OnnxStereoModel
+
+            model = OnnxStereoModel(source["onnx"])
+        else:
+            model = load_model_for_inference(max_disp=args.max_disp, **source)
         for size in sizes:
+            if getattr(model, "fixed_input_size", size) != size:
+                print(f"{label}: skipped at {size[0]}x{size[1]} (exported at "
+                      f"{model.fixed_input_size[0]}x{model.fixed_input_size[1]})", flush=True)
+                continue
             result = time_model(model, label, size, device, dtype, args.dtype, runs=args.runs, warmup=args.warmup)
             results.append(result)
             print(f"{label} {size[0]}x{size[1]}: median {result.median_ms:.1f} ms, {result.fps:.3g} FPS, "

@@ -19,6 +19,8 @@ def add_model_arguments(parser: argparse.ArgumentParser, multiple: bool = False)
         which = parser.add_mutually_exclusive_group(required=True)
         which.add_argument("--model", help="registered model name (see `stereomamba models`), e.g. sgbm")
         which.add_argument("--weights", help="model directory in our format (weights.safetensors + config.json)")
+        which.add_argument("--onnx", help="a file written by `stereomamba export`, run on onnxruntime "
+                           "(inputs are resized to its fixed size and the disparity mapped back)")
     parser.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a model config field, e.g. sgbm_block_size=7 (repeatable)")
     parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 or auto (default)")
@@ -35,6 +37,10 @@ def build_predictor(args: argparse.Namespace, model_name: str | None = None,
     from stereomamba.config import parse_override
     from stereomamba.inference.predictor import Predictor, load_model_for_inference
 
+    if model_name is None and weights is None and getattr(args, "onnx", None):
+        from stereomamba.export import OnnxStereoModel
+
+        return Predictor(OnnxStereoModel(args.onnx), device="cpu", dtype="float32", scale=args.scale)
     if model_name is None and weights is None:
         model_name, weights = args.model, args.weights
     overrides = dict(parse_override(item) for item in args.model_set)

@@ -107,6 +107,11 @@ class OnnxStereoModel(nn.Module):
             raise RuntimeError(f"{self.path}: onnxruntime cannot load it ({e})") from None
         self.eval()
 
+    @property
+    def fixed_input_size(self) -> tuple[int, int]:
+        """(H, W) the graph was exported at; the Predictor resizes inputs to it."""
+        return self.height, self.width
+
     def train(self, mode: bool = True) -> OnnxStereoModel:
         if mode:
             raise RuntimeError("an ONNX model runs in eval mode only")

@@ -140,11 +140,15 @@ class Predictor:
         left, right = np.asarray(left), np.asarray(right)
         self._check_pair(left, right)
         h, w = left.shape[:2]
-        if self.scale != 1.0:
+        fixed = getattr(self.model, "fixed_input_size", None)  # (H, W) of an exported graph
+        if fixed is not None:
+            sh, sw = fixed
+        else:
             sw, sh = max(1, round(w * self.scale)), max(1, round(h * self.scale))
+        if (sh, sw) != (h, w):
             left, right = self._resize(left, sw, sh), self._resize(right, sw, sh)
         disp = self.run_network(self._to_tensor(left), self._to_tensor(right))[0].cpu().numpy()
-        if self.scale != 1.0:
+        if disp.shape != (h, w):
             # disparity is a horizontal distance: it grows with the width ratio
             disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_LINEAR) * (w / disp.shape[1])
         return np.ascontiguousarray(disp, dtype=np.float32)
