@@ -9,6 +9,7 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -29,8 +30,10 @@ Dims dims_of(const torch::Tensor& u, const torch::Tensor& A, const torch::Tensor
 
 template <typename T>
 void scan_channel_forward(const T* u, const T* delta, const T* A, const T* B, const T* C, T* y, T* states,
-                          int64_t L, int64_t N, T* h) {
-  for (int64_t n = 0; n < N; ++n) h[n] = T(0);
+                          int64_t L, int64_t N, T* h, bool reset) {
+  if (reset) {
+    for (int64_t n = 0; n < N; ++n) h[n] = T(0);
+  }
   for (int64_t t = 0; t < L; ++t) {
     const T dt = delta[t];
     const T du = dt * u[t];
@@ -50,6 +53,11 @@ void scan_channel_forward(const T* u, const T* delta, const T* A, const T* B, co
   }
 }
 
+// Tokens per tile in the forward: every channel of a thread's range advances through one tile
+// before the next, so the tile's B/C rows (shared by a group's channels) are reused from cache
+// instead of being re-read from memory once per channel at long L.
+constexpr int64_t kTile = 256;
+
 template <typename T>
 void forward_impl(const torch::Tensor& u, const torch::Tensor& delta, const torch::Tensor& A,
                   const torch::Tensor& B, const torch::Tensor& C, torch::Tensor& y, const Dims& s) {
@@ -57,12 +65,16 @@ void forward_impl(const torch::Tensor& u, const torch::Tensor& delta, const torc
   const T *pB = B.data_ptr<T>(), *pC = C.data_ptr<T>();
   T* py = y.data_ptr<T>();
   at::parallel_for(0, s.b * s.d, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> h(s.N);
-    for (int64_t ch = begin; ch < end; ++ch) {
-      const int64_t bb = ch / s.d, dd = ch % s.d, gg = dd / s.per_group();
-      const int64_t bc = (bb * s.g + gg) * s.L * s.N;
-      scan_channel_forward<T>(pu + ch * s.L, pd + ch * s.L, pA + dd * s.N, pB + bc, pC + bc, py + ch * s.L,
-                              nullptr, s.L, s.N, h.data());
+    std::vector<T> h((end - begin) * s.N, T(0));
+    for (int64_t t0 = 0; t0 < s.L; t0 += kTile) {
+      const int64_t len = std::min(kTile, s.L - t0);
+      for (int64_t ch = begin; ch < end; ++ch) {
+        const int64_t bb = ch / s.d, dd = ch % s.d, gg = dd / s.per_group();
+        const int64_t bc = ((bb * s.g + gg) * s.L + t0) * s.N;
+        const int64_t off = ch * s.L + t0;
+        scan_channel_forward<T>(pu + off, pd + off, pA + dd * s.N, pB + bc, pC + bc, py + off, nullptr, len, s.N,
+                                h.data() + (ch - begin) * s.N, false);
+      }
     }
   });
 }
@@ -93,7 +105,7 @@ void backward_impl(const torch::Tensor& u, const torch::Tensor& delta, const tor
       for (int64_t dd = c0; dd < c1; ++dd) {
         const int64_t ch = bb * s.d + dd;
         const T *up = pu + ch * s.L, *dp = pd + ch * s.L, *gp = pg + ch * s.L, *Ap = pA + dd * s.N;
-        scan_channel_forward<T>(up, dp, Ap, Bp, Cp, nullptr, states.data(), s.L, s.N, h.data());
+        scan_channel_forward<T>(up, dp, Ap, Bp, Cp, nullptr, states.data(), s.L, s.N, h.data(), true);
         for (int64_t n = 0; n < s.N; ++n) {
           gh[n] = T(0);
           gA_acc[n] = 0.0;

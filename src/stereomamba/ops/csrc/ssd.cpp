@@ -17,6 +17,7 @@
 namespace {
 
 constexpr int64_t kSegment = 64;
+constexpr int64_t kTile = 256;  // multiple of kSegment
 
 struct Dims {
   int64_t b, L, h, P, g, N;
@@ -102,26 +103,31 @@ void forward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch::
   T* py = y.data_ptr<T>();
   const int64_t PN = s.P * s.N, n_seg = (s.L + kSegment - 1) / kSegment;
   at::parallel_for(0, s.b * s.h, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> H(PN);
-    for (int64_t task = begin; task < end; ++task) {
-      const int64_t bb = task / s.h, hh = task % s.h, gg = hh / s.per_group();
-      std::fill(H.begin(), H.end(), T(0));
-      const auto xo = [&](int64_t t) { return ((bb * s.L + t) * s.h + hh) * s.P; };
-      const auto bo = [&](int64_t t) { return ((bb * s.L + t) * s.g + gg) * s.N; };
-      const auto dt_at = [&](int64_t t) { return pdt[(bb * s.L + t) * s.h + hh]; };
-      int64_t t = 0;
-      for (; t + 1 < s.L; t += 2) {
-        // kSegment is even, so a segment boundary never falls between the two tokens
-        if (ckpt && t % kSegment == 0) std::copy(H.begin(), H.end(), ckpt + (task * n_seg + t / kSegment) * PN);
-        const T d0 = dt_at(t), d1 = dt_at(t + 1);
-        ssd_step2<T>(H.data(), nullptr, std::exp(d0 * pA[hh]), d0, px + xo(t), pB + bo(t), pC + bo(t), py + xo(t),
-                     std::exp(d1 * pA[hh]), d1, px + xo(t + 1), pB + bo(t + 1), pC + bo(t + 1), py + xo(t + 1), s.P,
-                     s.N);
-      }
-      if (t < s.L) {
-        if (ckpt && t % kSegment == 0) std::copy(H.begin(), H.end(), ckpt + (task * n_seg + t / kSegment) * PN);
-        const T d = dt_at(t);
-        ssd_step<T>(H.data(), std::exp(d * pA[hh]), d, px + xo(t), pB + bo(t), pC + bo(t), py + xo(t), s.P, s.N);
+    std::vector<T> states((end - begin) * PN, T(0));
+    // all heads of this thread advance through one tile before the next, so the tile's B/C rows
+    // (shared by a group's heads) are reused from cache instead of re-read once per head
+    for (int64_t t0 = 0; t0 < s.L; t0 += kTile) {
+      const int64_t t1 = std::min(s.L, t0 + kTile);
+      for (int64_t task = begin; task < end; ++task) {
+        const int64_t bb = task / s.h, hh = task % s.h, gg = hh / s.per_group();
+        T* H = states.data() + (task - begin) * PN;
+        const auto xo = [&](int64_t t) { return ((bb * s.L + t) * s.h + hh) * s.P; };
+        const auto bo = [&](int64_t t) { return ((bb * s.L + t) * s.g + gg) * s.N; };
+        const auto dt_at = [&](int64_t t) { return pdt[(bb * s.L + t) * s.h + hh]; };
+        int64_t t = t0;
+        for (; t + 1 < t1; t += 2) {
+          // kTile and kSegment are even, so a segment boundary never falls between the two tokens
+          if (ckpt && t % kSegment == 0) std::copy(H, H + PN, ckpt + (task * n_seg + t / kSegment) * PN);
+          const T d0 = dt_at(t), d1 = dt_at(t + 1);
+          ssd_step2<T>(H, nullptr, std::exp(d0 * pA[hh]), d0, px + xo(t), pB + bo(t), pC + bo(t), py + xo(t),
+                       std::exp(d1 * pA[hh]), d1, px + xo(t + 1), pB + bo(t + 1), pC + bo(t + 1), py + xo(t + 1),
+                       s.P, s.N);
+        }
+        if (t < t1) {
+          if (ckpt && t % kSegment == 0) std::copy(H, H + PN, ckpt + (task * n_seg + t / kSegment) * PN);
+          const T d = dt_at(t);
+          ssd_step<T>(H, std::exp(d * pA[hh]), d, px + xo(t), pB + bo(t), pC + bo(t), py + xo(t), s.P, s.N);
+        }
       }
     }
   });
