@@ -125,6 +125,10 @@ def test_sgbm_is_parameter_free_and_rejects_bad_shapes():
         model(left, right[..., :-1])
     with pytest.raises(ValueError, match=r"\(1, 1, 32, 256\)"):
         model(left[:, :1], right[:, :1])
+    nan = left.clone()
+    nan[0, 2, 5, 7] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        model(nan, right)
 
 
 def test_models_command_lists_every_model(capsys):

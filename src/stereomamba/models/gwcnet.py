@@ -22,52 +22,16 @@ from collections.abc import Mapping
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from ..checkpoint import check_state_dict
 from ..config import ModelConfig
 from ..registry import ModelEntry, register_model
 from .aggregation import GwcAggregation, build_concat_volume, build_gwc_volume, init_gwc_weights
 from .convert import strict_map
+from .inputs import PAD_MODES, check_stereo_pair, pad_to_multiple
 
 SIZE_MULTIPLE = 16
 GWC_FEATURE_CHANNELS = 320  # 64 (layer2) + 128 (layer3) + 128 (layer4)
-PAD_MODES = ("replicate", "zeros")
-
-
-# ---------------------------------------------------------------------------------------------
-# input handling shared by the models of this module
-
-
-def check_stereo_pair(left: torch.Tensor, right: torch.Tensor, what: str = "model") -> None:
-    """Both views B x 3 x H x W, same shape, floating point, finite; raise ValueError otherwise."""
-    for side, img in (("left", left), ("right", right)):
-        if not isinstance(img, torch.Tensor):
-            raise ValueError(f"{what}: {side} image must be a tensor, got {type(img).__name__}")
-        if img.ndim != 4 or img.shape[1] != 3:
-            raise ValueError(f"{what}: {side} image must be B x 3 x H x W, got {tuple(img.shape)}")
-        if not img.is_floating_point():
-            raise ValueError(f"{what}: {side} image must be floating point (normalised), got {img.dtype}")
-    if left.shape != right.shape:
-        raise ValueError(f"{what}: left {tuple(left.shape)} and right {tuple(right.shape)} images differ in shape")
-    for side, img in (("left", left), ("right", right)):
-        if not bool(torch.isfinite(img).all()):
-            raise ValueError(f"{what}: {side} image contains NaN or infinite values")
-
-
-def pad_to_multiple(img: torch.Tensor, multiple: int, mode: str) -> torch.Tensor:
-    """Pad bottom and right so H and W become multiples of ``multiple``."""
-    h, w = img.shape[-2:]
-    pad_h, pad_w = -h % multiple, -w % multiple
-    if pad_h == 0 and pad_w == 0:
-        return img
-    if mode == "replicate":
-        return F.pad(img, (0, pad_w, 0, pad_h), mode="replicate")
-    if mode == "zeros":
-        return F.pad(img, (0, pad_w, 0, pad_h), mode="constant", value=0.0)
-    raise ValueError(f"pad_mode must be one of {PAD_MODES}, got {mode!r}")
-
-
 # ---------------------------------------------------------------------------------------------
 # feature tower (official nesting so keys match: Sequential(conv, bn), blocks conv1.0 / conv2)
 

@@ -16,6 +16,7 @@ import torch.nn as nn
 
 from ..config import ModelConfig
 from ..registry import ModelEntry, register_model
+from .inputs import check_stereo_pair
 
 _MODES = {
     "sgbm": cv2.StereoSGBM_MODE_SGBM,
@@ -66,9 +67,7 @@ class SGBM(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         if self.training:
             raise RuntimeError("sgbm is a classical matcher with nothing to train; call .eval() first")
-        if left.ndim != 4 or left.shape[1] != 3 or left.shape != right.shape:
-            raise ValueError(f"sgbm expects two B x 3 x H x W tensors of one shape, got "
-                             f"{tuple(left.shape)} and {tuple(right.shape)}")
+        check_stereo_pair(left, right, "sgbm")
         search = self.matcher.getNumDisparities() + self.matcher.getMinDisparity()
         if left.shape[-1] <= search:
             # OpenCV would fail with a bogus allocation error: say what is wrong instead

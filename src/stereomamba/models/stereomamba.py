@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from ..checkpoint import CheckpointError
 from ..config import ModelConfig
@@ -25,6 +24,7 @@ from ..registry import ModelEntry, register_model
 from .convert import strict_map
 from .cross_attention import CrossAttentionBranch
 from .fusion import build_fusion
+from .inputs import check_stereo_pair, pad_to_multiple
 from .vmamba import VMambaBackbone
 
 
@@ -41,34 +41,6 @@ class StereoFeatures:
     attn_right: torch.Tensor | None
     final_left: torch.Tensor  # (B, C, H/4, W/4): what enters the cost volume
     final_right: torch.Tensor
-
-
-def check_stereo_inputs(left: object, right: object) -> None:
-    """Raise ValueError, naming the problem, unless left/right are equal-shape finite B x 3 x H x W tensors."""
-    for name, t in (("left", left), ("right", right)):
-        if not isinstance(t, torch.Tensor):
-            raise ValueError(f"{name} image must be a torch.Tensor, got {type(t).__name__}")
-        if t.ndim != 4 or t.shape[1] != 3:
-            raise ValueError(f"{name} image must be B x 3 x H x W (normalised RGB), got shape {tuple(t.shape)}")
-        if not t.is_floating_point():
-            raise ValueError(f"{name} image must be a floating-point tensor, got {t.dtype}")
-    assert isinstance(left, torch.Tensor) and isinstance(right, torch.Tensor)
-    if left.shape != right.shape:
-        raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} images differ in shape")
-    for name, t in (("left", left), ("right", right)):
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} image contains NaN or infinite values")
-
-
-def _pad_to_multiple(x: torch.Tensor, multiple: int, mode: str) -> torch.Tensor:
-    """Pad bottom and right so H and W become multiples of ``multiple``."""
-    h, w = x.shape[-2:]
-    pad_h, pad_w = (-h) % multiple, (-w) % multiple
-    if pad_h == 0 and pad_w == 0:
-        return x
-    if mode == "replicate":
-        return F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
-    return F.pad(x, (0, pad_w, 0, pad_h), mode="constant", value=0.0)
 
 
 def _batched(fn: Callable[[torch.Tensor], torch.Tensor], left: torch.Tensor, right: torch.Tensor,
@@ -159,11 +131,11 @@ class StereoMamba(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
         from .aggregation import build_gwc_volume
 
-        check_stereo_inputs(left, right)
+        check_stereo_pair(left, right, "StereoMamba")
         h, w = left.shape[-2:]
         multiple = self.size_multiple
-        left_p = _pad_to_multiple(left, multiple, self.config.pad_mode)
-        right_p = _pad_to_multiple(right, multiple, self.config.pad_mode)
+        left_p = pad_to_multiple(left, multiple, self.config.pad_mode)
+        right_p = pad_to_multiple(right, multiple, self.config.pad_mode)
         feats = self.extract(left_p, right_p)
         final_left, final_right = feats.final_left, feats.final_right
         del feats  # the backbone and fusion maps are not needed by the head: free them first

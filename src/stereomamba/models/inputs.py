@@ -1,0 +1,37 @@
+"""Input handling shared by every stereo model: validation of the pair and padding to a size multiple."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+PAD_MODES = ("replicate", "zeros")
+
+
+def check_stereo_pair(left: torch.Tensor, right: torch.Tensor, what: str = "model") -> None:
+    """Both views B x 3 x H x W, same shape, floating point, finite; raise ValueError otherwise."""
+    for side, img in (("left", left), ("right", right)):
+        if not isinstance(img, torch.Tensor):
+            raise ValueError(f"{what}: {side} image must be a tensor, got {type(img).__name__}")
+        if img.ndim != 4 or img.shape[1] != 3:
+            raise ValueError(f"{what}: {side} image must be B x 3 x H x W, got {tuple(img.shape)}")
+        if not img.is_floating_point():
+            raise ValueError(f"{what}: {side} image must be floating point (normalised), got {img.dtype}")
+    if left.shape != right.shape:
+        raise ValueError(f"{what}: left {tuple(left.shape)} and right {tuple(right.shape)} images differ in shape")
+    for side, img in (("left", left), ("right", right)):
+        if not bool(torch.isfinite(img).all()):
+            raise ValueError(f"{what}: {side} image contains NaN or infinite values")
+
+
+def pad_to_multiple(img: torch.Tensor, multiple: int, mode: str) -> torch.Tensor:
+    """Pad bottom and right so H and W become multiples of ``multiple``."""
+    h, w = img.shape[-2:]
+    pad_h, pad_w = -h % multiple, -w % multiple
+    if pad_h == 0 and pad_w == 0:
+        return img
+    if mode == "replicate":
+        return F.pad(img, (0, pad_w, 0, pad_h), mode="replicate")
+    if mode == "zeros":
+        return F.pad(img, (0, pad_w, 0, pad_h), mode="constant", value=0.0)
+    raise ValueError(f"pad_mode must be one of {PAD_MODES}, got {mode!r}")
