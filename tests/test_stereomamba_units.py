@@ -216,19 +216,25 @@ def test_invalid_configs_are_rejected():
         create_model("stereomamba-tiny", depths=(1, 1, 1), dims=(16, 32, 64))
 
 
-def test_frugal_eval_head_path_equals_the_heads_own_eval():
-    """The model's eval path through the head frees each stage early; the result must not change."""
-    from stereomamba.models.aggregation import build_gwc_volume
+def test_frugal_eval_head_path_equals_the_plain_computation():
+    """The eval pass frees each stage early and regresses tile by tile; the result must equal the
+    head's stages run one after another and the plain (whole-volume) trilinear regression."""
+    from stereomamba.models.aggregation import build_gwc_volume, regress_disparity
 
     torch.manual_seed(0)
     model = create_model("stereomamba-tiny").eval()
+    head = model.head
     left, right = torch.randn(1, 3, 64, 96), torch.randn(1, 3, 64, 96)
     with torch.no_grad():
         feats = model.extract(left, right)
-        volume = build_gwc_volume(feats.final_left, feats.final_right, model.levels, model.config.num_groups)
-        want = model.head(volume, (64, 96))
+        cost = head.dres0(build_gwc_volume(feats.final_left, feats.final_right, model.levels,
+                                           model.config.num_groups))
+        cost = head.dres1(cost) + cost
+        for i in range(head.num_hourglasses):
+            cost = getattr(head, f"dres{i + 2}")(cost)
+        want = regress_disparity(getattr(head, f"classif{head.num_hourglasses}")(cost), head.max_disp, (64, 96))
         got = model(left, right)
-    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
 
 
 def test_bf16_autocast_trains_and_returns_float32_maps():

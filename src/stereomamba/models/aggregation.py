@@ -259,16 +259,33 @@ class GwcAggregation(nn.Module):
             raise ValueError(f"GwcAggregation: D, H, W of the volume {tuple(volume.shape[2:])} must be "
                              "divisible by 4 (two stride-2 hourglass levels)")
 
+    def infer(self, holder: list[torch.Tensor], out_size: Sequence[int]) -> torch.Tensor:
+        """Eval-mode computation that keeps only the current stage alive.
+
+        The volume arrives in a one-element list that is emptied at once: a plain argument would
+        stay referenced by ``nn.Module.__call__`` for the whole pass (at 1024x1280 the paper
+        model's volume is 0.75 GB and each hourglass output 0.5 GB). Only the last classifier runs.
+        """
+        volume = holder.pop()
+        self._check_volume(volume)
+        cost = self.dres0(volume)
+        del volume
+        cost = self.dres1(cost) + cost
+        for i in range(self.num_hourglasses):
+            cost = getattr(self, f"dres{i + 2}")(cost)
+        logits = getattr(self, f"classif{self.num_hourglasses}")(cost)
+        del cost
+        return regress_disparity_tiled(logits, self.max_disp, out_size, self.max_tile_elements)
+
     def forward(self, volume: torch.Tensor, out_size: Sequence[int]) -> list[torch.Tensor] | torch.Tensor:
+        if not self.training:
+            return self.infer([volume], out_size)
         self._check_volume(volume)
         cost = self.dres0(volume)
         cost = self.dres1(cost) + cost
         stages = [cost]
         for i in range(self.num_hourglasses):
             stages.append(getattr(self, f"dres{i + 2}")(stages[-1]))
-        if not self.training:
-            logits = getattr(self, f"classif{self.num_hourglasses}")(stages[-1])
-            return regress_disparity_tiled(logits, self.max_disp, out_size, self.max_tile_elements)
         # training regresses through the same separable (matmul) interpolation in one band per image:
         # identical maths to F.interpolate, and its backward is 3-4x faster on CPU
         one_band = 2**62

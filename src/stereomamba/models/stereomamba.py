@@ -125,9 +125,6 @@ class StereoMamba(nn.Module):
         out = self.fusion([torch.cat([fl, fr], dim=0) for fl, fr in zip(back_l, back_r)])
         return out[:b], out[b:]
 
-    def _head_eval(self, holder: list[torch.Tensor], out_size: tuple[int, int]) -> torch.Tensor:
-        return _head_eval_impl(self.head, holder, out_size)
-
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
         from .aggregation import build_gwc_volume
 
@@ -143,7 +140,7 @@ class StereoMamba(nn.Module):
         holder = [build_gwc_volume(final_left, final_right, self.levels, self.config.num_groups)]
         del final_left, final_right
         out_size = (left_p.shape[-2], left_p.shape[-1])
-        out = self.head(holder.pop(), out_size) if self.training else self._head_eval(holder, out_size)
+        out = self.head(holder.pop(), out_size) if self.training else self.head.infer(holder, out_size)
         if isinstance(out, torch.Tensor):
             return out[:, :h, :w]
         return [o[:, :h, :w] for o in out]
@@ -151,26 +148,6 @@ class StereoMamba(nn.Module):
 
 # above this many pixels per image an inference pass runs the backbone on one view at a time
 BATCH_VIEWS_MAX_PIXELS = 512 * 512
-
-
-def _head_eval_impl(head: nn.Module, holder: list[torch.Tensor], out_size: tuple[int, int]) -> torch.Tensor:
-    """The head's eval computation (dres0 -> dres1 + residual -> hourglasses -> last classifier ->
-    tiled regression), keeping only the current stage alive. The volume arrives in a list that
-    is emptied at once, so no frame holds it after dres0: at 1024x1280 the paper model's volume
-    is 0.75 GB and each hourglass output 0.5 GB. Same operations as ``GwcAggregation.forward``
-    in eval mode, so the result is identical (the parity tests run through this path)."""
-    from .aggregation import regress_disparity_tiled
-
-    volume = holder.pop()
-    head._check_volume(volume)
-    cost = head.dres0(volume)
-    del volume
-    cost = head.dres1(cost) + cost
-    for i in range(head.num_hourglasses):
-        cost = getattr(head, f"dres{i + 2}")(cost)
-    logits = getattr(head, f"classif{head.num_hourglasses}")(cost)
-    del cost
-    return regress_disparity_tiled(logits, head.max_disp, out_size, head.max_tile_elements)
 
 
 def _validate(cfg: ModelConfig) -> None:
