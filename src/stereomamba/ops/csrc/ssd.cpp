@@ -149,21 +149,26 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
   const int64_t n_seg = (s.L + kSegment - 1) / kSegment;
   // task = (head block, batch, group): each task owns one slice of the partial B/C gradients
   at::parallel_for(0, blocks * s.b * s.g, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> seg((kSegment + 1) * PN), gH(PN);
+    std::vector<T> seg((kSegment + 1) * PN), gH_all(per_block * PN);
+    std::vector<double> gA_all(per_block);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t blk = task / (s.b * s.g), bb = (task / s.g) % s.b, gg = task % s.g;
       const int64_t h0 = gg * per_group + blk * per_block;
       const int64_t h1 = std::min(h0 + per_block, (gg + 1) * per_group);
       T* gBp = pgB + blk * s.b * s.L * s.g * s.N;
       T* gCp = pgC + blk * s.b * s.L * s.g * s.N;
-      for (int64_t hh = h0; hh < h1; ++hh) {
-        const T Ah = pA[hh];
-        // segments in reverse; seg[k] is the state before local step k (seg[0] = the forward's checkpoint)
-        const T* ckpt_head = pck + (bb * s.h + hh) * n_seg * PN;
-        std::fill(gH.begin(), gH.end(), T(0));
-        double gA_acc = 0.0;
-        for (int64_t sg = n_seg - 1; sg >= 0; --sg) {
-          const int64_t t0 = sg * kSegment, t1 = std::min(s.L, t0 + kSegment);
+      std::fill(gH_all.begin(), gH_all.end(), T(0));
+      std::fill(gA_all.begin(), gA_all.end(), 0.0);
+      // segments in reverse, every head of the block through one segment before the next so the
+      // segment's B/C rows are reused from cache; seg[k] is the state before local step k
+      // (seg[0] = the forward's checkpoint)
+      for (int64_t sg = n_seg - 1; sg >= 0; --sg) {
+        const int64_t t0 = sg * kSegment, t1 = std::min(s.L, t0 + kSegment);
+        for (int64_t hh = h0; hh < h1; ++hh) {
+          const T Ah = pA[hh];
+          const T* ckpt_head = pck + (bb * s.h + hh) * n_seg * PN;
+          T* gH = gH_all.data() + (hh - h0) * PN;  // dL/dh carried backwards, per head
+          double& gA_acc = gA_all[hh - h0];
           std::copy(ckpt_head + sg * PN, ckpt_head + (sg + 1) * PN, seg.begin());
           for (int64_t t = t0; t < t1; ++t) {
             const int64_t tok = bb * s.L + t, k = t - t0;
@@ -183,7 +188,7 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
             T sum_w = T(0), sum_xb = T(0);
             for (int64_t p = 0; p < s.P; ++p) {
               const T gyp = gyt[p], xp = xt[p];
-              T* gHp = gH.data() + p * s.N;
+              T* gHp = gH + p * s.N;
               const T* Hp = Ht + p * s.N;
               const T* Hq = Hprev + p * s.N;
               T gxp = T(0), w = T(0);
@@ -205,8 +210,8 @@ void backward_impl(const torch::Tensor& x, const torch::Tensor& dt, const torch:
             gA_acc += double(sum_w * d);
           }
         }
-        pgA[bb * s.h + hh] = T(gA_acc);
       }
+      for (int64_t hh = h0; hh < h1; ++hh) pgA[bb * s.h + hh] = T(gA_all[hh - h0]);
     }
   });
 }
