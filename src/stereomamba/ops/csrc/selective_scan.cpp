@@ -4,8 +4,8 @@
 //
 // Layouts (all contiguous): u, delta, y: (b, d, L); A: (d, N); B, C: (b, g, L, N) so that one
 // token's N values are adjacent. Channel c belongs to group c / (d / g).
-// The backward recomputes a channel's states into a per-thread (L, N) buffer instead of
-// saving them in the forward, so the autograd graph holds only the inputs.
+// The backward recomputes a channel's states and decays into per-thread (L, N) buffers instead
+// of saving them in the forward, so the autograd graph holds only the inputs.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -30,7 +30,7 @@ Dims dims_of(const torch::Tensor& u, const torch::Tensor& A, const torch::Tensor
 
 template <typename T>
 void scan_channel_forward(const T* u, const T* delta, const T* A, const T* B, const T* C, T* y, T* states,
-                          int64_t L, int64_t N, T* h, bool reset) {
+                          T* decays, int64_t L, int64_t N, T* h, bool reset) {
   if (reset) {
     for (int64_t n = 0; n < N; ++n) h[n] = T(0);
   }
@@ -40,6 +40,20 @@ void scan_channel_forward(const T* u, const T* delta, const T* A, const T* B, co
     const T* Bt = B + t * N;
     const T* Ct = C + t * N;
     T acc = T(0);
+    if (states) {
+      // the backward's recompute: keep h_t and exp(delta_t A) for the reverse pass
+      T* st = states + t * N;
+      T* dc = decays + t * N;
+#pragma omp simd
+      for (int64_t n = 0; n < N; ++n) {
+        const T a = std::exp(dt * A[n]);
+        const T hn = a * h[n] + du * Bt[n];
+        h[n] = hn;
+        st[n] = hn;
+        dc[n] = a;
+      }
+      continue;
+    }
 #pragma omp simd reduction(+ : acc)
     for (int64_t n = 0; n < N; ++n) {
       const T hn = std::exp(dt * A[n]) * h[n] + du * Bt[n];
@@ -47,9 +61,6 @@ void scan_channel_forward(const T* u, const T* delta, const T* A, const T* B, co
       acc += Ct[n] * hn;
     }
     if (y) y[t] = acc;
-    if (states) {
-      for (int64_t n = 0; n < N; ++n) states[t * N + n] = h[n];
-    }
   }
 }
 
@@ -72,7 +83,7 @@ void forward_impl(const torch::Tensor& u, const torch::Tensor& delta, const torc
         const int64_t bb = ch / s.d, dd = ch % s.d, gg = dd / s.per_group();
         const int64_t bc = ((bb * s.g + gg) * s.L + t0) * s.N;
         const int64_t off = ch * s.L + t0;
-        scan_channel_forward<T>(pu + off, pd + off, pA + dd * s.N, pB + bc, pC + bc, py + off, nullptr, len, s.N,
+        scan_channel_forward<T>(pu + off, pd + off, pA + dd * s.N, pB + bc, pC + bc, py + off, nullptr, nullptr, len, s.N,
                                 h.data() + (ch - begin) * s.N, false);
       }
     }
@@ -92,7 +103,7 @@ void backward_impl(const torch::Tensor& u, const torch::Tensor& delta, const tor
   const int64_t per_block = (per_group + blocks - 1) / blocks;
   // task = (channel block, batch, group): each task owns its slice of the partial B/C gradients
   at::parallel_for(0, blocks * s.b * s.g, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> states(s.L * s.N), h(s.N), gh(s.N);
+    std::vector<T> states(s.L * s.N), decays(s.L * s.N), h(s.N), gh(s.N);
     std::vector<double> gA_acc(s.N);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t blk = task / (s.b * s.g), bb = (task / s.g) % s.b, gg = task % s.g;
@@ -105,7 +116,8 @@ void backward_impl(const torch::Tensor& u, const torch::Tensor& delta, const tor
       for (int64_t dd = c0; dd < c1; ++dd) {
         const int64_t ch = bb * s.d + dd;
         const T *up = pu + ch * s.L, *dp = pd + ch * s.L, *gp = pg + ch * s.L, *Ap = pA + dd * s.N;
-        scan_channel_forward<T>(up, dp, Ap, Bp, Cp, nullptr, states.data(), s.L, s.N, h.data(), true);
+        scan_channel_forward<T>(up, dp, Ap, Bp, Cp, nullptr, states.data(), decays.data(), s.L, s.N, h.data(),
+                                true);
         for (int64_t n = 0; n < s.N; ++n) {
           gh[n] = T(0);
           gA_acc[n] = 0.0;
@@ -115,13 +127,14 @@ void backward_impl(const torch::Tensor& u, const torch::Tensor& delta, const tor
           const T* Bt = Bp + t * s.N;
           const T* Ct = Cp + t * s.N;
           const T* ht = states.data() + t * s.N;
+          const T* at = decays.data() + t * s.N;
           T* gBt = gBp + t * s.N;
           T* gCt = gCp + t * s.N;
           T sum_b = T(0), sum_w = T(0);
           const T dtu = dt * ut;
 #pragma omp simd reduction(+ : sum_b, sum_w)
           for (int64_t n = 0; n < s.N; ++n) {
-            const T a = std::exp(dt * Ap[n]);
+            const T a = at[n];
             const T ghn = gh[n] + g * Ct[n];  // dL/dh_t
             const T hprev = t > 0 ? ht[n - s.N] : T(0);
             gCt[n] += g * ht[n];
