@@ -93,10 +93,14 @@ def scan_core_torch(
     """u, delta (b, d, L); A (d, N); B, C (b, g, N, L), all one floating dtype -> y (b, d, L)."""
     b, d, length = u.shape
     n = A.shape[1]
+    tracing = torch.jit.is_tracing()
+    if tracing:
+        # an exported graph unrolls every Python loop: 64-token chunks keep it small
+        chunk = 64
     block = max(chunk, (_BLOCK_ELEMENTS // max(1, b * d * n)) // chunk * chunk)
 
     def step(state, blocks, stat):
-        if u.device.type == "cpu" and STEPWISE_ON_CPU:
+        if u.device.type == "cpu" and STEPWISE_ON_CPU and not tracing:
             return _scan_block_stepwise(state, blocks, stat)
         return _scan_block(state, blocks, stat, chunk)
 
