@@ -364,7 +364,8 @@ def load_stereomis_ini(path: str | Path) -> StereoCalibration:
     ``[StereoRight]`` also has ``R_0..R_8``, ``T_0..T_2`` (and ``res_x res_y``). Returns the raw
     (unrectified) calibration; rectify with :func:`stereomamba.geometry.rectify.stereo_rectify`."""
     p = Path(path)
-    parser = configparser.ConfigParser()
+    # no interpolation: a '%' in a value is a character, not a reference to another key
+    parser = configparser.ConfigParser(interpolation=None)
     try:
         parser.read_string(p.read_text())
     except (OSError, UnicodeDecodeError, configparser.Error) as e:
@@ -375,11 +376,14 @@ def load_stereomis_ini(path: str | Path) -> StereoCalibration:
 
     def get(section: str, key: str) -> float:
         try:
-            return float(parser[section][key])
+            value = float(parser[section][key])
         except KeyError:
             raise CalibrationError(f"{p}: [{section}] has no '{key}'") from None
         except ValueError:
             raise CalibrationError(f"{p}: [{section}] {key} = {parser[section][key]!r} is not a number") from None
+        if not np.isfinite(value):
+            raise CalibrationError(f"{p}: [{section}] {key} = {value} is not finite")
+        return value
 
     def camera(section: str) -> tuple[np.ndarray, np.ndarray]:
         K = np.array([[get(section, "fc_x"), 0, get(section, "cc_x")], [0, get(section, "fc_y"), get(section, "cc_y")],
