@@ -25,12 +25,12 @@ optim:
   grad_clip: 1.0
 schedule:
   name: onecycle
-  max_steps: 1200
+  max_steps: 4000
   pct_start: 0.05
 train:
   seed: 0
   log_every: 10
-  val_every: 100
-  save_every: 100
+  val_every: 250
+  save_every: 250
   keep_checkpoints: 2
-  time_budget_s: 5400
+  time_budget_s: 4800

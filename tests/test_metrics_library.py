@@ -72,7 +72,7 @@ def test_depth_from_disparity_and_mae_by_hand():
     np.testing.assert_allclose(depth, [[500.0, 0.0, 0.0, 250.0]])
     assert depth_from_disparity(np.array([[10.0]]), 1000.0, 5.0, doffs=10.0)[0, 0] == pytest.approx(250.0)
     assert depth_mae(np.array([[1.0, 5.0]]), np.array([[2.0, 1.0]]), np.array([[True, True]])) == 2.5
-    with pytest.raises(ValueError, match="positive focal"):
+    with pytest.raises(ValueError, match="must be positive"):
         depth_from_disparity(np.ones((1, 1)), 0.0, 1.0)
 
 

@@ -307,7 +307,8 @@ def apply_overrides(cfg: T, overrides: list[str] | dict[str, Any]) -> T:
     return from_dict(type(cfg), data)
 
 
-def load_yaml(path: str | Path, cls: type[T] = ExperimentConfig) -> T:  # type: ignore[assignment]
+def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """The top-level mapping of a YAML file, with a clear error for a missing file, bad YAML or a non-mapping."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
@@ -315,6 +316,14 @@ def load_yaml(path: str | Path, cls: type[T] = ExperimentConfig) -> T:  # type: 
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_yaml(path: str | Path, cls: type[T] = ExperimentConfig) -> T:  # type: ignore[assignment]
+    path = Path(path)
+    data = read_yaml_mapping(path)
     try:
         return from_dict(cls, data)
     except ConfigError as e:

@@ -14,22 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import torch.nn as nn
-import yaml
 
-from ..config import ConfigError, ExperimentConfig, from_dict, parse_override, to_dict
+from ..config import ConfigError, ExperimentConfig, from_dict, parse_override, read_yaml_mapping, to_dict
 from ..registry import build_from_config, get_entry
-
-
-def _read_yaml_mapping(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({e})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
-    return data
 
 
 def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
@@ -75,7 +62,7 @@ def resolve_experiment(data: dict[str, Any], overrides: list[str] | None = None)
 def load_experiment(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
     path = Path(path)
     try:
-        return resolve_experiment(_read_yaml_mapping(path), overrides)
+        return resolve_experiment(read_yaml_mapping(path), overrides)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
 

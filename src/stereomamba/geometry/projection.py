@@ -11,10 +11,12 @@ if TYPE_CHECKING:
     from .calibration import StereoCalibration
 
 
-def disparity_to_depth(disp: np.ndarray, fx: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
+def disparity_to_depth(disp: np.ndarray, fx: float, baseline: float, doffs: float = 0.0,
+                       dtype: type = np.float32) -> np.ndarray:
     """``depth = fx * baseline / (disp + doffs)``; 0 where the disparity is invalid (<= 0, non-finite).
 
-    Units: those of ``baseline`` (mm for SCARED and Middlebury).
+    Units: those of ``baseline`` (mm for SCARED and Middlebury). The metrics ask for ``np.float64`` so
+    that a depth MAE is not rounded; outputs written to disk stay float32.
     """
     d = np.asarray(disp, dtype=np.float64)
     if fx <= 0 or baseline <= 0:
@@ -23,7 +25,7 @@ def disparity_to_depth(disp: np.ndarray, fx: float, baseline: float, doffs: floa
     ok = np.isfinite(d) & (d > 0) & (denom > 0)
     depth = np.zeros(d.shape, dtype=np.float64)
     depth[ok] = fx * baseline / denom[ok]
-    return depth.astype(np.float32)
+    return depth.astype(dtype, copy=False)
 
 
 def disparity_to_points(disp: np.ndarray, calib: StereoCalibration | None = None, *, Q: np.ndarray | None = None,

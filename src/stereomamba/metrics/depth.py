@@ -10,18 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry.projection import disparity_to_depth
+
 
 def depth_from_disparity(disp: np.ndarray, fx: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
-    """Depth map (0 where there is no positive disparity)."""
-    if fx <= 0 or baseline <= 0:
-        raise ValueError(f"depth needs a positive focal length and baseline, got fx={fx}, baseline={baseline}")
-    disp = np.asarray(disp, dtype=np.float64)
-    denom = disp + doffs
-    with np.errstate(invalid="ignore"):
-        positive = np.isfinite(denom) & (disp > 0) & (denom > 0)
-    depth = np.zeros_like(denom)
-    depth[positive] = fx * baseline / denom[positive]
-    return depth
+    """Depth map in float64 (0 where there is no positive disparity); the geometry module does the maths."""
+    return disparity_to_depth(disp, fx, baseline, doffs, dtype=np.float64)
 
 
 def depth_mae(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray) -> float:
