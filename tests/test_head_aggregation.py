@@ -178,3 +178,29 @@ def test_tiled_regression_never_softmaxes_more_than_its_budget(monkeypatch: pyte
     sizes.clear()
     regress_disparity(logits, 48, (64, 64))
     assert sizes == [48 * 64 * 64]  # the plain path holds everything at once
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_batch_one_cpu_convolutions_match_float64(transposed):
+    # the batch-1 CPU path appends a zero sample (to stay on oneDNN); it must not change any value
+    from stereomamba.models.aggregation import Conv3d, ConvTranspose3d, _pads_to_batch_two
+
+    torch.manual_seed(0)
+    conv = (ConvTranspose3d(16, 8, 3, stride=2, padding=1, output_padding=1, bias=False) if transposed
+            else Conv3d(8, 16, 3, stride=2, padding=1, bias=False))
+    x = torch.randn(1, conv.in_channels, 6, 16, 20, requires_grad=True)
+    assert _pads_to_batch_two(x, conv.kernel_size)
+    y = conv(x)
+    gx, gw = torch.autograd.grad((y * torch.linspace(-1, 1, y.numel()).view_as(y)).sum(), [x, conv.weight])
+
+    x64, w64 = x.detach().double().requires_grad_(), conv.weight.detach().double().requires_grad_()
+    fn = F.conv_transpose3d if transposed else F.conv3d
+    kwargs = {"output_padding": 1} if transposed else {}
+    y64 = fn(x64, w64, stride=2, padding=1, **kwargs)
+    gx64, gw64 = torch.autograd.grad((y64 * torch.linspace(-1, 1, y64.numel(), dtype=torch.float64).view_as(y64)).sum(),
+                                     [x64, w64])
+    assert y.shape == y64.shape
+    torch.testing.assert_close(y.double(), y64, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(gx.double(), gx64, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(gw.double(), gw64, atol=1e-4, rtol=1e-5)
+    assert not _pads_to_batch_two(x.double(), conv.kernel_size) and not _pads_to_batch_two(x, (1, 1, 1))

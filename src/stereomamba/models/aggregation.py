@@ -72,13 +72,57 @@ def build_concat_volume(left: torch.Tensor, right: torch.Tensor, levels: int) ->
 
 
 # ---------------------------------------------------------------------------------------------
+# 3D convolutions that stay on oneDNN at batch 1 on CPU
+
+# PyTorch's CPU heuristic sends a float32 3x3x3 convolution to oneDNN only when the batch is > 1 or
+# N*C*D*H exceeds this; below it the native slow_conv3d runs, 3-4x slower forward+backward than
+# oneDNN on *twice* the data (measured on the tiny model's volumes, 2026-12-15). Such a batch-1 call
+# is therefore run with a zero sample appended and the first output kept: exact (the extra sample
+# neither reads nor writes the real one, and contributes zero weight gradient), and much faster.
+_NATIVE_CONV3D_MAX_ELEMENTS = 20480
+
+
+def _pads_to_batch_two(x: torch.Tensor, kernel_size: Sequence[int]) -> bool:
+    # checked first: an exported or compiled graph must not carry the CPU workaround (nor guard on the batch)
+    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
+        return False
+    if x.device.type != "cpu" or x.dtype != torch.float32 or x.ndim != 5 or x.shape[0] != 1:
+        return False
+    if math.prod(kernel_size) == 1:  # 1x1x1 convolutions are fastest native
+        return False
+    return x.shape[1] * x.shape[2] * x.shape[3] <= _NATIVE_CONV3D_MAX_ELEMENTS
+
+
+def _zero_padded_batch(x: torch.Tensor) -> torch.Tensor:
+    return torch.cat([x, x.new_zeros(x.shape)])
+
+
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` (same parameters and keys) that avoids PyTorch's slow batch-1 CPU path."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _pads_to_batch_two(x, self.kernel_size):
+            return super().forward(_zero_padded_batch(x))[:1]
+        return super().forward(x)
+
+
+class ConvTranspose3d(nn.ConvTranspose3d):
+    """``nn.ConvTranspose3d`` (same parameters and keys) that avoids the slow batch-1 CPU path."""
+
+    def forward(self, x: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
+        if output_size is None and _pads_to_batch_two(x, self.kernel_size):
+            return super().forward(_zero_padded_batch(x))[:1]
+        return super().forward(x, output_size)
+
+
+# ---------------------------------------------------------------------------------------------
 # building blocks (official nesting: Sequential(conv, bn) so keys read "<name>.0.weight")
 
 
 def convbn3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
              padding: int = 1) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False),
+        Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False),
         nn.BatchNorm3d(out_channels),
     )
 
@@ -86,7 +130,7 @@ def convbn3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: 
 def deconvbn3d(in_channels: int, out_channels: int) -> nn.Sequential:
     """Stride-2 transposed conv that exactly doubles each (even) size, + BN."""
     return nn.Sequential(
-        nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
+        ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
         nn.BatchNorm3d(out_channels),
     )
 
@@ -115,7 +159,7 @@ class Hourglass(nn.Module):
 
 def classifier(channels: int) -> nn.Sequential:
     return nn.Sequential(convbn3d(channels, channels), nn.ReLU(inplace=True),
-                         nn.Conv3d(channels, 1, 3, padding=1, bias=False))
+                         Conv3d(channels, 1, 3, padding=1, bias=False))
 
 
 def init_gwc_weights(module: nn.Module) -> None:

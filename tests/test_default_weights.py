@@ -1,0 +1,78 @@
+"""The bundled default weights and `stereomamba demo` (issue 8)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import stereomamba as sm
+from stereomamba.checkpoint import read_config
+from stereomamba.cli.main import main
+from stereomamba.data.io import read_pfm
+from stereomamba.models.pretrained import DEFAULT_WEIGHTS_DIR
+
+WEIGHTS = DEFAULT_WEIGHTS_DIR / "weights.safetensors"
+
+
+def test_bundled_files_are_complete_and_small():
+    assert WEIGHTS.is_file(), f"bundled weights missing: {WEIGHTS}"
+    assert WEIGHTS.stat().st_size <= 20 * 2**20
+    cfg, _ = read_config(DEFAULT_WEIGHTS_DIR)
+    assert cfg.architecture == "stereomamba"
+    log = (DEFAULT_WEIGHTS_DIR / "training_log.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in log if line.strip()]
+    assert any("loss" in r for r in records) and any(k.startswith("val") for r in records for k in r)
+
+
+def test_create_model_default_pretrained_loads_the_bundled_tensors():
+    model = sm.create_model("default", pretrained=True)
+    stored = load_file(str(WEIGHTS))
+    state = model.state_dict()
+    assert set(stored) == set(state)
+    for name, tensor in stored.items():
+        assert torch.equal(state[name], tensor), name
+    assert "default" in sm.list_models()
+
+
+def test_default_without_pretrained_is_a_fresh_model_of_the_same_shape():
+    fresh = sm.create_model("default")
+    trained = sm.create_model("default", pretrained=True)
+    assert sum(p.numel() for p in fresh.parameters()) == sum(p.numel() for p in trained.parameters())
+    differs = any(not torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), trained.state_dict().values()))
+    assert differs
+
+
+def test_entries_without_bundled_weights_say_so():
+    with pytest.raises(Exception, match="(?i)weights"):
+        sm.create_model("stereomamba-base", pretrained=True)
+
+
+def test_demo_writes_outputs_and_beats_a_constant_guess(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--size", "128x256", "--seed", "7"]) == 0
+    text = capsys.readouterr().out
+    assert "EPE" in text and "Bad3" in text and " ms " in text
+    summary = json.loads((out / "demo_metrics.json").read_text())
+    for path in summary["files"].values():
+        assert (tmp_path / "demo" / path.split("/")[-1]).stat().st_size > 0, path
+    import cv2
+
+    from stereomamba.data.synthetic import make_pair
+
+    pred = read_pfm(out / "demo_disp.pfm")
+    max_disp = float(read_config(DEFAULT_WEIGHTS_DIR)[0].max_disp)
+    pair = make_pair(128, 256, seed=7, max_disp=0.75 * max_disp)
+    assert pred.shape == pair.disparity.shape
+    # the metrics printed are those of the written file against the exact ground truth
+    epe = float(np.abs(pred - pair.disparity)[pair.disparity > 0].mean())
+    assert epe == pytest.approx(summary["all_pixels"]["epe"], abs=1e-3)
+    # a trained model must do far better than predicting the mean disparity everywhere
+    constant = float(np.abs(pair.disparity.mean() - pair.disparity)[pair.disparity > 0].mean())
+    assert epe < 0.5 * constant
+    assert cv2.imread(str(out / "demo_error.png")) is not None
+    ply_header = (out / "demo.ply").read_bytes()[:200]
+    assert ply_header.startswith(b"ply")
