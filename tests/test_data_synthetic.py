@@ -99,3 +99,19 @@ def test_distribution_is_a_parameter():
     assert abs(np.median(inv) - 2 / (1 + 1 / 100)) < 0.2
     with pytest.raises(ValueError, match="distribution"):
         SyntheticStereo(32, 32, 2, distribution="gaussian")
+
+
+def test_curved_layer_inverse_mapping_is_finite_and_exact_where_monotone():
+    # a paraboloid whose x-slope reaches 1 far outside its extent: Newton must neither diverge there
+    # nor lose accuracy where x - d(x) is monotone
+    from stereomamba.data.synthetic import Layer
+
+    layer = Layer(c=30.0, a=0.0, b=0.0, q=20.0, x0=100.0, y0=50.0, r=80.0, shape="all")
+    y = np.full(4001, 50.0)
+    xr = np.linspace(-2000.0, 2000.0, 4001)
+    x = layer.surface_x(xr, y)
+    assert np.isfinite(x).all()
+    # k = q / r^2: the slope 2 k (x - x0) stays below 0.5 for |x - x0| < 80
+    inside = np.abs(x - layer.x0) < 80
+    assert inside.sum() > 50
+    np.testing.assert_allclose(x[inside] - layer.disparity(x[inside], y[inside]), xr[inside], atol=1e-6)

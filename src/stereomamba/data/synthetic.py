@@ -184,13 +184,15 @@ class Layer:
     def surface_x(self, xr: np.ndarray, y: np.ndarray) -> np.ndarray:
         """The left x of the surface point seen at right pixel ``xr`` (solves x - d(x, y) = xr)."""
         dy = y - self.y0
-        # exact for the plane; Newton refines the paraboloid (g' >= 1 - MAX_SLOPE_X keeps it stable)
+        # exact for the plane; Newton refines the paraboloid. Over the layer's extent g' >= 1 - MAX_SLOPE_X;
+        # far outside it g' can reach 0, so the derivative is floored there: an iterate never diverges
+        # (to inf/NaN), and points whose solution lies outside the layer stay outside it
         x = (xr + self.c - self.a * self.x0 + self.b * dy) / (1.0 - self.a)
         if self.q:
             k = self.q / (self.r * self.r)
             for _ in range(4):
                 g = x - self.disparity(x, y) - xr
-                x = x - g / (1.0 - self.a - 2.0 * k * (x - self.x0))
+                x = x - g / np.maximum(1.0 - self.a - 2.0 * k * (x - self.x0), 1.0 - MAX_SLOPE_X)
         return x
 
     def covers(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
