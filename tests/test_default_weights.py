@@ -83,3 +83,16 @@ def test_demo_writes_outputs_and_beats_a_constant_guess(tmp_path, capsys):
     assert cv2.imread(str(out / "demo_error.png")) is not None
     ply_header = (out / "demo.ply").read_bytes()[:200]
     assert ply_header.startswith(b"ply")
+
+
+def test_inference_with_an_untrained_entry_warns_and_bundled_or_weightless_ones_do_not(recwarn):
+    import warnings
+
+    from stereomamba.inference.predictor import load_model_for_inference
+
+    with pytest.warns(UserWarning, match="no bundled weights"):
+        load_model_for_inference("stereomamba-tiny")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_model_for_inference("default")
+        load_model_for_inference("sgbm")

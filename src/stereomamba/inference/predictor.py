@@ -9,6 +9,7 @@ pads and crops back), so any H x W goes in.
 
 from __future__ import annotations
 
+import warnings
 from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,10 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
             model = load_model_for_inference(weights=entry.pretrained_dir, max_disp=max_disp, overrides=overrides)
         else:
             model = create_model(str(model_name), **changes)
+            if any(True for _ in model.parameters()):
+                # legitimate for benchmarks (speed does not depend on the values), never silent
+                warnings.warn(f"model {model_name!r} has no bundled weights: running randomly initialised "
+                              "weights (give --weights DIR for trained ones, or --model default)", stacklevel=2)
     return model.eval()
 
 
