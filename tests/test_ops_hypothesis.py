@@ -17,6 +17,7 @@ from unittest import mock
 
 import pytest
 import torch
+import torch.nn.functional as F
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -41,7 +42,8 @@ def _log_uniform(gen: torch.Generator, shape, lo: float, hi: float) -> torch.Ten
     return torch.exp(math.log(lo) + torch.rand(shape, generator=gen, dtype=torch.float64) * math.log(hi / lo))
 
 
-def _close(got: torch.Tensor, want: torch.Tensor, bound: float, what: str, floor: float = 0.0) -> None:
+def _close(got: torch.Tensor, want: torch.Tensor, bound: float, what: str,
+           floor: float | torch.Tensor = 0.0) -> None:
     got, want = got.detach().double(), want.detach()
     assert torch.isfinite(got).all(), f"{what}: non-finite values"
     if not want.numel():
@@ -50,6 +52,20 @@ def _close(got: torch.Tensor, want: torch.Tensor, bound: float, what: str, floor
     err = (got - want).abs()
     ok = err <= bound * (want.abs() + scale) + floor
     assert bool(ok.all()), f"{what}: max error {float(err.max()):.3g} exceeds {bound} relative (scale {scale:.3g})"
+
+
+def _term_magnitude(loop, tensors: dict, signed: tuple[str, ...]) -> torch.Tensor:
+    """Each output's sum of |terms|: the same recurrence on |inputs| (decays and steps are positive).
+
+    A float32 sum is accurate relative to this, not to its possibly cancelled value (hypothesis found
+    an L = 1 output of 0.0073 made of 64 terms of order 0.1). z's gate multiplies afterwards.
+    """
+    mags = {k: (v.detach().abs() if k in signed else v.detach()) for k, v in tensors.items() if k != "z"}
+    with torch.no_grad():
+        magnitude = loop(**mags)
+    if "z" in tensors:
+        magnitude = magnitude * F.silu(tensors["z"].detach()).abs()
+    return magnitude
 
 
 def _close_grads(names, got, want) -> None:
@@ -136,7 +152,8 @@ def test_selective_scan_float32_dangerous_range(backend, monkeypatch, case):
     ref = selective_scan_loop(**ref_in)
     want = torch.autograd.grad(ref, list(ref_in.values()), grad)
     assert out.dtype == torch.float32
-    _close(out, ref.detach(), F32_BOUND, "output")
+    rounding = F32_BOUND * _term_magnitude(selective_scan_loop, ref_in, ("u", "B", "C", "D"))
+    _close(out, ref.detach(), F32_BOUND, "output", floor=rounding)
     _close_grads(list(f32_in), got, want)
 
 
@@ -155,7 +172,8 @@ def test_ssd_float32_dangerous_range(backend, monkeypatch, case):
     ref = ssd_loop(**ref_in)
     want = torch.autograd.grad(ref, list(ref_in.values()), grad)
     assert out.dtype == torch.float32
-    _close(out, ref.detach(), F32_BOUND, "output")
+    rounding = F32_BOUND * _term_magnitude(ssd_loop, ref_in, ("x", "B", "C", "D"))
+    _close(out, ref.detach(), F32_BOUND, "output", floor=rounding)
     _close_grads(list(f32_in), got, want)
 
 
