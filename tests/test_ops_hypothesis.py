@@ -26,9 +26,12 @@ from stereomamba import ops
 from stereomamba.ops import selective_scan_torch, ssd_torch
 
 BACKENDS = backend_variants()
-# STEREOMAMBA_HYPOTHESIS_EXAMPLES raises the example count for a thorough run
+# STEREOMAMBA_HYPOTHESIS_EXAMPLES raises the example count for a thorough run; the default suite draws
+# the same examples every time (a CI result must not depend on luck), STEREOMAMBA_HYPOTHESIS_RANDOM=1
+# explores new ones
 SETTINGS = settings(
     max_examples=int(os.environ.get("STEREOMAMBA_HYPOTHESIS_EXAMPLES", "20")),
+    derandomize=not os.environ.get("STEREOMAMBA_HYPOTHESIS_RANDOM"),
     deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 # relative bound on outputs and gradients (float32 compute against a float64 loop)
 F32_BOUND = 1e-4
