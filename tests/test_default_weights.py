@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,7 +52,7 @@ def test_entries_without_bundled_weights_say_so():
         sm.create_model("stereomamba-base", pretrained=True)
 
 
-def test_demo_writes_outputs_and_beats_a_constant_guess(tmp_path, capsys):
+def test_demo_writes_outputs_and_beats_the_untrained_network(tmp_path, capsys):
     # exactly the README's first command (default size and seed), into a temporary folder
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out)]) == 0
@@ -59,7 +60,7 @@ def test_demo_writes_outputs_and_beats_a_constant_guess(tmp_path, capsys):
     assert "EPE" in text and "Bad3" in text and " ms " in text
     summary = json.loads((out / "demo_metrics.json").read_text())
     for path in summary["files"].values():
-        assert (tmp_path / "demo" / path.split("/")[-1]).stat().st_size > 0, path
+        assert Path(path).stat().st_size > 0, path
     import cv2
 
     from stereomamba.data.synthetic import make_pair
@@ -85,7 +86,7 @@ def test_demo_writes_outputs_and_beats_a_constant_guess(tmp_path, capsys):
     assert ply_header.startswith(b"ply")
 
 
-def test_inference_with_an_untrained_entry_warns_and_bundled_or_weightless_ones_do_not(recwarn):
+def test_inference_with_an_untrained_entry_warns_and_bundled_or_weightless_ones_do_not():
     import warnings
 
     from stereomamba.inference.predictor import load_model_for_inference
