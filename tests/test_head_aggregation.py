@@ -180,27 +180,82 @@ def test_tiled_regression_never_softmaxes_more_than_its_budget(monkeypatch: pyte
     assert sizes == [48 * 64 * 64]  # the plain path holds everything at once
 
 
+def _float64_conv_reference(conv, x, transposed: bool):
+    """Output and gradients of the same convolution in float64 through PyTorch's plain functional."""
+    x64 = x.detach().double().requires_grad_()
+    w64 = conv.weight.detach().double().requires_grad_()
+    b64 = None if conv.bias is None else conv.bias.detach().double().requires_grad_()
+    if transposed:
+        y64 = F.conv_transpose3d(x64, w64, b64, stride=conv.stride, padding=conv.padding,
+                                 output_padding=conv.output_padding)
+    else:
+        y64 = F.conv3d(x64, w64, b64, stride=conv.stride, padding=conv.padding)
+    probe = torch.linspace(-1, 1, y64.numel(), dtype=torch.float64).view_as(y64)
+    leaves = [x64, w64] + ([b64] if b64 is not None else [])
+    return y64, torch.autograd.grad((y64 * probe).sum(), leaves)
+
+
+def _assert_conv_matches_float64(conv, x, transposed: bool = False):
+    y = conv(x)
+    probe = torch.linspace(-1, 1, y.numel()).view_as(y)
+    leaves = [x, conv.weight] + ([conv.bias] if conv.bias is not None else [])
+    grads = torch.autograd.grad((y * probe).sum(), leaves)
+    y64, grads64 = _float64_conv_reference(conv, x, transposed)
+    assert y.shape == y64.shape
+    torch.testing.assert_close(y.double(), y64, atol=1e-5, rtol=1e-5)
+    for g, g64 in zip(grads, grads64):
+        torch.testing.assert_close(g.double(), g64, atol=1e-4, rtol=1e-5)
+
+
 @pytest.mark.parametrize("transposed", [False, True])
 def test_batch_one_cpu_convolutions_match_float64(transposed):
     # the batch-1 CPU path appends a zero sample (to stay on oneDNN); it must not change any value
-    from stereomamba.models.aggregation import Conv3d, ConvTranspose3d, _pads_to_batch_two
+    from stereomamba.models.aggregation import Conv3d, ConvTranspose3d, _pads_to_batch_two, conv3d_route
 
     torch.manual_seed(0)
     conv = (ConvTranspose3d(16, 8, 3, stride=2, padding=1, output_padding=1, bias=False) if transposed
-            else Conv3d(8, 16, 3, stride=2, padding=1, bias=False))
+            else Conv3d(16, 32, 3, stride=2, padding=1, bias=False))
     x = torch.randn(1, conv.in_channels, 6, 16, 20, requires_grad=True)
     assert _pads_to_batch_two(x, conv.kernel_size)
-    y = conv(x)
-    gx, gw = torch.autograd.grad((y * torch.linspace(-1, 1, y.numel()).view_as(y)).sum(), [x, conv.weight])
-
-    x64, w64 = x.detach().double().requires_grad_(), conv.weight.detach().double().requires_grad_()
-    fn = F.conv_transpose3d if transposed else F.conv3d
-    kwargs = {"output_padding": 1} if transposed else {}
-    y64 = fn(x64, w64, stride=2, padding=1, **kwargs)
-    gx64, gw64 = torch.autograd.grad((y64 * torch.linspace(-1, 1, y64.numel(), dtype=torch.float64).view_as(y64)).sum(),
-                                     [x64, w64])
-    assert y.shape == y64.shape
-    torch.testing.assert_close(y.double(), y64, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(gx.double(), gx64, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(gw.double(), gw64, atol=1e-4, rtol=1e-5)
+    if not transposed:
+        assert conv3d_route(conv, x) == "pad"
+    _assert_conv_matches_float64(conv, x, transposed)
     assert not _pads_to_batch_two(x.double(), conv.kernel_size) and not _pads_to_batch_two(x, (1, 1, 1))
+
+
+@pytest.mark.parametrize(("batch", "kernel", "stride", "padding", "bias"), [
+    (1, 3, 1, 1, False),              # the tiny model's full-resolution layers
+    (1, 3, 2, 1, False),              # its stride-2 entry to the hourglass
+    (2, 3, 1, 1, True),               # a training batch, with bias
+    (1, (3, 1, 5), (2, 1, 2), (0, 0, 2), True),  # uneven kernel, stride and padding
+    (3, (5, 3, 3), 1, (2, 1, 1), False),
+])
+def test_depth_folded_convolution_matches_float64(batch, kernel, stride, padding, bias):
+    # below 16 input channels a CPU Conv3d runs as one 2D convolution over depth-stacked slices
+    from stereomamba.models.aggregation import Conv3d, conv3d_route
+
+    torch.manual_seed(1)
+    conv = Conv3d(8, 5, kernel, stride=stride, padding=padding, bias=bias)
+    x = torch.randn(batch, 8, 7, 12, 10, requires_grad=True)
+    assert conv3d_route(conv, x) == "fold"
+    _assert_conv_matches_float64(conv, x)
+
+
+def test_depth_fold_is_used_only_where_it_is_faster(monkeypatch):
+    from stereomamba.models.aggregation import Conv3d, conv3d_route
+
+    small = Conv3d(8, 8, 3, padding=1)
+    wide = Conv3d(16, 16, 3, padding=1)
+    large_eval_input = torch.randn(2, 8, 48, 32, 64)  # oneDNN 3D already runs here, faster forward
+    with torch.no_grad():
+        small.weight.requires_grad_(False)
+        assert conv3d_route(small, large_eval_input) == "native"
+        assert conv3d_route(small, torch.randn(1, 8, 16, 64, 128)) == "fold"  # slow_conv3d otherwise
+    small.weight.requires_grad_(True)
+    assert conv3d_route(small, large_eval_input) == "fold"  # training: oneDNN's 3D backward is slow
+    assert conv3d_route(small, large_eval_input.double()) == "native"
+    assert conv3d_route(wide, torch.randn(2, 16, 8, 16, 16)) == "native"
+    assert conv3d_route(Conv3d(8, 8, 3, padding=1, dilation=2), torch.randn(2, 8, 8, 16, 16)) == "native"
+    assert conv3d_route(Conv3d(8, 8, 1), torch.randn(2, 8, 8, 16, 16)) == "native"
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)  # graphs carry no CPU workaround
+    assert conv3d_route(small, torch.randn(1, 8, 16, 64, 128)) == "native"

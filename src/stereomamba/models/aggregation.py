@@ -72,7 +72,7 @@ def build_concat_volume(left: torch.Tensor, right: torch.Tensor, levels: int) ->
 
 
 # ---------------------------------------------------------------------------------------------
-# 3D convolutions that stay on oneDNN at batch 1 on CPU
+# 3D convolutions that avoid PyTorch's slow CPU paths
 
 # PyTorch's CPU heuristic sends a float32 3x3x3 convolution to oneDNN only when the batch is > 1 or
 # N*C*D*H exceeds this; below it the native slow_conv3d runs, 3-4x slower forward+backward than
@@ -81,11 +81,23 @@ def build_concat_volume(left: torch.Tensor, right: torch.Tensor, levels: int) ->
 # neither reads nor writes the real one, and contributes zero weight gradient), and much faster.
 _NATIVE_CONV3D_MAX_ELEMENTS = 20480
 
+# Below this many input channels a 3D convolution is instead run as one 2D convolution over the
+# depth slices, the kd depth taps stacked as channels (kd*C of them, channels-last). oneDNN
+# vectorises over channels, and 8 of them fill half an AVX-512 register: on the tiny model's
+# full-resolution volumes (8 channels, 16x64x128) the folded form is 3-4x faster forward+backward
+# than oneDNN 3D on a zero-padded batch (2026-12-16, Xeon 2.0 GHz, 2 threads). Where oneDNN 3D
+# already runs (large eval volumes) it is faster forward only, so the fold is used there for
+# training alone.
+_FOLD_MAX_IN_CHANNELS = 16
 
-def _pads_to_batch_two(x: torch.Tensor, kernel_size: Sequence[int]) -> bool:
-    # checked first: an exported or compiled graph must not carry the CPU workaround (nor guard on the batch)
-    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
-        return False
+
+def _is_graph_capture() -> bool:
+    # an exported or compiled graph must not carry the CPU workarounds (nor guard on the batch)
+    return torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling()
+
+
+def _native_would_be_slow(x: torch.Tensor, kernel_size: Sequence[int]) -> bool:
+    """True for a batch-1 CPU float32 input that PyTorch would give to slow_conv3d."""
     if x.device.type != "cpu" or x.dtype != torch.float32 or x.ndim != 5 or x.shape[0] != 1:
         return False
     if math.prod(kernel_size) == 1:  # 1x1x1 convolutions are fastest native
@@ -93,15 +105,63 @@ def _pads_to_batch_two(x: torch.Tensor, kernel_size: Sequence[int]) -> bool:
     return x.shape[1] * x.shape[2] * x.shape[3] <= _NATIVE_CONV3D_MAX_ELEMENTS
 
 
+def _pads_to_batch_two(x: torch.Tensor, kernel_size: Sequence[int]) -> bool:
+    return not _is_graph_capture() and _native_would_be_slow(x, kernel_size)
+
+
 def _zero_padded_batch(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, x.new_zeros(x.shape)])
 
 
+def _folds_to_conv2d(conv: nn.Conv3d, x: torch.Tensor) -> bool:
+    if _is_graph_capture() or x.device.type != "cpu" or x.dtype != torch.float32 or x.ndim != 5:
+        return False
+    if (conv.in_channels >= _FOLD_MAX_IN_CHANNELS or conv.groups != 1 or conv.padding_mode != "zeros"
+            or isinstance(conv.padding, str) or tuple(conv.dilation) != (1, 1, 1)
+            or math.prod(conv.kernel_size) == 1):
+        return False
+    training = torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad)
+    return training or _native_would_be_slow(x, conv.kernel_size)
+
+
+def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                     stride: Sequence[int], padding: Sequence[int]) -> torch.Tensor:
+    """``F.conv3d`` (groups 1, dilation 1, zero padding) computed as one ``F.conv2d``.
+
+    Output depth slice ``o`` reads input slices ``o*sd - pd + k`` for the kd taps ``k``; those
+    slices are concatenated along channels (tap-major, matching ``weight`` permuted to (O, kd, C, kh, kw))
+    and the depth is folded into the batch. The result is returned as a channels-last-3d view,
+    which BatchNorm3d and the next convolution read without a copy.
+    """
+    b, c, d, h, w = x.shape
+    out_channels, _, kd, kh, kw = weight.shape
+    sd, pd = int(stride[0]), int(padding[0])
+    d_out = (d + 2 * pd - kd) // sd + 1
+    # channels-last depth slices; the taps are concatenated along channels (one copy), and the
+    # (b * d_out, h, w, kd * c) result is viewed as channels-last NCHW planes
+    slices = F.pad(x.permute(0, 2, 3, 4, 1), (0, 0, 0, 0, 0, 0, pd, pd))
+    stacked = torch.cat([slices[:, k: k + sd * (d_out - 1) + 1: sd] for k in range(kd)], dim=-1)
+    planes = stacked.reshape(b * d_out, h, w, kd * c).permute(0, 3, 1, 2)
+    planar_weight = weight.permute(0, 2, 1, 3, 4).reshape(out_channels, kd * c, kh, kw)
+    y = F.conv2d(planes, planar_weight, bias, stride=tuple(stride[1:]), padding=tuple(padding[1:]))
+    return y.view(b, d_out, out_channels, y.shape[-2], y.shape[-1]).transpose(1, 2)
+
+
+def conv3d_route(conv: nn.Conv3d, x: torch.Tensor) -> str:
+    """How :class:`Conv3d` computes ``conv(x)``: ``"fold"``, ``"pad"`` or ``"native"``."""
+    if _folds_to_conv2d(conv, x):
+        return "fold"
+    return "pad" if _pads_to_batch_two(x, conv.kernel_size) else "native"
+
+
 class Conv3d(nn.Conv3d):
-    """``nn.Conv3d`` (same parameters and keys) that avoids PyTorch's slow batch-1 CPU path."""
+    """``nn.Conv3d`` (same parameters and keys) that avoids PyTorch's slow CPU paths."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _pads_to_batch_two(x, self.kernel_size):
+        route = conv3d_route(self, x)
+        if route == "fold":
+            return conv3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding)  # type: ignore[arg-type]
+        if route == "pad":
             return super().forward(_zero_padded_batch(x))[:1]
         return super().forward(x)
 
