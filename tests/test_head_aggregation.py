@@ -3,6 +3,8 @@ the head's layout against the official ``disparity_head`` keys."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -162,6 +164,9 @@ def test_regression_under_bf16_autocast_runs_in_float32() -> None:
 
 
 def test_tiled_regression_never_softmaxes_more_than_its_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    from stereomamba.models import aggregation
+
+    monkeypatch.setattr(aggregation, "_fused_regression_available", lambda logits: False)  # the PyTorch bands
     sizes: list[int] = []
     real_softmax = torch.softmax
 
@@ -205,6 +210,76 @@ def _assert_conv_matches_float64(conv, x, transposed: bool = False):
     torch.testing.assert_close(y.double(), y64, atol=1e-5, rtol=1e-5)
     for g, g64 in zip(grads, grads64):
         torch.testing.assert_close(g.double(), g64, atol=1e-4, rtol=1e-5)
+
+
+def _require_cpp_kernel() -> None:
+    from stereomamba.ops import cpp_kernel
+
+    built, message = cpp_kernel.status()
+    if not built:
+        pytest.skip(message)
+
+
+@pytest.mark.parametrize(("batch", "levels", "max_disp", "size_in", "size_out"), [
+    (2, 12, 48, (9, 11), (36, 44)),   # the usual 1/4 -> 1 upsampling
+    (1, 7, 30, (5, 6), (17, 23)),     # sizes that are no multiple of anything
+    (1, 16, 16, (4, 4), (4, 4)),      # no interpolation at all
+    (3, 10, 5, (6, 4), (3, 8)),       # fewer output levels than logits (D is downsampled)
+])
+def test_fused_regression_matches_plain_in_float64(batch, levels, max_disp, size_in, size_out) -> None:
+    # the C++ soft-argmin (CPU) recomputes the D-level volume row by row; values and gradients
+    # must be the plain F.interpolate + softmax + expectation ones
+    from stereomamba.models import aggregation
+
+    _require_cpp_kernel()
+    torch.manual_seed(3)
+    logits = (torch.randn(batch, 1, levels, *size_in, dtype=torch.float64) * 4).requires_grad_()
+    assert aggregation._fused_regression_available(logits)
+    plain = regress_disparity(logits, max_disp, size_out)
+    fused = regress_disparity_tiled(logits, max_disp, size_out, max_tile_elements=levels * size_out[1] * 2)
+    probe = torch.randn_like(plain)
+    (g_plain,) = torch.autograd.grad((plain * probe).sum(), logits)
+    (g_fused,) = torch.autograd.grad((fused * probe).sum(), logits)
+    torch.testing.assert_close(fused, plain, rtol=0, atol=1e-10)
+    torch.testing.assert_close(g_fused, g_plain, rtol=0, atol=1e-10)
+
+
+def test_fused_regression_survives_extreme_logits() -> None:
+    # logit gaps of 1e4 underflow exp unless the per-pixel maximum is the interpolated one
+    from stereomamba.models import aggregation
+
+    _require_cpp_kernel()
+    logits = torch.zeros(1, 1, 8, 2, 2)
+    logits[0, 0, 3] = 1e4
+    logits[0, 0, 4] = -1e4
+    logits.requires_grad_()
+    assert aggregation._fused_regression_available(logits)
+    fused = regress_disparity_tiled(logits, 32, (4, 4))
+    (grad,) = torch.autograd.grad(fused.sum(), logits)
+    plain = regress_disparity(logits.detach().double(), 32, (4, 4))
+    assert torch.isfinite(fused).all() and torch.isfinite(grad).all()
+    torch.testing.assert_close(fused.double(), plain, rtol=0, atol=1e-4)
+
+
+def test_fused_regression_bands_hold_only_the_coarse_levels(monkeypatch: pytest.MonkeyPatch) -> None:
+    from stereomamba.models import aggregation
+    from stereomamba.ops import cpp_kernel
+
+    _require_cpp_kernel()
+    shapes: list[tuple[int, ...]] = []
+    real = cpp_kernel.soft_argmin_cpp
+
+    def spy(band, *args):  # type: ignore[no-untyped-def]
+        shapes.append(tuple(band.shape))
+        return real(band, *args)
+
+    monkeypatch.setattr(cpp_kernel, "soft_argmin_cpp", spy)
+    logits = torch.randn(1, 1, 12, 16, 16)
+    budget = 12 * 64 * 5  # five output rows of the 12 coarse levels x 64 columns
+    tiled = regress_disparity_tiled(logits, 48, (64, 64), max_tile_elements=budget)
+    assert all(math.prod(shape) <= budget for shape in shapes) and len(shapes) == 13
+    monkeypatch.setattr(aggregation, "_fused_regression_available", lambda logits: False)
+    torch.testing.assert_close(tiled, regress_disparity_tiled(logits, 48, (64, 64)), rtol=0, atol=1e-4)
 
 
 @pytest.mark.parametrize("transposed", [False, True])

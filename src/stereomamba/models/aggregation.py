@@ -267,11 +267,12 @@ def _precise(logits: torch.Tensor) -> torch.Tensor:
     return logits.float() if logits.dtype in (torch.float16, torch.bfloat16) else logits
 
 
-def linear_interp_matrix(n_in: int, n_out: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """(n_out, n_in) matrix of 1-D linear interpolation with PyTorch's align_corners=False rule.
+def linear_interp_taps(n_in: int, n_out: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """1-D linear interpolation with PyTorch's align_corners=False rule, as (lower, upper, frac).
 
-    Source coordinate ``(i + 0.5) * n_in / n_out - 0.5``, clamped at 0; the upper neighbour is
-    clamped at the last sample. Trilinear interpolation is the product of three such matrices.
+    Output sample ``i`` is ``(1 - frac[i]) * src[lower[i]] + frac[i] * src[upper[i]]``. Source
+    coordinate ``(i + 0.5) * n_in / n_out - 0.5``, clamped at 0; the upper neighbour is clamped at
+    the last sample. Indices are int64, ``frac`` float64.
     """
     scale = n_in / n_out
     dst = torch.arange(n_out, dtype=torch.float64)
@@ -279,11 +280,34 @@ def linear_interp_matrix(n_in: int, n_out: int, dtype: torch.dtype, device: torc
     lower = src.floor().long().clamp(max=n_in - 1)
     upper = (lower + 1).clamp(max=n_in - 1)
     frac = (src - lower.double()).clamp(0.0, 1.0)
+    return lower, upper, frac
+
+
+def linear_interp_matrix(n_in: int, n_out: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(n_out, n_in) matrix of :func:`linear_interp_taps`; trilinear interpolation is the product of three."""
+    lower, upper, frac = linear_interp_taps(n_in, n_out)
     matrix = torch.zeros(n_out, n_in, dtype=torch.float64)
     rows = torch.arange(n_out)
     matrix.index_put_((rows, lower), 1.0 - frac, accumulate=True)
     matrix.index_put_((rows, upper), frac, accumulate=True)
     return matrix.to(dtype=dtype, device=device)
+
+
+def _fused_regression_available(logits: torch.Tensor) -> bool:
+    """The C++ soft-argmin runs for CPU float32/float64 outside graph capture, when it is built."""
+    if _is_graph_capture() or logits.device.type != "cpu" or logits.dtype not in (torch.float32, torch.float64):
+        return False
+    from stereomamba.ops import cpp_kernel
+
+    return cpp_kernel.status()[0]
+
+
+def _soft_argmin_fused(band: torch.Tensor, d_in: int, max_disp: int) -> torch.Tensor:
+    """(b, d, rows, W) logits interpolated in H and W -> (b, rows, W), the D axis done in C++."""
+    from stereomamba.ops import cpp_kernel
+
+    lower, upper, frac = linear_interp_taps(d_in, max_disp)
+    return cpp_kernel.soft_argmin_cpp(band, lower, upper, (1.0 - frac).to(band.dtype), frac.to(band.dtype))
 
 
 def regress_disparity_tiled(logits: torch.Tensor, max_disp: int, out_size: Sequence[int],
@@ -310,13 +334,19 @@ def _regress_tiled(logits: torch.Tensor, max_disp: int, h_out: int, w_out: int,
     levels = torch.arange(max_disp, dtype=dt, device=dev).view(max_disp, 1)
     # the whole batch goes through each band together: no Python loop over the batch, so an
     # exported (traced) graph keeps a dynamic batch dimension
-    rows_per_tile = max(1, max_tile_elements // (b * max_disp * w_out))
+    # the fused kernel never holds the D levels, so its bands are only bounded by the d levels
+    fused = _fused_regression_available(logits)
+    held_levels = d_in if fused else max_disp
+    rows_per_tile = max(1, max_tile_elements // (b * held_levels * w_out))
     cost = logits[:, 0]  # (b, d, h, w)
     bands = []
     for y0 in range(0, h_out, rows_per_tile):
         y1 = min(h_out, y0 + rows_per_tile)
         band = torch.matmul(mat_h[y0:y1], cost)  # (b, d, rows, w)
         band = torch.matmul(band, mat_w.t())  # (b, d, rows, W)
+        if fused:
+            bands.append(_soft_argmin_fused(band, d_in, max_disp))
+            continue
         band = torch.matmul(mat_d, band.flatten(2))  # (b, D, rows * W)
         prob = torch.softmax(band, dim=1)
         bands.append((prob * levels).sum(dim=1).unflatten(1, (y1 - y0, w_out)))

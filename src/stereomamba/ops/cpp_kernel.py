@@ -1,7 +1,8 @@
-"""Our own fused C++ scan kernels (Mamba-1 selective scan, Mamba-2 SSD) for CPU tensors.
+"""Our own fused C++ kernels for CPU tensors: the scans (Mamba-1 selective scan, Mamba-2 SSD) and
+the soft-argmin disparity regression.
 
 Built on first use with ``torch.utils.cpp_extension.load`` from ``csrc/*.cpp`` (our source,
-two translation units compiled in parallel by ninja) and cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
+three translation units compiled in parallel by ninja) and cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
 first process on a machine pays the ~30 s compile. Where no compiler (or ninja) is available
 the build fails, :func:`status` says why in one line, and the pure-PyTorch backend is used.
 """
@@ -18,7 +19,7 @@ from types import ModuleType
 
 import torch
 
-_SOURCES = [Path(__file__).with_name("csrc") / name for name in ("selective_scan.cpp", "ssd.cpp")]
+_SOURCES = [Path(__file__).with_name("csrc") / name for name in ("selective_scan.cpp", "ssd.cpp", "soft_argmin.cpp")]
 # -ffast-math lets gcc vectorise exp (glibc libmvec); the state stays in the input precision
 _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 
@@ -105,3 +106,31 @@ def ssd_core_cpp(x: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Te
     if x.device.type != "cpu":
         raise RuntimeError(f"the C++ SSD kernel needs CPU tensors, got {x.device}")
     return _SsdCpp.apply(x, dt, A, B, C)
+
+
+class _SoftArgminCpp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, U, lower, upper, w_lower, w_upper):  # type: ignore[override]
+        module, _ = _build()
+        assert module is not None
+        U = U.contiguous()
+        ctx.save_for_backward(U, lower, upper, w_lower, w_upper)
+        return module.soft_argmin_forward(U, lower, upper, w_lower, w_upper)
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        module, _ = _build()
+        assert module is not None
+        U, lower, upper, w_lower, w_upper = ctx.saved_tensors
+        return module.soft_argmin_backward(U, lower, upper, w_lower, w_upper, grad.contiguous()), None, None, None, None
+
+
+def soft_argmin_cpp(U: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, w_lower: torch.Tensor,
+                    w_upper: torch.Tensor) -> torch.Tensor:
+    """U (b, d, R, W) -> (b, R, W): ``sum_k k softmax_k(w_lower[k] U[lower[k]] + w_upper[k] U[upper[k]])``.
+
+    The volume of D = len(lower) levels is never stored: forward and backward recompute it row by row.
+    """
+    if U.device.type != "cpu":
+        raise RuntimeError(f"the C++ soft-argmin kernel needs CPU tensors, got {U.device}")
+    return _SoftArgminCpp.apply(U, lower, upper, w_lower, w_upper)

@@ -182,9 +182,11 @@ std::vector<torch::Tensor> scan_backward(torch::Tensor u, torch::Tensor delta, t
 }  // namespace
 
 void register_ssd(pybind11::module& m);  // csrc/ssd.cpp
+void register_soft_argmin(pybind11::module& m);  // csrc/soft_argmin.cpp
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   register_ssd(m);
+  register_soft_argmin(m);
   m.def("forward", &scan_forward, "selective scan forward (CPU)");
   m.def("backward", &scan_backward, "selective scan backward (CPU)");
 }
