@@ -28,7 +28,7 @@ optim:
   grad_clip: 1.0
 schedule:
   name: onecycle
-  max_steps: 3600
+  max_steps: 2700
   pct_start: 0.05
 train:
   seed: 2
@@ -37,4 +37,4 @@ train:
   val_every: 300
   save_every: 300
   keep_checkpoints: 2
-  time_budget_s: 4200
+  time_budget_s: 4600

@@ -48,6 +48,14 @@ def _build() -> tuple[ModuleType | None, str]:
     return module, f"C++ kernel built ({module.__name__})"
 
 
+def _loaded_module() -> ModuleType:
+    """The built extension, for the autograd functions (only reached once :func:`status` said it is built)."""
+    module, message = _build()
+    if module is None:
+        raise RuntimeError(message)
+    return module
+
+
 def status() -> tuple[bool, str]:
     if os.environ.get("STEREOMAMBA_NO_CPP", "") not in ("", "0"):
         return False, "C++ kernel disabled by STEREOMAMBA_NO_CPP"
@@ -58,8 +66,7 @@ def status() -> tuple[bool, str]:
 class _SelectiveScanCpp(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, delta, A, B, C):  # type: ignore[override]
-        module, _ = _build()
-        assert module is not None
+        module = _loaded_module()
         u, delta, A = u.contiguous(), delta.contiguous(), A.contiguous()
         Bt, Ct = B.transpose(-1, -2).contiguous(), C.transpose(-1, -2).contiguous()
         ctx.save_for_backward(u, delta, A, Bt, Ct)
@@ -67,8 +74,7 @@ class _SelectiveScanCpp(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_y):  # type: ignore[override]
-        module, _ = _build()
-        assert module is not None
+        module = _loaded_module()
         u, delta, A, Bt, Ct = ctx.saved_tensors
         gu, gdelta, gA, gBt, gCt = module.backward(u, delta, A, Bt, Ct, grad_y.contiguous())
         return gu, gdelta, gA, gBt.transpose(-1, -2), gCt.transpose(-1, -2)
@@ -84,8 +90,7 @@ def scan_core_cpp(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torc
 class _SsdCpp(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, dt, A, B, C):  # type: ignore[override]
-        module, _ = _build()
-        assert module is not None
+        module = _loaded_module()
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         needs_grad = any(ctx.needs_input_grad)
         y, checkpoints = module.ssd_forward(x, dt, A, B, C, needs_grad)
@@ -95,8 +100,7 @@ class _SsdCpp(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_y):  # type: ignore[override]
-        module, _ = _build()
-        assert module is not None
+        module = _loaded_module()
         x, dt, A, B, C, checkpoints = ctx.saved_tensors
         return tuple(module.ssd_backward(x, dt, A, B, C, grad_y.contiguous(), checkpoints))
 
@@ -111,16 +115,14 @@ def ssd_core_cpp(x: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Te
 class _SoftArgminCpp(torch.autograd.Function):
     @staticmethod
     def forward(ctx, U, lower, upper, w_lower, w_upper):  # type: ignore[override]
-        module, _ = _build()
-        assert module is not None
+        module = _loaded_module()
         U = U.contiguous()
         ctx.save_for_backward(U, lower, upper, w_lower, w_upper)
         return module.soft_argmin_forward(U, lower, upper, w_lower, w_upper)
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
-        module, _ = _build()
-        assert module is not None
+        module = _loaded_module()
         U, lower, upper, w_lower, w_upper = ctx.saved_tensors
         return module.soft_argmin_backward(U, lower, upper, w_lower, w_upper, grad.contiguous()), None, None, None, None
 
