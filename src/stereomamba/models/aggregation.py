@@ -15,7 +15,7 @@ fused C++ kernel that recomputes the levels instead of storing them, in training
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn as nn
@@ -131,8 +131,8 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
 
     Output depth slice ``o`` reads input slices ``o*sd - pd + k`` for the kd taps ``k``; those
     slices are concatenated along channels (tap-major, matching ``weight`` permuted to (O, kd, C, kh, kw))
-    and the depth is folded into the batch. The result is returned as a channels-last-3d view,
-    which BatchNorm3d and the next convolution read without a copy.
+    and the depth is folded into the batch. The result is returned as a channels-last-3d view
+    of the 2D output (no copy back to the contiguous layout).
     """
     b, c, d, h, w = x.shape
     out_channels, _, kd, kh, kw = weight.shape
@@ -303,14 +303,6 @@ def _fused_regression_available(logits: torch.Tensor) -> bool:
     return cpp_kernel.status()[0]
 
 
-def _soft_argmin_fused(band: torch.Tensor, d_in: int, max_disp: int) -> torch.Tensor:
-    """(b, d, rows, W) logits interpolated in H and W -> (b, rows, W), the D axis done in C++."""
-    from stereomamba.ops import cpp_kernel
-
-    lower, upper, frac = linear_interp_taps(d_in, max_disp)
-    return cpp_kernel.soft_argmin_cpp(band, lower, upper, (1.0 - frac).to(band.dtype), frac.to(band.dtype))
-
-
 def regress_disparity_tiled(logits: torch.Tensor, max_disp: int, out_size: Sequence[int],
                             max_tile_elements: int = DEFAULT_TILE_ELEMENTS) -> torch.Tensor:
     """Same result as :func:`regress_disparity`, holding at most ``max_tile_elements`` of the volume.
@@ -329,29 +321,50 @@ def _regress_tiled(logits: torch.Tensor, max_disp: int, h_out: int, w_out: int,
                    max_tile_elements: int) -> torch.Tensor:
     b, _, d_in, h_in, w_in = logits.shape
     dt, dev = logits.dtype, logits.device
-    mat_d = linear_interp_matrix(d_in, max_disp, dt, dev)  # (D, d)
     mat_h = linear_interp_matrix(h_in, h_out, dt, dev)  # (H, h)
     mat_w = linear_interp_matrix(w_in, w_out, dt, dev)  # (W, w)
-    levels = torch.arange(max_disp, dtype=dt, device=dev).view(max_disp, 1)
+    fused = _fused_regression_available(logits)
+    along_disparity = _fused_along_disparity(d_in, max_disp, dt) if fused else _bands_along_disparity(d_in, max_disp, dt, dev)
+    # the fused kernel never holds the D levels, so its bands are bounded by the d coarse levels;
     # the whole batch goes through each band together: no Python loop over the batch, so an
     # exported (traced) graph keeps a dynamic batch dimension
-    # the fused kernel never holds the D levels, so its bands are only bounded by the d levels
-    fused = _fused_regression_available(logits)
-    held_levels = d_in if fused else max_disp
-    rows_per_tile = max(1, max_tile_elements // (b * held_levels * w_out))
+    rows_per_tile = max(1, max_tile_elements // (b * (d_in if fused else max_disp) * w_out))
     cost = logits[:, 0]  # (b, d, h, w)
     bands = []
     for y0 in range(0, h_out, rows_per_tile):
         y1 = min(h_out, y0 + rows_per_tile)
         band = torch.matmul(mat_h[y0:y1], cost)  # (b, d, rows, w)
         band = torch.matmul(band, mat_w.t())  # (b, d, rows, W)
-        if fused:
-            bands.append(_soft_argmin_fused(band, d_in, max_disp))
-            continue
-        band = torch.matmul(mat_d, band.flatten(2))  # (b, D, rows * W)
-        prob = torch.softmax(band, dim=1)
-        bands.append((prob * levels).sum(dim=1).unflatten(1, (y1 - y0, w_out)))
+        bands.append(along_disparity(band, y1 - y0, w_out))
     return torch.cat(bands, dim=1) if len(bands) > 1 else bands[0]
+
+
+RegressBand = Callable[[torch.Tensor, int, int], torch.Tensor]
+
+
+def _bands_along_disparity(d_in: int, max_disp: int, dt: torch.dtype, dev: torch.device) -> RegressBand:
+    """PyTorch form: (b, d, rows, W) -> interpolate to D levels (a matrix product), softmax, expectation."""
+    mat_d = linear_interp_matrix(d_in, max_disp, dt, dev)  # (D, d)
+    levels = torch.arange(max_disp, dtype=dt, device=dev).view(max_disp, 1)
+
+    def regress(band: torch.Tensor, rows: int, width: int) -> torch.Tensor:
+        prob = torch.softmax(torch.matmul(mat_d, band.flatten(2)), dim=1)  # (b, D, rows * W)
+        return (prob * levels).sum(dim=1).unflatten(1, (rows, width))
+
+    return regress
+
+
+def _fused_along_disparity(d_in: int, max_disp: int, dt: torch.dtype) -> RegressBand:
+    """C++ form (CPU): the same maths per pixel, the D levels recomputed, never stored."""
+    from stereomamba.ops import cpp_kernel
+
+    lower, upper, frac = linear_interp_taps(d_in, max_disp)
+    w_lower, w_upper = (1.0 - frac).to(dt), frac.to(dt)
+
+    def regress(band: torch.Tensor, rows: int, width: int) -> torch.Tensor:
+        return cpp_kernel.soft_argmin_cpp(band, lower, upper, w_lower, w_upper)
+
+    return regress
 
 
 # ---------------------------------------------------------------------------------------------
