@@ -117,21 +117,24 @@ class _SoftArgminCpp(torch.autograd.Function):
     def forward(ctx, U, lower, upper, w_lower, w_upper):  # type: ignore[override]
         module = _loaded_module()
         U = U.contiguous()
-        ctx.save_for_backward(U, lower, upper, w_lower, w_upper)
-        return module.soft_argmin_forward(U, lower, upper, w_lower, w_upper)
+        out, softmax_max, softmax_sum = module.soft_argmin_forward(U, lower, upper, w_lower, w_upper)
+        # the per-pixel softmax max and sum spare the backward two passes over the levels
+        ctx.save_for_backward(U, lower, upper, w_lower, w_upper, out, softmax_max, softmax_sum)
+        return out
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         module = _loaded_module()
-        U, lower, upper, w_lower, w_upper = ctx.saved_tensors
-        return module.soft_argmin_backward(U, lower, upper, w_lower, w_upper, grad.contiguous()), None, None, None, None
+        grad_U = module.soft_argmin_backward(*ctx.saved_tensors, grad.contiguous())
+        return grad_U, None, None, None, None
 
 
 def soft_argmin_cpp(U: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, w_lower: torch.Tensor,
                     w_upper: torch.Tensor) -> torch.Tensor:
     """U (b, d, R, W) -> (b, R, W): ``sum_k k softmax_k(w_lower[k] U[lower[k]] + w_upper[k] U[upper[k]])``.
 
-    The volume of D = len(lower) levels is never stored: forward and backward recompute it row by row.
+    The volume of D = len(lower) levels is never stored: forward and backward recompute it row by row
+    (the backward from the forward's per-pixel softmax max and sum, so in one pass).
     """
     if U.device.type != "cpu":
         raise RuntimeError(f"the C++ soft-argmin kernel needs CPU tensors, got {U.device}")
