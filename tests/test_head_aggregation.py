@@ -334,3 +334,21 @@ def test_depth_fold_is_used_only_where_it_is_faster(monkeypatch):
     assert conv3d_route(Conv3d(8, 8, 1), torch.randn(2, 8, 8, 16, 16)) == "native"
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)  # graphs carry no CPU workaround
     assert conv3d_route(small, torch.randn(1, 8, 16, 64, 128)) == "native"
+
+
+def test_fused_regression_kernel_rejects_malformed_inputs() -> None:
+    from stereomamba.ops import cpp_kernel
+
+    _require_cpp_kernel()
+    U = torch.randn(1, 4, 3, 5)
+    lower, upper = torch.tensor([0, 1, 2]), torch.tensor([1, 2, 3])
+    w = torch.full((3,), 0.5)
+    assert cpp_kernel.soft_argmin_cpp(U, lower, upper, w, w).shape == (1, 3, 5)
+    with pytest.raises(RuntimeError, match="contiguous \\(b, d, R, W\\)"):
+        cpp_kernel.soft_argmin_cpp(U[0], lower, upper, w, w)
+    with pytest.raises(RuntimeError, match="tap out of range"):
+        cpp_kernel.soft_argmin_cpp(U, lower, torch.tensor([1, 2, 4]), w, w)
+    with pytest.raises(RuntimeError, match="weights must be"):
+        cpp_kernel.soft_argmin_cpp(U, lower, upper, w.double(), w)
+    with pytest.raises(RuntimeError, match="differ in length"):
+        cpp_kernel.soft_argmin_cpp(U, lower, upper, w[:2], w[:2])
