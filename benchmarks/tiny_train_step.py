@@ -26,9 +26,16 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--release-memory", action="store_true",
+                        help="let malloc return freed blocks to the OS (the default before 2026-12-16), "
+                             "to measure what stereomamba.runtime.retain_freed_memory saves")
     parser.add_argument("--split", action="store_true",
                         help="also time the features (backbone, fusion, cross branch) and the 3D head apart")
     args = parser.parse_args()
+    if not args.release_memory:
+        from stereomamba.runtime import retain_freed_memory
+
+        retain_freed_memory()
     torch.set_num_threads(args.threads)
     h, w = (int(v) for v in args.size.split("x"))
     torch.manual_seed(0)

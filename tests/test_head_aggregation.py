@@ -282,37 +282,84 @@ def test_fused_regression_bands_hold_only_the_coarse_levels(monkeypatch: pytest.
     torch.testing.assert_close(tiled, regress_disparity_tiled(logits, 48, (64, 64)), rtol=0, atol=1e-4)
 
 
-@pytest.mark.parametrize("transposed", [False, True])
-def test_batch_one_cpu_convolutions_match_float64(transposed):
-    # the batch-1 CPU path appends a zero sample (to stay on oneDNN); it must not change any value
-    from stereomamba.models.aggregation import Conv3d, ConvTranspose3d, _pads_to_batch_two, conv3d_route
+@pytest.mark.parametrize(("kernel", "stride", "padding", "output_padding", "bias", "route"), [
+    (3, 2, 1, 1, False, "fold"),                    # the hourglass upsampling: two depth phases
+    (4, 2, 1, 0, True, "fold"),                     # even kernel, two taps per phase
+    (3, 1, 1, 0, False, "fold"),                    # stride 1: one phase of three taps
+    ((3, 3, 3), (3, 2, 2), (1, 1, 1), (2, 1, 1), True, "fold"),  # three phases, one tap each
+    (3, 2, 1, 0, False, "pad"),                     # odd output depth: no whole phases
+])
+def test_batch_one_transposed_convolutions_match_float64(kernel, stride, padding, output_padding, bias, route):
+    # a batch-1 CPU transposed convolution PyTorch would give to slow_conv3d runs one 2D transposed
+    # convolution per depth phase, or on a zero-padded batch of two where the phases do not tile
+    from stereomamba.models.aggregation import ConvTranspose3d, conv_transpose3d_route
 
     torch.manual_seed(0)
-    conv = (ConvTranspose3d(16, 8, 3, stride=2, padding=1, output_padding=1, bias=False) if transposed
-            else Conv3d(16, 32, 3, stride=2, padding=1, bias=False))
-    x = torch.randn(1, conv.in_channels, 6, 16, 20, requires_grad=True)
-    assert _pads_to_batch_two(x, conv.kernel_size)
-    if not transposed:
-        assert conv3d_route(conv, x) == "pad"
-    _assert_conv_matches_float64(conv, x, transposed)
-    assert not _pads_to_batch_two(x.double(), conv.kernel_size) and not _pads_to_batch_two(x, (1, 1, 1))
+    conv = ConvTranspose3d(16, 8, kernel, stride=stride, padding=padding, output_padding=output_padding, bias=bias)
+    x = torch.randn(1, 16, 5, 6, 7, requires_grad=True)
+    assert conv_transpose3d_route(conv, x) == route
+    _assert_conv_matches_float64(conv, x, transposed=True)
+    assert conv_transpose3d_route(conv, x.double()) == "native"
+    assert conv_transpose3d_route(conv, torch.randn(2, 16, 5, 6, 7)) == "native"
 
 
 @pytest.mark.parametrize(("batch", "kernel", "stride", "padding", "bias"), [
     (1, 3, 1, 1, False),              # the tiny model's full-resolution layers
     (1, 3, 2, 1, False),              # its stride-2 entry to the hourglass
-    (2, 3, 1, 1, True),               # a training batch, with bias
+    (2, 3, 1, 1, True),               # a batch, with bias
     (1, (3, 1, 5), (2, 1, 2), (0, 0, 2), True),  # uneven kernel, stride and padding
     (3, (5, 3, 3), 1, (2, 1, 1), False),
+    (1, 3, (3, 1, 1), (3, 1, 1), False),  # padding wider than the kernel: whole slices of zeros
+    (2, 1, 1, 0, False),              # 1x1x1: a matrix product on the channels-last view
 ])
-def test_depth_folded_convolution_matches_float64(batch, kernel, stride, padding, bias):
-    # below 16 input channels a CPU Conv3d runs as one 2D convolution over depth-stacked slices
-    from stereomamba.models.aggregation import Conv3d, conv3d_route
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_depth_folded_convolution_matches_float64(batch, kernel, stride, padding, bias, channels_last):
+    # a 3D convolution as one 2D convolution over depth-stacked slices (exact for any batch)
+    from stereomamba.models.aggregation import Conv3d, conv3d_as_conv2d
+
+    class Folded(Conv3d):
+        def forward(self, x):  # type: ignore[no-untyped-def]
+            return conv3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding)
 
     torch.manual_seed(1)
-    conv = Conv3d(8, 5, kernel, stride=stride, padding=padding, bias=bias)
-    x = torch.randn(batch, 8, 7, 12, 10, requires_grad=True)
-    assert conv3d_route(conv, x) == "fold"
+    conv = Folded(8, 5, kernel, stride=stride, padding=padding, bias=bias)
+    x = torch.randn(batch, 8, 7, 12, 10)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    _assert_conv_matches_float64(conv, x.requires_grad_())
+
+
+def test_depth_taps_kernel_matches_the_pytorch_gather() -> None:
+    # the C++ gather and its adjoint against the strided-copy fallback, on offsets that leave the volume
+    from stereomamba.models import aggregation
+    from stereomamba.ops import cpp_kernel
+
+    _require_cpp_kernel()
+    torch.manual_seed(2)
+    for offsets, step, n in [((-1, 0, 1), 1, 7), ((-2, 0, 3), 2, 4), ((5, -9), 3, 3), ((0,), 1, 7)]:
+        x = torch.randn(2, 7, 30, 5, dtype=torch.float64)
+        taps = cpp_kernel.depth_taps_cpp(x, list(offsets), step, n)
+        torch.testing.assert_close(taps, aggregation._depth_taps_torch(x, offsets, step, n), rtol=0, atol=0)
+        grad = torch.randn_like(taps)
+        torch.testing.assert_close(cpp_kernel.depth_taps_grad_cpp(grad, list(offsets), step, 7),
+                                   aggregation._depth_taps_grad_torch(grad, offsets, step, 7), rtol=0, atol=1e-12)
+    with pytest.raises(RuntimeError, match="step must be >= 1"):
+        cpp_kernel.depth_taps_cpp(torch.randn(1, 3, 4, 2), [0], 0, 3)
+    with pytest.raises(RuntimeError, match="4 dimensions"):
+        cpp_kernel.depth_taps_cpp(torch.randn(3, 4, 2), [0], 1, 3)
+    with pytest.raises(RuntimeError, match="taps, expected"):
+        cpp_kernel.depth_taps_grad_cpp(torch.randn(1, 3, 4, 2, 2), [0], 1, 3)
+
+
+def test_folded_convolutions_without_the_cpp_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
+    # no compiler: the same fold through PyTorch's strided copies, same values
+    from stereomamba.models import aggregation
+
+    monkeypatch.setattr(aggregation, "_cpp_depth_taps_available", lambda x: False)
+    torch.manual_seed(3)
+    conv = aggregation.Conv3d(8, 4, 3, stride=(2, 1, 1), padding=1)
+    x = torch.randn(1, 8, 9, 6, 5, requires_grad=True)
+    assert aggregation.conv3d_route(conv, x) == "fold"
     _assert_conv_matches_float64(conv, x)
 
 
@@ -320,20 +367,65 @@ def test_depth_fold_is_used_only_where_it_is_faster(monkeypatch):
     from stereomamba.models.aggregation import Conv3d, conv3d_route
 
     small = Conv3d(8, 8, 3, padding=1)
-    wide = Conv3d(16, 16, 3, padding=1)
-    large_eval_input = torch.randn(2, 8, 48, 32, 64)  # oneDNN 3D already runs here, faster forward
-    with torch.no_grad():
-        small.weight.requires_grad_(False)
-        assert conv3d_route(small, large_eval_input) == "native"
-        assert conv3d_route(small, torch.randn(1, 8, 16, 64, 128)) == "fold"  # slow_conv3d otherwise
-    small.weight.requires_grad_(True)
-    assert conv3d_route(small, large_eval_input) == "fold"  # training: oneDNN's 3D backward is slow
-    assert conv3d_route(small, large_eval_input.double()) == "native"
-    assert conv3d_route(wide, torch.randn(2, 16, 8, 16, 16)) == "native"
-    assert conv3d_route(Conv3d(8, 8, 3, padding=1, dilation=2), torch.randn(2, 8, 8, 16, 16)) == "native"
-    assert conv3d_route(Conv3d(8, 8, 1), torch.randn(2, 8, 8, 16, 16)) == "native"
+    assert conv3d_route(small, torch.randn(1, 8, 16, 64, 128)) == "fold"  # slow_conv3d otherwise
+    assert conv3d_route(Conv3d(32, 32, 3), torch.randn(1, 32, 8, 32, 64)) == "fold"
+    assert conv3d_route(small, torch.randn(2, 8, 16, 64, 128)) == "native"  # oneDNN 3D is faster here
+    assert conv3d_route(small, torch.randn(1, 8, 48, 64, 128)) == "native"  # large: oneDNN already
+    assert conv3d_route(small, torch.randn(1, 8, 16, 64, 128).double()) == "native"
+    assert conv3d_route(Conv3d(8, 8, 3, padding=1, dilation=2), torch.randn(1, 8, 8, 16, 16)) == "native"
+    assert conv3d_route(Conv3d(8, 8, 3, padding=1, groups=2), torch.randn(1, 8, 8, 16, 16)) == "native"
+    assert conv3d_route(Conv3d(8, 8, 1), torch.randn(2, 8, 48, 64, 128)) == "fold"  # 1x1x1: always
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)  # graphs carry no CPU workaround
     assert conv3d_route(small, torch.randn(1, 8, 16, 64, 128)) == "native"
+    assert conv3d_route(Conv3d(8, 8, 1), torch.randn(2, 8, 8, 16, 16)) == "native"
+
+
+@pytest.mark.parametrize(("momentum", "affine", "track"), [(0.1, True, True), (None, True, True),
+                                                           (0.3, False, True), (0.1, True, False)])
+def test_channels_last_batch_norm_matches_pytorch(momentum, affine, track) -> None:
+    # the C++ training batch norm of channels-last inputs: values, gradients, running statistics
+    from stereomamba.models.aggregation import BatchNorm3d
+
+    _require_cpp_kernel()
+    torch.manual_seed(4)
+    ours = BatchNorm3d(6, momentum=momentum, affine=affine, track_running_stats=track).double()
+    if affine:
+        with torch.no_grad():
+            ours.weight.uniform_(0.5, 2.0)
+            ours.bias.uniform_(-1.0, 1.0)
+    reference = torch.nn.BatchNorm3d(6, momentum=momentum, affine=affine, track_running_stats=track).double()
+    reference.load_state_dict(ours.state_dict())
+    for _ in range(3):
+        x = (torch.randn(2, 6, 5, 7, 9, dtype=torch.float64) * 3 + 100)
+        x = x.contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+        assert ours._uses_row_kernel(x)
+        probe = torch.randn(2, 6, 5, 7, 9, dtype=torch.float64)
+        leaves = [x] + ([ours.weight, ours.bias] if affine else [])
+        reference_leaves = [x] + ([reference.weight, reference.bias] if affine else [])
+        y = ours(x)
+        expected = reference(x)
+        torch.testing.assert_close(y, expected, rtol=0, atol=1e-10)
+        for g, g_ref in zip(torch.autograd.grad((y * probe).sum(), leaves),
+                            torch.autograd.grad((expected * probe).sum(), reference_leaves)):
+            torch.testing.assert_close(g, g_ref, rtol=0, atol=1e-9)
+        for name, buffer in reference.named_buffers():
+            torch.testing.assert_close(dict(ours.named_buffers())[name], buffer, rtol=0, atol=1e-12)
+    assert torch.relu_(ours(x)).shape == x.shape  # its output is no view: in-place ops may follow
+
+
+def test_channels_last_batch_norm_is_used_only_for_batch_statistics() -> None:
+    from stereomamba.models.aggregation import BatchNorm3d
+    from stereomamba.ops import cpp_kernel
+
+    bn = BatchNorm3d(4)
+    channels_last = torch.randn(1, 4, 3, 5, 5).contiguous(memory_format=torch.channels_last_3d)
+    assert bn._uses_row_kernel(channels_last) == cpp_kernel.status()[0]
+    assert not bn._uses_row_kernel(torch.randn(1, 4, 3, 5, 5))  # contiguous: PyTorch's kernel is fast
+    assert not bn._uses_row_kernel(channels_last.half())
+    bn.eval()
+    assert not bn._uses_row_kernel(channels_last)  # running statistics: an affine map
+    with pytest.raises(ValueError, match="more than 1 value per channel"):
+        BatchNorm3d(4)(torch.randn(1, 4, 1, 1, 1).contiguous(memory_format=torch.channels_last_3d))
 
 
 def test_fused_regression_kernel_rejects_malformed_inputs() -> None:

@@ -384,6 +384,9 @@ class Trainer:
 
     def fit(self) -> dict[str, Any]:
         """Train until the schedule ends or a budget stops it; returns a short summary."""
+        from stereomamba.runtime import retain_freed_memory
+
+        retain_freed_memory()  # each step would otherwise re-fault its activations (see stereomamba.runtime)
         t, ctx = self.cfg.train, self.ctx
         started = time.monotonic()
         start_step = self.step

@@ -74,22 +74,20 @@ def build_concat_volume(left: torch.Tensor, right: torch.Tensor, levels: int) ->
 
 # ---------------------------------------------------------------------------------------------
 # 3D convolutions that avoid PyTorch's slow CPU paths
-
-# PyTorch's CPU heuristic sends a float32 3x3x3 convolution to oneDNN only when the batch is > 1 or
-# N*C*D*H exceeds this; below it the native slow_conv3d runs, 3-4x slower forward+backward than
-# oneDNN on *twice* the data (measured on the tiny model's volumes, 2026-12-15). Such a batch-1 call
-# is therefore run with a zero sample appended and the first output kept: exact (the extra sample
-# neither reads nor writes the real one, and contributes zero weight gradient), and much faster.
+#
+# Measured on the tiny model's volumes (2 threads, Xeon 2.0 GHz, 2026-12-16), all layouts
+# channels-last-3d (oneDNN's backward is several times slower on contiguous tensors):
+# - PyTorch sends a float32 batch-1 3D convolution with N*C*D*H <= 20480 to slow_conv3d, 3-4x slower
+#   than oneDNN. Such a call runs *folded*: one 2D convolution over the depth slices, the kd depth
+#   taps stacked as channels (kd*C of them, channels-last) and the depth folded into the batch;
+#   transposed convolutions the same way, one 2D transposed convolution per depth phase. E.g.
+#   forward+backward 8->8 at 16x64x128 40 ms folded vs 46 ms oneDNN on a zero-padded batch of two,
+#   16->16 at 8x32x64 11 vs 17 ms.
+# - Elsewhere (batch > 1, large volumes) oneDNN 3D is faster than the fold (8->8, batch 2: 46 vs
+#   69 ms) and runs natively.
+# - 1x1x1 convolutions always run folded: a matrix product on the channels-last view, no copy,
+#   where the native path returns a contiguous tensor.
 _NATIVE_CONV3D_MAX_ELEMENTS = 20480
-
-# Below this many input channels a 3D convolution is instead run as one 2D convolution over the
-# depth slices, the kd depth taps stacked as channels (kd*C of them, channels-last). oneDNN
-# vectorises over channels, and 8 of them fill half an AVX-512 register: on the tiny model's
-# full-resolution volumes (8 channels, 16x64x128) the folded form is 3-4x faster forward+backward
-# than oneDNN 3D on a zero-padded batch (2026-12-16, Xeon 2.0 GHz, 2 threads). Where oneDNN 3D
-# already runs (large eval volumes) it is faster forward only, so the fold is used there for
-# training alone.
-_FOLD_MAX_IN_CHANNELS = 16
 
 
 def _is_graph_capture() -> bool:
@@ -97,32 +95,110 @@ def _is_graph_capture() -> bool:
     return torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling()
 
 
-def _native_would_be_slow(x: torch.Tensor, kernel_size: Sequence[int]) -> bool:
+def _native_would_be_slow(x: torch.Tensor) -> bool:
     """True for a batch-1 CPU float32 input that PyTorch would give to slow_conv3d."""
     if x.device.type != "cpu" or x.dtype != torch.float32 or x.ndim != 5 or x.shape[0] != 1:
-        return False
-    if math.prod(kernel_size) == 1:  # 1x1x1 convolutions are fastest native
         return False
     return x.shape[1] * x.shape[2] * x.shape[3] <= _NATIVE_CONV3D_MAX_ELEMENTS
 
 
-def _pads_to_batch_two(x: torch.Tensor, kernel_size: Sequence[int]) -> bool:
-    return not _is_graph_capture() and _native_would_be_slow(x, kernel_size)
-
-
-def _zero_padded_batch(x: torch.Tensor) -> torch.Tensor:
-    return torch.cat([x, x.new_zeros(x.shape)])
-
-
-def _folds_to_conv2d(conv: nn.Conv3d, x: torch.Tensor) -> bool:
+def _foldable(conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor) -> bool:
     if _is_graph_capture() or x.device.type != "cpu" or x.dtype != torch.float32 or x.ndim != 5:
         return False
-    if (conv.in_channels >= _FOLD_MAX_IN_CHANNELS or conv.groups != 1 or conv.padding_mode != "zeros"
-            or isinstance(conv.padding, str) or tuple(conv.dilation) != (1, 1, 1)
-            or math.prod(conv.kernel_size) == 1):
+    return (conv.groups == 1 and conv.padding_mode == "zeros" and not isinstance(conv.padding, str)
+            and tuple(conv.dilation) == (1, 1, 1))
+
+
+def to_channels_last_on_cpu(volume: torch.Tensor) -> torch.Tensor:
+    """The 3D head's input in the layout its CPU kernels are fast on (unchanged elsewhere)."""
+    if _is_graph_capture() or volume.device.type != "cpu" or volume.ndim != 5:
+        return volume
+    return volume.contiguous(memory_format=torch.channels_last_3d)
+
+
+def _tap_ranges(d: int, n: int, offsets: Sequence[int], step: int) -> list[tuple[int, int, int]]:
+    """Per tap ``t``: the output slices ``[j_lo, j_hi)`` whose input slice ``j*step + offsets[t]``
+    lies inside the ``d`` slices, and the first such input slice."""
+    ranges = []
+    for offset in offsets:
+        j_lo = min(n, max(0, -(offset // step)))  # ceil(-offset / step), clamped
+        j_hi = max(j_lo, min(n, (d - 1 - offset) // step + 1))
+        ranges.append((j_lo, j_hi, j_lo * step + offset))
+    return ranges
+
+
+def _depth_taps_torch(source: torch.Tensor, offsets: Sequence[int], step: int, n: int) -> torch.Tensor:
+    b, d, p, c = source.shape
+    taps = source.new_empty((b, n, p, len(offsets), c))
+    for t, (j_lo, j_hi, i_lo) in enumerate(_tap_ranges(d, n, offsets, step)):
+        taps[:, :j_lo, :, t].zero_()
+        taps[:, j_hi:, :, t].zero_()
+        if j_hi > j_lo:
+            taps[:, j_lo:j_hi, :, t] = source[:, i_lo: i_lo + step * (j_hi - j_lo - 1) + 1: step]
+    return taps
+
+
+def _depth_taps_grad_torch(grad: torch.Tensor, offsets: Sequence[int], step: int, d: int) -> torch.Tensor:
+    b, n, p, _, c = grad.shape
+    grad_source = grad.new_zeros((b, d, p, c))
+    for t, (j_lo, j_hi, i_lo) in enumerate(_tap_ranges(d, n, offsets, step)):
+        if j_hi > j_lo:
+            grad_source[:, i_lo: i_lo + step * (j_hi - j_lo - 1) + 1: step].add_(grad[:, j_lo:j_hi, :, t])
+    return grad_source
+
+
+def _cpp_depth_taps_available(x: torch.Tensor) -> bool:
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
         return False
-    training = torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad)
-    return training or _native_would_be_slow(x, conv.kernel_size)
+    from stereomamba.ops import cpp_kernel
+
+    return cpp_kernel.status()[0]
+
+
+class _DepthTaps(torch.autograd.Function):
+    """(B, C, D, H, W) -> (B, n, H*W, T, C): output slice ``j``, tap ``t`` is input slice
+    ``j*step + offsets[t]`` (zeros outside the volume), channels last, a pixel's T*C values
+    contiguous. The C++ gather where built (PyTorch's strided copies of 8-float runs are ~5x
+    slower), strided copies otherwise; the backward sums each tap back into its slice."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, offsets: tuple[int, ...], step: int, n: int) -> torch.Tensor:  # type: ignore[override]
+        b, c, d, h, w = x.shape
+        source = x.permute(0, 2, 3, 4, 1).reshape(b, d, h * w, c)  # a view when x is channels-last-3d
+        ctx.geometry = (offsets, step, tuple(x.shape))
+        ctx.use_cpp = _cpp_depth_taps_available(x)
+        if ctx.use_cpp:
+            from stereomamba.ops.cpp_kernel import depth_taps_cpp
+
+            return depth_taps_cpp(source, list(offsets), step, n)
+        return _depth_taps_torch(source, offsets, step, n)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        offsets, step, (b, c, d, h, w) = ctx.geometry
+        if ctx.use_cpp:
+            from stereomamba.ops.cpp_kernel import depth_taps_grad_cpp
+
+            grad_source = depth_taps_grad_cpp(grad, list(offsets), step, d)
+        else:
+            grad_source = _depth_taps_grad_torch(grad, offsets, step, d)
+        return grad_source.view(b, d, h, w, c).permute(0, 4, 1, 2, 3), None, None, None
+
+
+def depth_taps(x: torch.Tensor, offsets: Sequence[int], step: int, n: int) -> torch.Tensor:
+    """Channels-last 2D planes (B*n, T*C, H, W) of the depth taps of ``x`` (B, C, D, H, W), tap-major."""
+    b, c, _, h, w = x.shape
+    if tuple(offsets) == (0,) and step == 1 and n == x.shape[2] and x.is_contiguous(memory_format=torch.channels_last_3d):
+        taps = x.permute(0, 2, 3, 4, 1)  # a 1-tap unit-stride gather is the input itself
+    else:
+        taps = _DepthTaps.apply(x, tuple(int(o) for o in offsets), int(step), int(n))
+    return taps.reshape(b * n, h, w, len(offsets) * c).permute(0, 3, 1, 2)
+
+
+def _planes_to_volume(y: torch.Tensor, b: int) -> torch.Tensor:
+    """(B*n, O, H, W) channels-last planes -> (B, O, n, H, W), a channels-last-3d view."""
+    return y.view(b, -1, y.shape[1], y.shape[2], y.shape[3]).transpose(1, 2)
 
 
 def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
@@ -130,7 +206,7 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     """``F.conv3d`` (groups 1, dilation 1, zero padding) computed as one ``F.conv2d``.
 
     Output depth slice ``o`` reads input slices ``o*sd - pd + k`` for the kd taps ``k``; those
-    slices are concatenated along channels (tap-major, matching ``weight`` permuted to (O, kd, C, kh, kw))
+    slices are stacked along channels (tap-major, matching ``weight`` permuted to (O, kd, C, kh, kw))
     and the depth is folded into the batch. The result is returned as a channels-last-3d view
     of the 2D output (no copy back to the contiguous layout).
     """
@@ -138,32 +214,78 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     out_channels, _, kd, kh, kw = weight.shape
     sd, pd = int(stride[0]), int(padding[0])
     d_out = (d + 2 * pd - kd) // sd + 1
-    # channels-last depth slices; the taps are concatenated along channels (one copy), and the
-    # (b * d_out, h, w, kd * c) result is viewed as channels-last NCHW planes
-    slices = F.pad(x.permute(0, 2, 3, 4, 1), (0, 0, 0, 0, 0, 0, pd, pd))
-    stacked = torch.cat([slices[:, k: k + sd * (d_out - 1) + 1: sd] for k in range(kd)], dim=-1)
-    planes = stacked.reshape(b * d_out, h, w, kd * c).permute(0, 3, 1, 2)
+    if d_out < 1:
+        raise ValueError(f"conv3d_as_conv2d: depth {d} is too small for kernel depth {kd} with padding {pd}")
+    planes = depth_taps(x, [k - pd for k in range(kd)], sd, d_out)
     planar_weight = weight.permute(0, 2, 1, 3, 4).reshape(out_channels, kd * c, kh, kw)
     y = F.conv2d(planes, planar_weight, bias, stride=tuple(stride[1:]), padding=tuple(padding[1:]))
-    return y.view(b, d_out, out_channels, y.shape[-2], y.shape[-1]).transpose(1, 2)
+    return _planes_to_volume(y, b)
+
+
+def transposed_depth_phases(depth: int, kernel: int, stride: int, padding: int,
+                            output_padding: int) -> list[list[tuple[int, int]]] | None:
+    """For a transposed convolution along depth: per output phase ``r`` (slices ``o = stride*j + r``),
+    the (tap ``k``, input offset) pairs with ``o = i*stride - padding + k`` at ``i = j + offset``.
+    None when the output depth is not a multiple of the stride or a phase has no tap."""
+    d_out = (depth - 1) * stride - 2 * padding + kernel + output_padding
+    if d_out < stride or d_out % stride:
+        return None
+    phases = [[(k, (r + padding - k) // stride) for k in range(kernel) if (r + padding - k) % stride == 0]
+              for r in range(stride)]
+    return phases if all(phases) else None
+
+
+def conv_transpose3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                               stride: Sequence[int], padding: Sequence[int],
+                               output_padding: Sequence[int]) -> torch.Tensor:
+    """``F.conv_transpose3d`` (groups 1, dilation 1) as one ``F.conv_transpose2d`` per depth phase.
+
+    Output slices ``o = sd*j + r`` of phase ``r`` receive input slices ``j + offset`` through the
+    taps ``k`` of that phase only; stacking those slices along channels (and the taps' weights along
+    the input channels) makes each phase one 2D transposed convolution. The phases are interleaved
+    along depth by one stack. Requires :func:`transposed_depth_phases` to be not None.
+    """
+    b, _, d, _, _ = x.shape
+    sd, pd, opd = int(stride[0]), int(padding[0]), int(output_padding[0])
+    phases = transposed_depth_phases(d, weight.shape[2], sd, pd, opd)
+    if phases is None:
+        raise ValueError(f"conv_transpose3d_as_conv2d: depth {d} with stride {sd}, padding {pd} and output "
+                         f"padding {opd} has no whole phases")
+    n = ((d - 1) * sd - 2 * pd + weight.shape[2] + opd) // sd
+    outputs = []
+    for phase in phases:
+        planes = depth_taps(x, [offset for _, offset in phase], 1, n)
+        phase_weight = torch.cat([weight[:, :, k] for k, _ in phase], dim=0)  # (T*C_in, C_out, kh, kw)
+        y = F.conv_transpose2d(planes, phase_weight, bias, stride=tuple(stride[1:]), padding=tuple(padding[1:]),
+                               output_padding=tuple(output_padding[1:]))
+        outputs.append(y.permute(0, 2, 3, 1).reshape(b, n, *y.shape[2:], y.shape[1]))  # (B, n, H, W, O)
+    volume = torch.stack(outputs, dim=2).flatten(1, 2)  # (B, n*sd, H, W, O), phases interleaved
+    return volume.permute(0, 4, 1, 2, 3)
 
 
 def conv3d_route(conv: nn.Conv3d, x: torch.Tensor) -> str:
-    """How :class:`Conv3d` computes ``conv(x)``: ``"fold"``, ``"pad"`` or ``"native"``."""
-    if _folds_to_conv2d(conv, x):
+    """How :class:`Conv3d` computes ``conv(x)``: ``"fold"`` or ``"native"``."""
+    if not _foldable(conv, x):
+        return "native"
+    return "fold" if math.prod(conv.kernel_size) == 1 or _native_would_be_slow(x) else "native"
+
+
+def conv_transpose3d_route(conv: nn.ConvTranspose3d, x: torch.Tensor, output_size: Sequence[int] | None = None) -> str:
+    """How :class:`ConvTranspose3d` computes ``conv(x)``: ``"fold"``, ``"pad"`` or ``"native"``."""
+    if output_size is not None or not _native_would_be_slow(x) or _is_graph_capture():
+        return "native"
+    if _foldable(conv, x) and transposed_depth_phases(x.shape[2], conv.kernel_size[0], conv.stride[0],
+                                                      conv.padding[0], conv.output_padding[0]) is not None:  # type: ignore[index]
         return "fold"
-    return "pad" if _pads_to_batch_two(x, conv.kernel_size) else "native"
+    return "pad"  # a zero sample appended reaches oneDNN: exact, and faster than slow_conv3d
 
 
 class Conv3d(nn.Conv3d):
     """``nn.Conv3d`` (same parameters and keys) that avoids PyTorch's slow CPU paths."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        route = conv3d_route(self, x)
-        if route == "fold":
+        if conv3d_route(self, x) == "fold":
             return conv3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding)  # type: ignore[arg-type]
-        if route == "pad":
-            return super().forward(_zero_padded_batch(x))[:1]
         return super().forward(x)
 
 
@@ -171,9 +293,85 @@ class ConvTranspose3d(nn.ConvTranspose3d):
     """``nn.ConvTranspose3d`` (same parameters and keys) that avoids the slow batch-1 CPU path."""
 
     def forward(self, x: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
-        if output_size is None and _pads_to_batch_two(x, self.kernel_size):
-            return super().forward(_zero_padded_batch(x))[:1]
+        route = conv_transpose3d_route(self, x, output_size)
+        if route == "fold":
+            return conv_transpose3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding,  # type: ignore[arg-type]
+                                              self.output_padding)  # type: ignore[arg-type]
+        if route == "pad":
+            return super().forward(torch.cat([x, torch.zeros_like(x)]))[:1]
         return super().forward(x, output_size)
+
+
+class _ChannelsLastBatchNorm(torch.autograd.Function):
+    """Training batch norm of a channels-last-3d (B, C, D, H, W) input through the C++ row kernel.
+    Returns (y, batch mean, biased batch variance); the statistics carry no gradient."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):  # type: ignore[override]
+        from stereomamba.ops.cpp_kernel import batch_norm_rows_cpp
+
+        b, c, d, h, w = x.shape
+        rows = x.permute(0, 2, 3, 4, 1).reshape(-1, c)  # a view of a channels-last-3d input
+        # written in place through a view, so the output itself is no view (in-place ops may follow)
+        y = torch.empty_like(x, memory_format=torch.channels_last_3d)
+        mean, var, invstd = batch_norm_rows_cpp(rows, weight, bias, eps, y.permute(0, 2, 3, 4, 1).view(-1, c))
+        ctx.save_for_backward(rows, mean, invstd, weight)
+        ctx.shape = (b, c, d, h, w)
+        ctx.mark_non_differentiable(mean, var)
+        return y, mean, var
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor, _grad_mean: torch.Tensor, _grad_var: torch.Tensor):  # type: ignore[override]
+        from stereomamba.ops.cpp_kernel import batch_norm_rows_grad_cpp
+
+        rows, mean, invstd, weight = ctx.saved_tensors
+        b, c, d, h, w = ctx.shape
+        grad_rows = grad.permute(0, 2, 3, 4, 1).reshape(-1, c)
+        grad_x, grad_weight, grad_bias = batch_norm_rows_grad_cpp(grad_rows, rows, mean, invstd, weight)
+        return grad_x.view(b, d, h, w, c).permute(0, 4, 1, 2, 3), grad_weight, grad_bias, None
+
+
+class BatchNorm3d(nn.BatchNorm3d):
+    """``nn.BatchNorm3d`` (same parameters, buffers and keys) with a fast CPU training path.
+
+    PyTorch's CPU kernel is ~4x slower backward on channels-last-3d inputs with few channels (the
+    tiny head's 8: 8.5 vs 1.8 ms at 8x16x64x128, 2026-12-16), and every folded convolution hands
+    it channels-last. Batch statistics of such inputs (CPU float32/float64, outside graph capture,
+    C++ kernel built) are computed by our row kernel, the running statistics updated exactly as
+    ``nn.BatchNorm3d`` does; everything else is ``nn.BatchNorm3d`` itself.
+    """
+
+    def _uses_row_kernel(self, x: torch.Tensor) -> bool:
+        batch_statistics = self.training or (self.running_mean is None and self.running_var is None)
+        if not batch_statistics or _is_graph_capture() or x.ndim != 5 or x.device.type != "cpu":
+            return False
+        if x.dtype not in (torch.float32, torch.float64) or x.shape[1] != self.num_features:
+            return False
+        if not x.is_contiguous(memory_format=torch.channels_last_3d) or x.numel() <= x.shape[1]:
+            return False  # (one value per channel: nn.BatchNorm3d raises its own error)
+        if self.affine and (self.weight.dtype != x.dtype or self.weight.device != x.device):
+            return False
+        from stereomamba.ops import cpp_kernel
+
+        return cpp_kernel.status()[0]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self._uses_row_kernel(x):
+            return super().forward(x)
+        weight = self.weight if self.affine else x.new_ones(self.num_features)
+        bias = self.bias if self.affine else x.new_zeros(self.num_features)
+        y, mean, var = _ChannelsLastBatchNorm.apply(x, weight, bias, self.eps)
+        if self.training and self.track_running_stats:
+            self._update_running_statistics(mean, var, x.numel() // self.num_features)
+        return y
+
+    @torch.no_grad()
+    def _update_running_statistics(self, mean: torch.Tensor, var: torch.Tensor, count: int) -> None:
+        self.num_batches_tracked.add_(1)
+        factor = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
+        self.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
+        self.running_var.mul_(1 - factor).add_(var * (count / (count - 1)), alpha=factor)  # unbiased, as PyTorch
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,7 +382,7 @@ def convbn3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: 
              padding: int = 1) -> nn.Sequential:
     return nn.Sequential(
         Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False),
-        nn.BatchNorm3d(out_channels),
+        BatchNorm3d(out_channels),
     )
 
 
@@ -192,7 +390,7 @@ def deconvbn3d(in_channels: int, out_channels: int) -> nn.Sequential:
     """Stride-2 transposed conv that exactly doubles each (even) size, + BN."""
     return nn.Sequential(
         ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
-        nn.BatchNorm3d(out_channels),
+        BatchNorm3d(out_channels),
     )
 
 
@@ -416,6 +614,7 @@ class GwcAggregation(nn.Module):
         """
         volume = holder.pop()
         self._check_volume(volume)
+        volume = to_channels_last_on_cpu(volume)  # (the contiguous original is freed here)
         cost = self.dres0(volume)
         del volume
         cost = self.dres1(cost) + cost
@@ -429,7 +628,7 @@ class GwcAggregation(nn.Module):
         if not self.training:
             return self.infer([volume], out_size)
         self._check_volume(volume)
-        cost = self.dres0(volume)
+        cost = self.dres0(to_channels_last_on_cpu(volume))
         cost = self.dres1(cost) + cost
         stages = [cost]
         for i in range(self.num_hourglasses):

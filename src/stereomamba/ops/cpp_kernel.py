@@ -1,8 +1,9 @@
-"""Our own fused C++ kernels for CPU tensors: the scans (Mamba-1 selective scan, Mamba-2 SSD) and
-the soft-argmin disparity regression.
+"""Our own fused C++ kernels for CPU tensors: the scans (Mamba-1 selective scan, Mamba-2 SSD),
+the soft-argmin disparity regression, and for the 3D head the depth-tap gather of its folded
+convolutions and a channels-last training batch norm.
 
 Built on first use with ``torch.utils.cpp_extension.load`` from ``csrc/*.cpp`` (our source,
-three translation units compiled in parallel by ninja) and cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
+five translation units compiled in parallel by ninja) and cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
 first process on a machine pays the ~30 s compile. Where no compiler (or ninja) is available
 the build fails, :func:`status` says why in one line, and the pure-PyTorch backend is used.
 """
@@ -19,7 +20,8 @@ from types import ModuleType
 
 import torch
 
-_SOURCES = [Path(__file__).with_name("csrc") / name for name in ("selective_scan.cpp", "ssd.cpp", "soft_argmin.cpp")]
+_SOURCES = [Path(__file__).with_name("csrc") / name
+            for name in ("selective_scan.cpp", "ssd.cpp", "soft_argmin.cpp", "depth_taps.cpp", "batch_norm.cpp")]
 # -ffast-math lets gcc vectorise exp (glibc libmvec); the state stays in the input precision
 _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 
@@ -139,3 +141,31 @@ def soft_argmin_cpp(U: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, w
     if U.device.type != "cpu":
         raise RuntimeError(f"the C++ soft-argmin kernel needs CPU tensors, got {U.device}")
     return _SoftArgminCpp.apply(U, lower, upper, w_lower, w_upper)
+
+
+def depth_taps_cpp(x: torch.Tensor, offsets: list[int], step: int, n: int) -> torch.Tensor:
+    """x (b, d, P, c) -> (b, n, P, T, c): slice j, tap t is ``x[:, j*step + offsets[t]]`` (zeros outside).
+
+    No autograd: :func:`depth_taps_grad_cpp` is its adjoint (``models.aggregation`` pairs them).
+    """
+    return _loaded_module().depth_taps_forward(x.contiguous(), list(offsets), int(step), int(n))
+
+
+def depth_taps_grad_cpp(grad: torch.Tensor, offsets: list[int], step: int, d: int) -> torch.Tensor:
+    """The adjoint of :func:`depth_taps_cpp`: (b, n, P, T, c) -> (b, d, P, c), each tap summed back."""
+    return _loaded_module().depth_taps_backward(grad.contiguous(), list(offsets), int(step), int(d))
+
+
+def batch_norm_rows_cpp(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float,
+                        out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Training batch norm of (M, C) rows into ``out`` (contiguous (M, C), e.g. a view of a
+    channels-last tensor); returns (batch mean, biased batch variance, 1/sqrt(var + eps))."""
+    return tuple(_loaded_module().batch_norm_rows_forward(x.contiguous(), weight.contiguous(), bias.contiguous(),
+                                                          float(eps), out))  # type: ignore[return-value]
+
+
+def batch_norm_rows_grad_cpp(grad: torch.Tensor, x: torch.Tensor, mean: torch.Tensor, invstd: torch.Tensor,
+                             weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients (input, weight, bias) of :func:`batch_norm_rows_cpp`."""
+    return tuple(_loaded_module().batch_norm_rows_backward(grad.contiguous(), x, mean, invstd,
+                                                           weight.contiguous()))  # type: ignore[return-value]

@@ -183,10 +183,14 @@ std::vector<torch::Tensor> scan_backward(torch::Tensor u, torch::Tensor delta, t
 
 void register_ssd(pybind11::module& m);  // csrc/ssd.cpp
 void register_soft_argmin(pybind11::module& m);  // csrc/soft_argmin.cpp
+void register_depth_taps(pybind11::module& m);  // csrc/depth_taps.cpp
+void register_batch_norm(pybind11::module& m);  // csrc/batch_norm.cpp
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   register_ssd(m);
   register_soft_argmin(m);
+  register_depth_taps(m);
+  register_batch_norm(m);
   m.def("forward", &scan_forward, "selective scan forward (CPU)");
   m.def("backward", &scan_backward, "selective scan backward (CPU)");
 }
