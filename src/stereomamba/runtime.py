@@ -1,13 +1,13 @@
-"""Process-wide CPU runtime setting for the long-running commands (train, predict, evaluate,
-benchmark, demo).
+"""Process-wide malloc setting for training (``Trainer.fit`` applies it).
 
 glibc hands large freed blocks back to the operating system (blocks above its mmap threshold,
-and the top of the heap above its trim threshold), so every training step re-faults its
-activations into fresh zeroed pages: 66,000 page faults and 0.34 s of kernel time per
+which starts at 128 KiB, and the top of the heap above its trim threshold), so every training
+step re-faults its activations into fresh zeroed pages: 66,000 page faults and 0.34 s of kernel time per
 ``stereomamba-tiny`` step at 256x512 (2-core Xeon, 2026-12-16), about 10 % of the step.
 :func:`retain_freed_memory` makes the allocator keep freed memory for reuse instead. The cost is
-that the process keeps its peak memory until it exits, which is what a training or inference
-process reaches every step anyway.
+that the process keeps its peak memory until it exits, which a training process reaches every
+step anyway. Inference does not apply it: a high-resolution forward's tensors fragment the kept
+heap (stereomamba at 1024x1280: peak RSS 3.66 GiB with it, 3.15 GiB without).
 """
 
 from __future__ import annotations
@@ -21,7 +21,11 @@ import sys
 _M_TRIM_THRESHOLD = -1  # mallopt parameters of glibc's <malloc.h>
 _M_MMAP_THRESHOLD = -3
 _TRIM_THRESHOLD = 2**31 - 1  # the largest int mallopt takes: never trim in practice
-_MMAP_THRESHOLDS = (1 << 30, 32 << 20)  # glibc builds that cap the threshold take the second
+# Blocks above this still get their own mapping and go back to the OS when freed: kept in the heap,
+# the large tensors of a high-resolution forward fragment it (stereomamba at 1024x1280 peaked at
+# 6.6 GiB with a 1 GiB threshold, 3.2 GiB with the default). 32 MiB is glibc's own ceiling for
+# its dynamic threshold and above every tensor of a tiny-model training step.
+_MMAP_THRESHOLD = 32 << 20
 
 
 @functools.lru_cache(maxsize=1)
@@ -43,4 +47,4 @@ def retain_freed_memory() -> bool:
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     if not mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD):
         return False
-    return any(mallopt(_M_MMAP_THRESHOLD, threshold) for threshold in _MMAP_THRESHOLDS)
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD))

@@ -33,10 +33,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-# commands that allocate and free large tensors repeatedly (see stereomamba.runtime)
-_LONG_RUNNING = frozenset({"predict", "evaluate", "train", "benchmark", "demo", "export"})
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse that reports a wrong argument as one line and exits 2."""
 
@@ -86,10 +82,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if module is None:
         sys.stderr.write(f"stereomamba {args.command}: not implemented yet in this version\n")
         return 2
-    if args.command in _LONG_RUNNING:
-        from stereomamba.runtime import retain_freed_memory
-
-        retain_freed_memory()
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
