@@ -26,29 +26,36 @@ void check_geometry(const torch::Tensor& t, int64_t dims, const char* what) {
 
 // Tasks are (slice, pixel chunk) pairs; inside one, each tap is a run of c-value copies between
 // two fixed strides (no per-element index arithmetic: int64 divisions per element cost more than
-// the copies themselves).
+// the copies themselves). body(batch, slice, first pixel, end pixel) runs once per task.
+template <typename F>
+void for_each_slice_chunk(int64_t b, int64_t slices, int64_t P, F&& body) {
+  const int64_t chunks = (P + kGrain - 1) / kGrain;
+  at::parallel_for(0, b * slices * chunks, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t row = task / chunks, p0 = (task % chunks) * kGrain;
+      body(row / slices, row % slices, p0, std::min(P, p0 + kGrain));
+    }
+  });
+}
+
 template <typename T>
 void gather(const T* x, T* out, int64_t b, int64_t d, int64_t n, int64_t P, int64_t c,
             const std::vector<int64_t>& offsets, int64_t step) {
-  const int64_t taps = static_cast<int64_t>(offsets.size()), chunks = (P + kGrain - 1) / kGrain;
-  at::parallel_for(0, b * n * chunks, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t task = begin; task < end; ++task) {
-      const int64_t bj = task / chunks, p0 = (task % chunks) * kGrain, p1 = std::min(P, p0 + kGrain);
-      const int64_t j = bj % n, batch = bj / n;
-      for (int64_t t = 0; t < taps; ++t) {
-        T* dst = out + (bj * P * taps + t) * c;
-        const int64_t i = j * step + offsets[t];
-        if (i < 0 || i >= d) {
-          for (int64_t p = p0; p < p1; ++p) std::fill(dst + p * taps * c, dst + p * taps * c + c, T(0));
-          continue;
-        }
-        const T* src = x + (batch * d + i) * P * c;
-        for (int64_t p = p0; p < p1; ++p) {
-          T* o = dst + p * taps * c;
-          const T* v = src + p * c;
+  const int64_t taps = static_cast<int64_t>(offsets.size());
+  for_each_slice_chunk(b, n, P, [&](int64_t batch, int64_t j, int64_t p0, int64_t p1) {
+    for (int64_t t = 0; t < taps; ++t) {
+      T* dst = out + ((batch * n + j) * P * taps + t) * c;
+      const int64_t i = j * step + offsets[t];
+      if (i < 0 || i >= d) {
+        for (int64_t p = p0; p < p1; ++p) std::fill(dst + p * taps * c, dst + p * taps * c + c, T(0));
+        continue;
+      }
+      const T* src = x + (batch * d + i) * P * c;
+      for (int64_t p = p0; p < p1; ++p) {
+        T* o = dst + p * taps * c;
+        const T* v = src + p * c;
 #pragma omp simd
-          for (int64_t k = 0; k < c; ++k) o[k] = v[k];
-        }
+        for (int64_t k = 0; k < c; ++k) o[k] = v[k];
       }
     }
   });
@@ -57,23 +64,19 @@ void gather(const T* x, T* out, int64_t b, int64_t d, int64_t n, int64_t P, int6
 template <typename T>
 void scatter(const T* grad, T* gx, int64_t b, int64_t d, int64_t n, int64_t P, int64_t c,
              const std::vector<int64_t>& offsets, int64_t step) {
-  const int64_t taps = static_cast<int64_t>(offsets.size()), chunks = (P + kGrain - 1) / kGrain;
-  at::parallel_for(0, b * d * chunks, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t task = begin; task < end; ++task) {
-      const int64_t bi = task / chunks, p0 = (task % chunks) * kGrain, p1 = std::min(P, p0 + kGrain);
-      const int64_t i = bi % d, batch = bi / d;
-      T* dst = gx + bi * P * c;
-      std::fill(dst + p0 * c, dst + p1 * c, T(0));
-      for (int64_t t = 0; t < taps; ++t) {
-        const int64_t shifted = i - offsets[t];  // = j * step for the output slice j that read i
-        if (shifted < 0 || shifted % step != 0 || shifted / step >= n) continue;
-        const T* src = grad + ((batch * n + shifted / step) * P * taps + t) * c;
-        for (int64_t p = p0; p < p1; ++p) {
-          T* o = dst + p * c;
-          const T* v = src + p * taps * c;
+  const int64_t taps = static_cast<int64_t>(offsets.size());
+  for_each_slice_chunk(b, d, P, [&](int64_t batch, int64_t i, int64_t p0, int64_t p1) {
+    T* dst = gx + (batch * d + i) * P * c;
+    std::fill(dst + p0 * c, dst + p1 * c, T(0));
+    for (int64_t t = 0; t < taps; ++t) {
+      const int64_t shifted = i - offsets[t];  // = j * step for the output slice j that read i
+      if (shifted < 0 || shifted % step != 0 || shifted / step >= n) continue;
+      const T* src = grad + ((batch * n + shifted / step) * P * taps + t) * c;
+      for (int64_t p = p0; p < p1; ++p) {
+        T* o = dst + p * c;
+        const T* v = src + p * taps * c;
 #pragma omp simd
-          for (int64_t k = 0; k < c; ++k) o[k] += v[k];
-        }
+        for (int64_t k = 0; k < c; ++k) o[k] += v[k];
       }
     }
   });
