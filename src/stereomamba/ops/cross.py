@@ -29,9 +29,11 @@ def cross_merge(y: torch.Tensor) -> torch.Tensor:
     if y.dim() != 5 or y.shape[1] != 4:
         raise ValueError(f"cross_merge expects y of shape (B, 4, C, H, W), got {tuple(y.shape)}")
     b, _, c, h, w = y.shape
-    seq = y.reshape(b, 4, c, h * w)
-    row_major = seq[:, 0] + seq[:, 2].flip(-1)
-    col_major = seq[:, 1] + seq[:, 3].flip(-1)
+    # unbind, not four indexings: its backward is one stack, where each index's backward would
+    # allocate a zero-filled (B, 4, C, H*W) gradient and the four be summed
+    forward_rows, forward_cols, reversed_rows, reversed_cols = y.reshape(b, 4, c, h * w).unbind(1)
+    row_major = forward_rows + reversed_rows.flip(-1)
+    col_major = forward_cols + reversed_cols.flip(-1)
     # a column-major sequence is the (W, H) image transposed
     col_as_rows = col_major.reshape(b, c, w, h).transpose(2, 3).reshape(b, c, h * w)
     return row_major + col_as_rows
