@@ -66,6 +66,18 @@ def test_selective_scan_many_blocks(backend, monkeypatch):
     _assert_grads_match(out, ref, list(inp.values()))
 
 
+@pytest.mark.parametrize("length", [1, 2, 300, 1030])
+@pytest.mark.parametrize("groups", [1, 2])
+def test_selective_scan_one_state(backend, length, groups):
+    # N = 1 (the tiny model) has its own C++ path: decays vectorised over t, only the recurrence
+    # sequential; lengths over the forward's 256-token tile carry the state across tiles
+    inp = {k: v.requires_grad_() for k, v in _selective_inputs(2, 4, length, 1, groups, seed=5).items()}
+    out = ops.selective_scan(**inp, delta_bias=None)
+    ref = selective_scan_loop(**inp)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    _assert_grads_match(out, ref, list(inp.values()))
+
+
 @pytest.mark.parametrize("length", [1, 2, 31, 64, 65])
 def test_selective_scan_lengths(backend, length):
     inp = _selective_inputs(1, 3, length, 2, 1)

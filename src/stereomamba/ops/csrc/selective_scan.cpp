@@ -28,6 +28,26 @@ Dims dims_of(const torch::Tensor& u, const torch::Tensor& A, const torch::Tensor
   return s;
 }
 
+// One state (N = 1, the tiny model): the loop over n that the general form vectorises is a single
+// element, so its exp would be scalar. Instead the decays and inputs of the whole run are computed
+// in vectorised passes over t and only the first-order recurrence stays sequential. `work` holds L
+// values; with `states`/`decays` (the backward's recompute) those receive h_t and exp(delta_t A).
+template <typename T>
+void scan_channel_forward_n1(const T* u, const T* delta, T A, const T* B, const T* C, T* y, T* states, T* decays,
+                             T* work, int64_t L, T& h) {
+  T* a = decays ? decays : work;
+  T* hs = states ? states : work;  // may alias a: a[t] is read before h_t overwrites it
+#pragma omp simd
+  for (int64_t t = 0; t < L; ++t) a[t] = std::exp(delta[t] * A);
+  T carry = h;
+  for (int64_t t = 0; t < L; ++t) hs[t] = carry = a[t] * carry + delta[t] * u[t] * B[t];
+  h = carry;
+  if (y) {
+#pragma omp simd
+    for (int64_t t = 0; t < L; ++t) y[t] = C[t] * hs[t];
+  }
+}
+
 template <typename T>
 void scan_channel_forward(const T* u, const T* delta, const T* A, const T* B, const T* C, T* y, T* states,
                           T* decays, int64_t L, int64_t N, T* h, bool reset) {
@@ -64,6 +84,33 @@ void scan_channel_forward(const T* u, const T* delta, const T* A, const T* B, co
   }
 }
 
+// The reverse pass for N = 1: only dL/dh_t = a_{t+1} dL/dh_{t+1} + g_t C_t is sequential; it is
+// stored in `carried` and every gradient then follows in one vectorised pass over t. Returns dL/dA.
+template <typename T>
+T scan_channel_backward_n1(const T* u, const T* delta, T A, const T* B, const T* C, const T* g, const T* hs,
+                           const T* a, T* carried, T* gu, T* gdelta, T* gB, T* gC, int64_t L) {
+  T next = T(0);  // a_{t+1} dL/dh_{t+1}
+  for (int64_t t = L - 1; t >= 0; --t) {
+    const T gh = next + g[t] * C[t];
+    carried[t] = gh;
+    next = a[t] * gh;
+  }
+  double gA = 0.0;
+#pragma omp simd reduction(+ : gA)
+  for (int64_t t = 0; t < L; ++t) {
+    const T gh = carried[t], dt = delta[t], ut = u[t];
+    const T hprev = t > 0 ? hs[t - 1] : T(0);
+    gC[t] += g[t] * hs[t];
+    gB[t] += gh * dt * ut;
+    const T sum_b = gh * B[t];
+    const T w = gh * hprev * a[t];  // dL/d(delta_t A)
+    gu[t] = dt * sum_b;
+    gdelta[t] = ut * sum_b + w * A;
+    gA += double(w * dt);
+  }
+  return T(gA);
+}
+
 // Tokens per tile in the forward: every channel of a thread's range advances through one tile
 // before the next, so the tile's B/C rows (shared by a group's channels) are reused from cache
 // instead of being re-read from memory once per channel at long L.
@@ -76,13 +123,18 @@ void forward_impl(const torch::Tensor& u, const torch::Tensor& delta, const torc
   const T *pB = B.data_ptr<T>(), *pC = C.data_ptr<T>();
   T* py = y.data_ptr<T>();
   at::parallel_for(0, s.b * s.d, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> h((end - begin) * s.N, T(0));
+    std::vector<T> h((end - begin) * s.N, T(0)), work(kTile);
     for (int64_t t0 = 0; t0 < s.L; t0 += kTile) {
       const int64_t len = std::min(kTile, s.L - t0);
       for (int64_t ch = begin; ch < end; ++ch) {
         const int64_t bb = ch / s.d, dd = ch % s.d, gg = dd / s.per_group();
         const int64_t bc = ((bb * s.g + gg) * s.L + t0) * s.N;
         const int64_t off = ch * s.L + t0;
+        if (s.N == 1) {
+          scan_channel_forward_n1<T>(pu + off, pd + off, pA[dd], pB + bc, pC + bc, py + off, nullptr, nullptr,
+                                     work.data(), len, h[ch - begin]);
+          continue;
+        }
         scan_channel_forward<T>(pu + off, pd + off, pA + dd * s.N, pB + bc, pC + bc, py + off, nullptr, nullptr, len, s.N,
                                 h.data() + (ch - begin) * s.N, false);
       }
@@ -103,7 +155,7 @@ void backward_impl(const torch::Tensor& u, const torch::Tensor& delta, const tor
   const int64_t per_block = (per_group + blocks - 1) / blocks;
   // task = (channel block, batch, group): each task owns its slice of the partial B/C gradients
   at::parallel_for(0, blocks * s.b * s.g, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> states(s.L * s.N), decays(s.L * s.N), h(s.N), gh(s.N);
+    std::vector<T> states(s.L * s.N), decays(s.L * s.N), h(s.N), gh(s.N), carried(s.N == 1 ? s.L : 0);
     std::vector<double> gA_acc(s.N);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t blk = task / (s.b * s.g), bb = (task / s.g) % s.b, gg = task % s.g;
@@ -116,6 +168,13 @@ void backward_impl(const torch::Tensor& u, const torch::Tensor& delta, const tor
       for (int64_t dd = c0; dd < c1; ++dd) {
         const int64_t ch = bb * s.d + dd;
         const T *up = pu + ch * s.L, *dp = pd + ch * s.L, *gp = pg + ch * s.L, *Ap = pA + dd * s.N;
+        if (s.N == 1) {
+          T h0 = T(0);
+          scan_channel_forward_n1<T>(up, dp, Ap[0], Bp, Cp, nullptr, states.data(), decays.data(), nullptr, s.L, h0);
+          pgA[ch] = scan_channel_backward_n1<T>(up, dp, Ap[0], Bp, Cp, gp, states.data(), decays.data(), carried.data(),
+                                                pgu + ch * s.L, pgd + ch * s.L, gBp, gCp, s.L);
+          continue;
+        }
         scan_channel_forward<T>(up, dp, Ap, Bp, Cp, nullptr, states.data(), decays.data(), s.L, s.N, h.data(),
                                 true);
         for (int64_t n = 0; n < s.N; ++n) {
