@@ -355,7 +355,7 @@ def test_folded_convolutions_without_the_cpp_kernel(monkeypatch: pytest.MonkeyPa
     # no compiler: the same fold through PyTorch's strided copies, same values
     from stereomamba.models import aggregation
 
-    monkeypatch.setattr(aggregation, "_cpp_depth_taps_available", lambda x: False)
+    monkeypatch.setattr(aggregation, "_cpp_kernels_usable", lambda x: False)
     torch.manual_seed(3)
     conv = aggregation.Conv3d(8, 4, 3, stride=(2, 1, 1), padding=1)
     x = torch.randn(1, 8, 9, 6, 5, requires_grad=True)

@@ -147,8 +147,10 @@ def _depth_taps_grad_torch(grad: torch.Tensor, offsets: Sequence[int], step: int
     return grad_source
 
 
-def _cpp_depth_taps_available(x: torch.Tensor) -> bool:
-    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+def _cpp_kernels_usable(t: torch.Tensor) -> bool:
+    """Our C++ head kernels (tap gather, batch norm, soft-argmin) take CPU float32/float64 tensors
+    outside graph capture, once built."""
+    if _is_graph_capture() or t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
         return False
     from stereomamba.ops import cpp_kernel
 
@@ -166,7 +168,7 @@ class _DepthTaps(torch.autograd.Function):
         b, c, d, h, w = x.shape
         source = x.permute(0, 2, 3, 4, 1).reshape(b, d, h * w, c)  # a view when x is channels-last-3d
         ctx.geometry = (offsets, step, tuple(x.shape))
-        ctx.use_cpp = _cpp_depth_taps_available(x)
+        ctx.use_cpp = _cpp_kernels_usable(x)
         if ctx.use_cpp:
             from stereomamba.ops.cpp_kernel import depth_taps_cpp
 
@@ -344,17 +346,13 @@ class BatchNorm3d(nn.BatchNorm3d):
 
     def _uses_row_kernel(self, x: torch.Tensor) -> bool:
         batch_statistics = self.training or (self.running_mean is None and self.running_var is None)
-        if not batch_statistics or _is_graph_capture() or x.ndim != 5 or x.device.type != "cpu":
-            return False
-        if x.dtype not in (torch.float32, torch.float64) or x.shape[1] != self.num_features:
+        if not batch_statistics or x.ndim != 5 or x.shape[1] != self.num_features:
             return False
         if not x.is_contiguous(memory_format=torch.channels_last_3d) or x.numel() <= x.shape[1]:
             return False  # (one value per channel: nn.BatchNorm3d raises its own error)
         if self.affine and (self.weight.dtype != x.dtype or self.weight.device != x.device):
             return False
-        from stereomamba.ops import cpp_kernel
-
-        return cpp_kernel.status()[0]
+        return _cpp_kernels_usable(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self._uses_row_kernel(x):
@@ -494,11 +492,7 @@ def linear_interp_matrix(n_in: int, n_out: int, dtype: torch.dtype, device: torc
 
 def _fused_regression_available(logits: torch.Tensor) -> bool:
     """The C++ soft-argmin runs for CPU float32/float64 outside graph capture, when it is built."""
-    if _is_graph_capture() or logits.device.type != "cpu" or logits.dtype not in (torch.float32, torch.float64):
-        return False
-    from stereomamba.ops import cpp_kernel
-
-    return cpp_kernel.status()[0]
+    return _cpp_kernels_usable(logits)
 
 
 def regress_disparity_tiled(logits: torch.Tensor, max_disp: int, out_size: Sequence[int],
