@@ -444,3 +444,22 @@ def test_fused_regression_kernel_rejects_malformed_inputs() -> None:
         cpp_kernel.soft_argmin_cpp(U, lower, upper, w.double(), w)
     with pytest.raises(RuntimeError, match="differ in length"):
         cpp_kernel.soft_argmin_cpp(U, lower, upper, w[:2], w[:2])
+
+
+def test_folded_convolutions_and_row_kernels_reject_bad_geometry() -> None:
+    from stereomamba.models import aggregation
+    from stereomamba.ops import cpp_kernel
+
+    with pytest.raises(ValueError, match="too small for kernel depth 5"):
+        aggregation.conv3d_as_conv2d(torch.randn(1, 2, 3, 4, 4), torch.randn(2, 2, 5, 3, 3), None, (1, 1, 1), (0, 1, 1))
+    with pytest.raises(ValueError, match="no whole phases"):
+        aggregation.conv_transpose3d_as_conv2d(torch.randn(1, 2, 3, 4, 4), torch.randn(2, 2, 3, 3, 3), None,
+                                               (2, 2, 2), (1, 1, 1), (0, 0, 0))
+    _require_cpp_kernel()
+    rows, weight = torch.randn(10, 4), torch.ones(4)
+    with pytest.raises(RuntimeError, match="weight must be a contiguous CPU vector of 4"):
+        cpp_kernel.batch_norm_rows_cpp(rows, torch.ones(3), torch.zeros(4), 1e-5, torch.empty(10, 4))
+    with pytest.raises(RuntimeError, match="output and input differ"):
+        cpp_kernel.batch_norm_rows_cpp(rows, weight, torch.zeros(4), 1e-5, torch.empty(9, 4))
+    with pytest.raises(RuntimeError, match="gradient and input shapes differ"):
+        cpp_kernel.batch_norm_rows_grad_cpp(torch.randn(9, 4), rows, torch.zeros(4), torch.ones(4), weight)
