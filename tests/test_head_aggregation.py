@@ -329,6 +329,23 @@ def test_depth_folded_convolution_matches_float64(batch, kernel, stride, padding
     _assert_conv_matches_float64(conv, x.requires_grad_())
 
 
+@pytest.mark.parametrize(("kernel", "stride", "padding", "bias"), [
+    (3, 1, 1, False),                        # the classifiers
+    ((3, 3, 5), (1, 2, 1), (2, 0, 2), True),  # padding wider than needed, spatial stride, bias
+    ((5, 1, 1), 1, 0, False),                # no padding: fewer output slices than input
+])
+def test_one_output_convolution_matches_float64(kernel, stride, padding, bias):
+    from stereomamba.models.aggregation import Conv3d, conv3d_route
+
+    torch.manual_seed(6)
+    conv = Conv3d(8, 1, kernel, stride=stride, padding=padding, bias=bias)
+    x = torch.randn(1, 8, 7, 12, 10).contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+    assert conv3d_route(conv, x) == "band"
+    _assert_conv_matches_float64(conv, x)
+    assert conv3d_route(Conv3d(8, 1, 3, stride=2), x) == "fold"  # depth stride 2: no band
+    assert conv3d_route(conv, torch.randn(2, 8, 7, 12, 10)) == "native"
+
+
 def test_depth_taps_kernel_matches_the_pytorch_gather() -> None:
     # the C++ gather and its adjoint against the strided-copy fallback, on offsets that leave the volume
     from stereomamba.models import aggregation
@@ -452,6 +469,9 @@ def test_folded_convolutions_and_row_kernels_reject_bad_geometry() -> None:
 
     with pytest.raises(ValueError, match="too small for kernel depth 5"):
         aggregation.conv3d_as_conv2d(torch.randn(1, 2, 3, 4, 4), torch.randn(2, 2, 5, 3, 3), None, (1, 1, 1), (0, 1, 1))
+    with pytest.raises(ValueError, match="needs batch 1, one output channel"):
+        aggregation.conv3d_one_output_as_conv2d(torch.randn(2, 2, 3, 4, 4), torch.randn(1, 2, 3, 3, 3), None,
+                                                (1, 1, 1), (1, 1, 1))
     with pytest.raises(ValueError, match="no whole phases"):
         aggregation.conv_transpose3d_as_conv2d(torch.randn(1, 2, 3, 4, 4), torch.randn(2, 2, 3, 3, 3), None,
                                                (2, 2, 2), (1, 1, 1), (0, 0, 0))

@@ -87,6 +87,8 @@ def build_concat_volume(left: torch.Tensor, right: torch.Tensor, levels: int) ->
 #   69 ms) and runs natively.
 # - 1x1x1 convolutions always run folded: a matrix product on the channels-last view, no copy,
 #   where the native path returns a contiguous tensor.
+# - A slow-path convolution with one output channel (the classifiers) runs as one 2D convolution
+#   with the output depth slices as channels (conv3d_one_output_as_conv2d).
 _NATIVE_CONV3D_MAX_ELEMENTS = 20480
 
 
@@ -224,6 +226,36 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     return _planes_to_volume(y, b)
 
 
+def conv3d_one_output_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                                stride: Sequence[int], padding: Sequence[int]) -> torch.Tensor:
+    """A batch-1, one-output-channel ``F.conv3d`` with depth stride 1 as one ``F.conv2d`` whose
+    output channels are the output depth slices.
+
+    The (zero-padded) depth slices become (D + 2p)·C input channels and a banded weight maps them
+    to the D_out slices, slice o reading slices o..o+kd-1. That multiplies zeros (the band is kd
+    of D + 2p slices wide) but gives oneDNN D_out output channels to vectorise over instead of
+    one: the tiny model's classifiers (8 -> 1 channel, 16 x 64 x 128) take 18 instead of 34 ms
+    forward+backward (2026-12-16).
+    """
+    _, c, d, h, w = x.shape
+    _, _, kd, kh, kw = weight.shape
+    pd = int(padding[0])
+    d_out = d + 2 * pd - kd + 1
+    if x.shape[0] != 1 or weight.shape[0] != 1 or int(stride[0]) != 1 or d_out < 1:
+        raise ValueError(f"conv3d_one_output_as_conv2d: needs batch 1, one output channel, depth stride 1 and "
+                         f"depth {d} >= kernel depth {kd} - 2 * padding {pd}; got input {tuple(x.shape)}, "
+                         f"weight {tuple(weight.shape)}, stride {tuple(stride)}")
+    slices = F.pad(x.permute(0, 3, 4, 2, 1), (0, 0, pd, pd))  # (1, H, W, D + 2p, C)
+    planes = slices.reshape(1, h, w, (d + 2 * pd) * c).permute(0, 3, 1, 2)  # channels-last
+    band = weight.new_zeros((d_out, d + 2 * pd, c, kh, kw))
+    rows = torch.arange(d_out, device=x.device)
+    for k in range(kd):
+        band[rows, rows + k] = weight[0, :, k].expand(d_out, c, kh, kw)
+    y = F.conv2d(planes, band.view(d_out, (d + 2 * pd) * c, kh, kw), None if bias is None else bias.expand(d_out),
+                 stride=tuple(stride[1:]), padding=tuple(padding[1:]))
+    return y.unsqueeze(1)  # (1, 1, D_out, H', W')
+
+
 def transposed_depth_phases(depth: int, kernel: int, stride: int, padding: int,
                             output_padding: int) -> list[list[tuple[int, int]]] | None:
     """For a transposed convolution along depth: per output phase ``r`` (slices ``o = stride*j + r``),
@@ -266,10 +298,14 @@ def conv_transpose3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torc
 
 
 def conv3d_route(conv: nn.Conv3d, x: torch.Tensor) -> str:
-    """How :class:`Conv3d` computes ``conv(x)``: ``"fold"`` or ``"native"``."""
+    """How :class:`Conv3d` computes ``conv(x)``: ``"band"``, ``"fold"`` or ``"native"``."""
     if not _foldable(conv, x):
         return "native"
-    return "fold" if math.prod(conv.kernel_size) == 1 or _native_would_be_slow(x) else "native"
+    if math.prod(conv.kernel_size) == 1:
+        return "fold"
+    if not _native_would_be_slow(x):
+        return "native"
+    return "band" if conv.out_channels == 1 and conv.stride[0] == 1 else "fold"
 
 
 def conv_transpose3d_route(conv: nn.ConvTranspose3d, x: torch.Tensor, output_size: Sequence[int] | None = None) -> str:
@@ -286,8 +322,11 @@ class Conv3d(nn.Conv3d):
     """``nn.Conv3d`` (same parameters and keys) that avoids PyTorch's slow CPU paths."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if conv3d_route(self, x) == "fold":
+        route = conv3d_route(self, x)
+        if route == "fold":
             return conv3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding)  # type: ignore[arg-type]
+        if route == "band":
+            return conv3d_one_output_as_conv2d(x, self.weight, self.bias, self.stride, self.padding)  # type: ignore[arg-type]
         return super().forward(x)
 
 
