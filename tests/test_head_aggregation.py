@@ -261,7 +261,9 @@ def test_fused_regression_survives_extreme_logits() -> None:
     torch.testing.assert_close(fused.double(), plain, rtol=0, atol=1e-4)
 
 
-def test_fused_regression_bands_hold_only_the_coarse_levels(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fused_regression_bands_hold_only_the_coarse_grid(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the C++ kernel interpolates columns and levels itself: a band is (b, d, rows, w), coarse
+    # levels and coarse columns, within the tile budget
     from stereomamba.models import aggregation
     from stereomamba.ops import cpp_kernel
 
@@ -269,17 +271,42 @@ def test_fused_regression_bands_hold_only_the_coarse_levels(monkeypatch: pytest.
     shapes: list[tuple[int, ...]] = []
     real = cpp_kernel.soft_argmin_cpp
 
-    def spy(band, *args):  # type: ignore[no-untyped-def]
+    def spy(band, *args, **kwargs):  # type: ignore[no-untyped-def]
         shapes.append(tuple(band.shape))
-        return real(band, *args)
+        return real(band, *args, **kwargs)
 
     monkeypatch.setattr(cpp_kernel, "soft_argmin_cpp", spy)
     logits = torch.randn(1, 1, 12, 16, 16)
-    budget = 12 * 64 * 5  # five output rows of the 12 coarse levels x 64 columns
+    budget = 12 * 16 * 5  # five output rows of the 12 coarse levels x 16 coarse columns
     tiled = regress_disparity_tiled(logits, 48, (64, 64), max_tile_elements=budget)
-    assert all(math.prod(shape) <= budget for shape in shapes) and len(shapes) == 13
+    assert shapes and all(shape[1] == 12 and shape[3] == 16 and math.prod(shape) <= budget for shape in shapes)
+    assert len(shapes) == 13
     monkeypatch.setattr(aggregation, "_fused_regression_available", lambda logits: False)
     torch.testing.assert_close(tiled, regress_disparity_tiled(logits, 48, (64, 64)), rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize(("w_in", "w_out"), [(5, 5), (5, 17), (8, 32), (7, 3), (1, 4)])
+def test_fused_soft_argmin_column_taps_match_explicit_interpolation(w_in: int, w_out: int) -> None:
+    # the kernel's own column interpolation equals interpolating the band first (a matrix product)
+    # and calling it without column taps; gradients too (float64)
+    from stereomamba.models.aggregation import linear_interp_matrix, linear_interp_taps
+    from stereomamba.ops import cpp_kernel
+
+    _require_cpp_kernel()
+    torch.manual_seed(w_in * 31 + w_out)
+    U = (torch.randn(2, 6, 3, w_in, dtype=torch.float64) * 3).requires_grad_()
+    lo, hi, frac = linear_interp_taps(6, 24)
+    levels = (lo, hi, 1.0 - frac, frac)
+    clo, chi, cfrac = linear_interp_taps(w_in, w_out)
+    fused = cpp_kernel.soft_argmin_cpp(U, *levels, columns=(clo, chi, 1.0 - cfrac, cfrac))
+    explicit = cpp_kernel.soft_argmin_cpp(torch.matmul(U, linear_interp_matrix(w_in, w_out, U.dtype, U.device).t()),
+                                          *levels)
+    assert fused.shape == (2, 3, w_out)
+    probe = torch.randn_like(fused)
+    (g_fused,) = torch.autograd.grad((fused * probe).sum(), U)
+    (g_explicit,) = torch.autograd.grad((explicit * probe).sum(), U)
+    torch.testing.assert_close(fused, explicit, rtol=0, atol=1e-12)
+    torch.testing.assert_close(g_fused, g_explicit, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize(("kernel", "stride", "padding", "output_padding", "bias", "route"), [
@@ -380,6 +407,46 @@ def test_folded_convolutions_without_the_cpp_kernel(monkeypatch: pytest.MonkeyPa
     _assert_conv_matches_float64(conv, x)
 
 
+@pytest.mark.parametrize(("slices", "out_channels", "kernel", "stride", "padding", "bias"), [
+    (2, 8, 3, 1, 1, False),                 # the tiny model's 8 -> 8 layers
+    (4, 4, 3, 1, 1, True),                  # four slices per plane, bias repeated per slot
+    (3, 5, (3, 1, 5), (2, 1, 2), (1, 0, 2), True),  # depth stride 2: slots two taps apart
+    (2, 6, (5, 3, 3), 1, (2, 1, 1), False),  # kernel depth 5, wider band
+])
+def test_slices_per_plane_fold_matches_float64(slices, out_channels, kernel, stride, padding, bias):
+    # G output slices per 2D sample through a banded weight: still exactly the 3D convolution
+    from stereomamba.models.aggregation import Conv3d, conv3d_as_conv2d
+
+    class Folded(Conv3d):
+        def forward(self, x):  # type: ignore[no-untyped-def]
+            return conv3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding, slices)
+
+    torch.manual_seed(slices * 7 + out_channels)
+    conv = Folded(8, out_channels, kernel, stride=stride, padding=padding, bias=bias)
+    depth = {1: 12, 2: 23}[conv.stride[0]] if slices != 3 else 11  # 12, 12 and 6 output slices
+    x = torch.randn(1, 8, depth, 9, 10).contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+    y = conv(x)
+    assert y.shape[2] % slices == 0 and y.is_contiguous(memory_format=torch.channels_last_3d)
+    _assert_conv_matches_float64(conv, x)
+    with pytest.raises(ValueError, match="not a multiple of slices_per_plane 5"):
+        conv3d_as_conv2d(x, conv.weight, None, conv.stride, conv.padding, 5)
+
+
+def test_slices_per_plane_rule() -> None:
+    from stereomamba.models.aggregation import Conv3d, folded_slices_per_plane
+
+    assert folded_slices_per_plane(8, 16, 1) == 2
+    assert folded_slices_per_plane(4, 16, 1) == 4
+    assert folded_slices_per_plane(8, 15, 1) == 1  # does not divide the output depth
+    assert folded_slices_per_plane(8, 16, 2) == 1  # stride 2: measured no faster
+    assert folded_slices_per_plane(16, 16, 1) == folded_slices_per_plane(32, 8, 1) == 1
+    assert folded_slices_per_plane(1, 16, 1) == folded_slices_per_plane(6, 16, 1) == 1
+    x = torch.randn(1, 8, 16, 8, 8)
+    assert Conv3d(8, 8, 3, padding=1)._slices_per_plane(x) == 2
+    assert Conv3d(8, 8, 3, stride=2, padding=1)._slices_per_plane(x) == 1
+    assert Conv3d(8, 8, 1)._slices_per_plane(x) == 1
+
+
 def test_depth_fold_is_used_only_where_it_is_faster(monkeypatch):
     from stereomamba.models.aggregation import Conv3d, conv3d_route
 
@@ -461,6 +528,12 @@ def test_fused_regression_kernel_rejects_malformed_inputs() -> None:
         cpp_kernel.soft_argmin_cpp(U, lower, upper, w.double(), w)
     with pytest.raises(RuntimeError, match="differ in length"):
         cpp_kernel.soft_argmin_cpp(U, lower, upper, w[:2], w[:2])
+    columns = (torch.tensor([0, 4]), torch.tensor([1, 4]), torch.full((2,), 0.5), torch.full((2,), 0.5))
+    assert cpp_kernel.soft_argmin_cpp(U, lower, upper, w, w, columns=columns).shape == (1, 3, 2)
+    with pytest.raises(RuntimeError, match="column tap out of range"):
+        cpp_kernel.soft_argmin_cpp(U, lower, upper, w, w, columns=(columns[0], torch.tensor([1, 5]), *columns[2:]))
+    with pytest.raises(RuntimeError, match="column taps and weights differ"):
+        cpp_kernel.soft_argmin_cpp(U, lower, upper, w, w, columns=(*columns[:2], w, w))
 
 
 def test_folded_convolutions_and_row_kernels_reject_bad_geometry() -> None:

@@ -206,24 +206,56 @@ def _planes_to_volume(y: torch.Tensor, b: int) -> torch.Tensor:
 
 
 def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
-                     stride: Sequence[int], padding: Sequence[int]) -> torch.Tensor:
+                     stride: Sequence[int], padding: Sequence[int], slices_per_plane: int = 1) -> torch.Tensor:
     """``F.conv3d`` (groups 1, dilation 1, zero padding) computed as one ``F.conv2d``.
 
     Output depth slice ``o`` reads input slices ``o*sd - pd + k`` for the kd taps ``k``; those
     slices are stacked along channels (tap-major, matching ``weight`` permuted to (O, kd, C, kh, kw))
-    and the depth is folded into the batch. The result is returned as a channels-last-3d view
-    of the 2D output (no copy back to the contiguous layout).
+    and the depth is folded into the batch. With ``slices_per_plane`` G > 1, each 2D sample
+    computes G consecutive output slices at once: it stacks the (G-1)*sd + kd input slices they
+    read, and a banded weight (zeros where a slice is not read) gives G*O output channels. That
+    multiplies some zeros, but oneDNN vectorises over output channels, and 8 of them fill half
+    an AVX-512 register: for the tiny model's 8 -> 8 convolutions G = 2 is 17 % faster forward +
+    backward (2026-12-16). The output depth must be a multiple of G.
+
+    The result is a channels-last-3d view of the 2D output (G = 1: no copy back to the
+    contiguous layout; G > 1: one copy that moves the G slices out of the channels).
     """
     b, c, d, h, w = x.shape
     out_channels, _, kd, kh, kw = weight.shape
-    sd, pd = int(stride[0]), int(padding[0])
+    sd, pd, g = int(stride[0]), int(padding[0]), int(slices_per_plane)
     d_out = (d + 2 * pd - kd) // sd + 1
     if d_out < 1:
         raise ValueError(f"conv3d_as_conv2d: depth {d} is too small for kernel depth {kd} with padding {pd}")
-    planes = depth_taps(x, [k - pd for k in range(kd)], sd, d_out)
-    planar_weight = weight.permute(0, 2, 1, 3, 4).reshape(out_channels, kd * c, kh, kw)
-    y = F.conv2d(planes, planar_weight, bias, stride=tuple(stride[1:]), padding=tuple(padding[1:]))
-    return _planes_to_volume(y, b)
+    if g < 1 or d_out % g:
+        raise ValueError(f"conv3d_as_conv2d: output depth {d_out} is not a multiple of slices_per_plane {g}")
+    taps = (g - 1) * sd + kd
+    planes = depth_taps(x, [k - pd for k in range(taps)], g * sd, d_out // g)
+    planar_weight = weight.permute(0, 2, 1, 3, 4)  # (O, kd, C, kh, kw)
+    if g > 1:
+        band = weight.new_zeros((g, out_channels, taps, c, kh, kw))
+        for slot in range(g):
+            band[slot, :, slot * sd: slot * sd + kd] = planar_weight
+        planar_weight, bias = band, None if bias is None else bias.repeat(g)
+    y = F.conv2d(planes, planar_weight.reshape(g * out_channels, taps * c, kh, kw), bias,
+                 stride=tuple(stride[1:]), padding=tuple(padding[1:]))
+    if g == 1:
+        return _planes_to_volume(y, b)
+    h_out, w_out = y.shape[2:]
+    slices = y.permute(0, 2, 3, 1).reshape(b, d_out // g, h_out, w_out, g, out_channels)
+    return slices.permute(0, 1, 4, 2, 3, 5).reshape(b, d_out, h_out, w_out, out_channels).permute(0, 4, 1, 2, 3)
+
+
+def folded_slices_per_plane(out_channels: int, d_out: int, depth_stride: int) -> int:
+    """G for :func:`conv3d_as_conv2d`: enough output slices per 2D sample to give it 16 output
+    channels (one AVX-512 register of float32), when that divides the output depth; else 1.
+    Depth stride 1 only: at stride 2 the slices share fewer taps and G = 2 gained nothing
+    (8 -> 8 channels at 16 x 64 x 128: 10.6 vs 10.3 ms; stride 1: 35.6 vs 43.9 ms; 4 -> 4 with
+    G = 4: 15.7 vs 19.7 ms, 2026-12-16). 1-channel convolutions take the band route instead."""
+    if depth_stride != 1 or out_channels < 2 or out_channels >= 16 or 16 % out_channels:
+        return 1
+    g = 16 // out_channels
+    return g if d_out % g == 0 else 1
 
 
 def conv3d_one_output_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
@@ -321,10 +353,17 @@ def conv_transpose3d_route(conv: nn.ConvTranspose3d, x: torch.Tensor, output_siz
 class Conv3d(nn.Conv3d):
     """``nn.Conv3d`` (same parameters and keys) that avoids PyTorch's slow CPU paths."""
 
+    def _slices_per_plane(self, x: torch.Tensor) -> int:
+        if math.prod(self.kernel_size) == 1:
+            return 1  # a 1x1x1 fold is a plain pointwise conv: nothing to band
+        d_out = (x.shape[2] + 2 * self.padding[0] - self.kernel_size[0]) // self.stride[0] + 1  # type: ignore[index]
+        return folded_slices_per_plane(self.out_channels, d_out, self.stride[0])  # type: ignore[index]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         route = conv3d_route(self, x)
         if route == "fold":
-            return conv3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding)  # type: ignore[arg-type]
+            return conv3d_as_conv2d(x, self.weight, self.bias, self.stride, self.padding,  # type: ignore[arg-type]
+                                    self._slices_per_plane(x))
         if route == "band":
             return conv3d_one_output_as_conv2d(x, self.weight, self.bias, self.stride, self.padding)  # type: ignore[arg-type]
         return super().forward(x)
@@ -553,47 +592,53 @@ def _regress_tiled(logits: torch.Tensor, max_disp: int, h_out: int, w_out: int,
     b, _, d_in, h_in, w_in = logits.shape
     dt, dev = logits.dtype, logits.device
     mat_h = linear_interp_matrix(h_in, h_out, dt, dev)  # (H, h)
-    mat_w = linear_interp_matrix(w_in, w_out, dt, dev)  # (W, w)
     fused = _fused_regression_available(logits)
-    along_disparity = _fused_along_disparity(d_in, max_disp, dt) if fused else _bands_along_disparity(d_in, max_disp, dt, dev)
-    # the fused kernel never holds the D levels, so its bands are bounded by the d coarse levels;
-    # the whole batch goes through each band together: no Python loop over the batch, so an
-    # exported (traced) graph keeps a dynamic batch dimension
-    rows_per_tile = max(1, max_tile_elements // (b * (d_in if fused else max_disp) * w_out))
+    regress = (_fused_along_columns_and_disparity(d_in, max_disp, w_in, w_out, dt) if fused
+               else _bands_along_columns_and_disparity(d_in, max_disp, w_in, w_out, dt, dev))
+    # the fused kernel holds neither the D levels nor the W columns, so its bands are bounded by
+    # the (d, w) coarse grid; the whole batch goes through each band together: no Python loop over
+    # the batch, so an exported (traced) graph keeps a dynamic batch dimension
+    rows_per_tile = max(1, max_tile_elements // (b * (d_in * w_in if fused else max_disp * w_out)))
     cost = logits[:, 0]  # (b, d, h, w)
     bands = []
     for y0 in range(0, h_out, rows_per_tile):
         y1 = min(h_out, y0 + rows_per_tile)
         band = torch.matmul(mat_h[y0:y1], cost)  # (b, d, rows, w)
-        band = torch.matmul(band, mat_w.t())  # (b, d, rows, W)
-        bands.append(along_disparity(band, y1 - y0, w_out))
+        bands.append(regress(band, y1 - y0))
     return torch.cat(bands, dim=1) if len(bands) > 1 else bands[0]
 
 
-RegressBand = Callable[[torch.Tensor, int, int], torch.Tensor]
+RegressBand = Callable[[torch.Tensor, int], torch.Tensor]
 
 
-def _bands_along_disparity(d_in: int, max_disp: int, dt: torch.dtype, dev: torch.device) -> RegressBand:
-    """PyTorch form: (b, d, rows, W) -> interpolate to D levels (a matrix product), softmax, expectation."""
+def _bands_along_columns_and_disparity(d_in: int, max_disp: int, w_in: int, w_out: int, dt: torch.dtype,
+                                       dev: torch.device) -> RegressBand:
+    """PyTorch form: (b, d, rows, w) -> interpolate to W columns and D levels (matrix products),
+    softmax, expectation."""
+    mat_w = linear_interp_matrix(w_in, w_out, dt, dev)  # (W, w)
     mat_d = linear_interp_matrix(d_in, max_disp, dt, dev)  # (D, d)
     levels = torch.arange(max_disp, dtype=dt, device=dev).view(max_disp, 1)
 
-    def regress(band: torch.Tensor, rows: int, width: int) -> torch.Tensor:
+    def regress(band: torch.Tensor, rows: int) -> torch.Tensor:
+        band = torch.matmul(band, mat_w.t())  # (b, d, rows, W)
         prob = torch.softmax(torch.matmul(mat_d, band.flatten(2)), dim=1)  # (b, D, rows * W)
-        return (prob * levels).sum(dim=1).unflatten(1, (rows, width))
+        return (prob * levels).sum(dim=1).unflatten(1, (rows, w_out))
 
     return regress
 
 
-def _fused_along_disparity(d_in: int, max_disp: int, dt: torch.dtype) -> RegressBand:
-    """C++ form (CPU): the same maths per pixel, the D levels recomputed, never stored."""
+def _fused_along_columns_and_disparity(d_in: int, max_disp: int, w_in: int, w_out: int, dt: torch.dtype) -> RegressBand:
+    """C++ form (CPU): the same maths per output row, the W columns and D levels recomputed, never stored."""
     from stereomamba.ops import cpp_kernel
 
-    lower, upper, frac = linear_interp_taps(d_in, max_disp)
-    w_lower, w_upper = (1.0 - frac).to(dt), frac.to(dt)
+    def taps(n_in: int, n_out: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        lower, upper, frac = linear_interp_taps(n_in, n_out)
+        return lower, upper, (1.0 - frac).to(dt), frac.to(dt)
 
-    def regress(band: torch.Tensor, rows: int, width: int) -> torch.Tensor:
-        return cpp_kernel.soft_argmin_cpp(band, lower, upper, w_lower, w_upper)
+    levels, columns = taps(d_in, max_disp), taps(w_in, w_out)
+
+    def regress(band: torch.Tensor, rows: int) -> torch.Tensor:
+        return cpp_kernel.soft_argmin_cpp(band, *levels, columns=columns)
 
     return regress
 

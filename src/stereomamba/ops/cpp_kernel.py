@@ -116,31 +116,37 @@ def ssd_core_cpp(x: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Te
 
 class _SoftArgminCpp(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, U, lower, upper, w_lower, w_upper):  # type: ignore[override]
+    def forward(ctx, U, *taps):  # type: ignore[override]
         module = _loaded_module()
         U = U.contiguous()
-        out, softmax_max, softmax_sum = module.soft_argmin_forward(U, lower, upper, w_lower, w_upper)
+        out, softmax_max, softmax_sum = module.soft_argmin_forward(U, *taps)
         # the per-pixel softmax max and sum spare the backward two passes over the levels
-        ctx.save_for_backward(U, lower, upper, w_lower, w_upper, out, softmax_max, softmax_sum)
+        ctx.save_for_backward(U, *taps, out, softmax_max, softmax_sum)
         return out
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         module = _loaded_module()
         grad_U = module.soft_argmin_backward(*ctx.saved_tensors, grad.contiguous())
-        return grad_U, None, None, None, None
+        return (grad_U,) + (None,) * 8
 
 
 def soft_argmin_cpp(U: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, w_lower: torch.Tensor,
-                    w_upper: torch.Tensor) -> torch.Tensor:
-    """U (b, d, R, W) -> (b, R, W): ``sum_k k softmax_k(w_lower[k] U[lower[k]] + w_upper[k] U[upper[k]])``.
+                    w_upper: torch.Tensor,
+                    columns: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """U (b, d, R, w) -> (b, R, W): ``sum_k k softmax_k(w_lower[k] Uc[lower[k]] + w_upper[k] Uc[upper[k]])``.
 
-    The volume of D = len(lower) levels is never stored: forward and backward recompute it row by row
-    (the backward from the forward's per-pixel softmax max and sum, so in one pass).
+    ``Uc`` is U interpolated along its columns by ``columns = (lower, upper, w_lower, w_upper)``
+    (W = their length), or U itself (W = w) without them. Neither the column-interpolated band
+    nor the volume of D = len(lower) levels is ever stored: forward and backward recompute them
+    row by row (the backward from the forward's per-pixel softmax max and sum, so in one pass).
     """
     if U.device.type != "cpu":
         raise RuntimeError(f"the C++ soft-argmin kernel needs CPU tensors, got {U.device}")
-    return _SoftArgminCpp.apply(U, lower, upper, w_lower, w_upper)
+    if columns is None:
+        none = torch.empty(0, dtype=torch.long)
+        columns = (none, none, U.new_empty(0), U.new_empty(0))
+    return _SoftArgminCpp.apply(U, lower, upper, w_lower, w_upper, *columns)
 
 
 def depth_taps_cpp(x: torch.Tensor, offsets: list[int], step: int, n: int) -> torch.Tensor:

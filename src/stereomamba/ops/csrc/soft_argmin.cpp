@@ -1,152 +1,251 @@
 // Fused disparity regression for CPU tensors: linear interpolation of cost logits along the
-// disparity axis, softmax over disparity and the expectation sum_k k p_k, per pixel, without
-// materialising the (D, H, W) volume. Written for stereomamba.
+// columns and the disparity axis, softmax over disparity and the expectation sum_k k p_k, per
+// pixel, without materialising the (D, H, W) volume. Written for stereomamba.
 //
-// U: (b, d, R, W) logits already interpolated to the output rows and columns. Level k of the
-// output volume is  V_k = w_lo[k] * U[lo[k]] + w_hi[k] * U[hi[k]]  (the 1-D linear taps of the
-// trilinear upsampling, computed in Python). Forward: disp = sum_k k softmax_k(V), and the
-// per-pixel max m and sum s of the softmax (two small (b, R, W) maps). Backward, from those:
-// dV_k = exp(V_k - m) / s (k - disp) g, scattered to U through the same taps. Each task owns whole
-// output rows, vectorised over the row's pixels; the volume row (D x W) is recomputed, never stored.
+// U: (b, d, R, w) logits already interpolated to the output rows. Optional column taps (length
+// W) interpolate each row to W columns, Uc[j, x] = cw_lo[x] U[j, c_lo[x]] + cw_hi[x] U[j, c_hi[x]]
+// (without them W = w and Uc = U). Level k of the output volume is
+// V_k = w_lo[k] Uc[lo[k]] + w_hi[k] Uc[hi[k]]  (the 1-D linear taps of the trilinear upsampling,
+// computed in Python). Forward: disp = sum_k k softmax_k(V), and the per-pixel max m and sum s of
+// the softmax (two small (b, R, W) maps). Backward, from those: dV_k = exp(V_k - m) / s (k - disp) g,
+// sent back to U through the same taps.
+//
+// Each task owns whole output rows. It first gathers the row's d coarse levels into one
+// contiguous (d, W) buffer: read straight from U, the levels lie a whole (R, w) plane apart, and
+// those power-of-two strides map every level to the same cache sets (the old kernel ran at a
+// quarter of this speed). The D levels are then recomputed per block of columns, never stored.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <vector>
 
 namespace {
 
+constexpr int64_t kBlock = 64;  // columns per block: a (D, kBlock) level buffer stays in L1/L2
+// The level loops ask for 16 lanes: with AVX-512 that is one zmm register and libmvec's 16-wide exp,
+// 1.4x faster here than gcc's default 8 (2026-12-16); other kernels keep the default width, since a
+// global -mprefer-vector-width=512 made the depth-tap gather's backward 2.5x slower.
+
 struct Taps {
   std::vector<int64_t> lo, hi;
 };
 
-Taps taps_of(const torch::Tensor& lo, const torch::Tensor& hi, int64_t d) {
-  TORCH_CHECK(lo.dim() == 1 && hi.sizes() == lo.sizes(), "soft_argmin_cpp: lo/hi must be 1-D of equal length");
+Taps taps_of(const torch::Tensor& lo, const torch::Tensor& hi, int64_t n, const char* what) {
+  TORCH_CHECK(lo.dim() == 1 && hi.sizes() == lo.sizes(), "soft_argmin_cpp: ", what, " lo/hi must be 1-D of equal length");
   auto lo64 = lo.to(torch::kLong).contiguous(), hi64 = hi.to(torch::kLong).contiguous();
   Taps t{std::vector<int64_t>(lo64.data_ptr<int64_t>(), lo64.data_ptr<int64_t>() + lo64.numel()),
          std::vector<int64_t>(hi64.data_ptr<int64_t>(), hi64.data_ptr<int64_t>() + hi64.numel())};
   for (size_t k = 0; k < t.lo.size(); ++k)
-    TORCH_CHECK(t.lo[k] >= 0 && t.lo[k] < d && t.hi[k] >= 0 && t.hi[k] < d, "soft_argmin_cpp: tap out of range");
+    TORCH_CHECK(t.lo[k] >= 0 && t.lo[k] < n && t.hi[k] >= 0 && t.hi[k] < n, "soft_argmin_cpp: ", what,
+                " tap out of range");
   return t;
 }
 
-// Per-pixel max of V over k and then the softmax sums s = sum e_k, t = sum k e_k, e_k = exp(V_k - m).
+// Both interpolations; `cols` empty means none along the columns. The column taps are also kept
+// as int32 so that the row gathers vectorise (AVX-512 gathers take 32-bit indices).
 template <typename T>
-void row_statistics(const T* U, int64_t plane, int64_t W, const Taps& taps, const T* wl, const T* wh, T* m, T* s,
-                    T* t) {
-  const int64_t D = static_cast<int64_t>(taps.lo.size());
-  for (int64_t x = 0; x < W; ++x) m[x] = -std::numeric_limits<T>::infinity();
-  for (int64_t k = 0; k < D; ++k) {
-    const T *a = U + taps.lo[k] * plane, *b = U + taps.hi[k] * plane;
-    const T p = wl[k], q = wh[k];
-#pragma omp simd
-    for (int64_t x = 0; x < W; ++x) m[x] = std::max(m[x], p * a[x] + q * b[x]);
+struct Interp {
+  Taps levels, cols;
+  const T *wl, *wh, *cwl, *cwh;
+  std::vector<int32_t> col_lo, col_hi;
+  int64_t D() const { return static_cast<int64_t>(levels.lo.size()); }
+};
+
+// rows (d, W) <- the task's row of U, (d, w) with plane stride `plane`, interpolated along columns.
+template <typename T>
+void gather_row(const T* u, int64_t d, int64_t w, int64_t plane, int64_t W, const Interp<T>& ip, T* rows) {
+  const int32_t *lo = ip.col_lo.data(), *hi = ip.col_hi.data();
+  const T *p = ip.cwl, *q = ip.cwh;
+  for (int64_t j = 0; j < d; ++j) {
+    const T* __restrict__ src = u + j * plane;
+    T* __restrict__ dst = rows + j * W;
+    if (ip.cols.lo.empty()) {
+      std::copy(src, src + w, dst);
+    } else {
+#pragma omp simd simdlen(16)
+      for (int64_t x = 0; x < W; ++x) dst[x] = p[x] * src[lo[x]] + q[x] * src[hi[x]];
+    }
   }
-  for (int64_t x = 0; x < W; ++x) s[x] = t[x] = T(0);
+}
+
+// The adjoint of gather_row: g_rows (d, W) added into the task's row of gU.
+template <typename T>
+void scatter_row(const T* g_rows, int64_t d, int64_t w, int64_t plane, int64_t W, const Interp<T>& ip, T* gu) {
+  const int32_t *lo = ip.col_lo.data(), *hi = ip.col_hi.data();
+  const T *p = ip.cwl, *q = ip.cwh;
+  for (int64_t j = 0; j < d; ++j) {
+    const T* __restrict__ src = g_rows + j * W;
+    T* __restrict__ dst = gu + j * plane;
+    if (ip.cols.lo.empty()) {
+      for (int64_t x = 0; x < w; ++x) dst[x] += src[x];
+    } else {
+      // lo and hi may coincide (clamped edge taps), and neighbouring x share taps: a plain
+      // sequential accumulation (a vectorised scatter would lose colliding updates)
+      for (int64_t x = 0; x < W; ++x) dst[lo[x]] += p[x] * src[x];
+      for (int64_t x = 0; x < W; ++x) dst[hi[x]] += q[x] * src[x];
+    }
+  }
+}
+
+// v (D, n) <- the levels of columns [x0, x0 + n) of rows (d, W); m (n) <- their max over k.
+template <typename T>
+void levels_of_block(const T* rows, int64_t W, int64_t x0, int64_t n, const Interp<T>& ip, T* v, T* m) {
+  const int64_t D = ip.D();
+  for (int64_t x = 0; x < n; ++x) m[x] = -std::numeric_limits<T>::infinity();
   for (int64_t k = 0; k < D; ++k) {
-    const T *a = U + taps.lo[k] * plane, *b = U + taps.hi[k] * plane;
-    const T p = wl[k], q = wh[k], level = T(k);
-#pragma omp simd
-    for (int64_t x = 0; x < W; ++x) {
-      const T e = std::exp(p * a[x] + q * b[x] - m[x]);
-      s[x] += e;
-      t[x] += level * e;
+    const T *a = rows + ip.levels.lo[k] * W + x0, *b = rows + ip.levels.hi[k] * W + x0;
+    const T p = ip.wl[k], q = ip.wh[k];
+    T* vk = v + k * n;
+#pragma omp simd simdlen(16)
+    for (int64_t x = 0; x < n; ++x) {
+      vk[x] = p * a[x] + q * b[x];
+      m[x] = std::max(m[x], vk[x]);
     }
   }
 }
 
 template <typename T>
-void forward_impl(const torch::Tensor& U, const Taps& taps, const T* wl, const T* wh, torch::Tensor& out,
-                  torch::Tensor& max, torch::Tensor& sum) {
-  const int64_t b = U.size(0), d = U.size(1), R = U.size(2), W = U.size(3);
+void forward_impl(const torch::Tensor& U, const Interp<T>& ip, int64_t W, torch::Tensor& out, torch::Tensor& max,
+                  torch::Tensor& sum) {
+  const int64_t b = U.size(0), d = U.size(1), R = U.size(2), w = U.size(3), D = ip.D();
   const T* pu = U.data_ptr<T>();
   T *po = out.data_ptr<T>(), *pm = max.data_ptr<T>(), *ps = sum.data_ptr<T>();
   at::parallel_for(0, b * R, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> t(W);
+    std::vector<T> rows(d * W), v(D * kBlock), t(kBlock);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t bb = task / R, r = task % R;
-      T *o = po + task * W, *m = pm + task * W, *s = ps + task * W;
-      row_statistics<T>(pu + (bb * d * R + r) * W, R * W, W, taps, wl, wh, m, s, t.data());
-      for (int64_t x = 0; x < W; ++x) o[x] = t[x] / s[x];
-    }
-  });
-}
-
-template <typename T>
-void backward_impl(const torch::Tensor& U, const Taps& taps, const T* wl, const T* wh, const torch::Tensor& out,
-                   const torch::Tensor& max, const torch::Tensor& sum, const torch::Tensor& g, torch::Tensor& gU) {
-  const int64_t b = U.size(0), d = U.size(1), R = U.size(2), W = U.size(3);
-  const int64_t D = static_cast<int64_t>(taps.lo.size());
-  const T* pu = U.data_ptr<T>();
-  const T *pg = g.data_ptr<T>(), *po = out.data_ptr<T>(), *pm = max.data_ptr<T>(), *ps = sum.data_ptr<T>();
-  T* pgu = gU.data_ptr<T>();
-  at::parallel_for(0, b * R, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> scale(W), dv(W);
-    for (int64_t task = begin; task < end; ++task) {
-      const int64_t bb = task / R, r = task % R;
-      const T* u = pu + (bb * d * R + r) * W;
-      T* gu = pgu + (bb * d * R + r) * W;
-      const T *gr = pg + task * W, *disp = po + task * W, *m = pm + task * W, *s = ps + task * W;
-      for (int64_t x = 0; x < W; ++x) scale[x] = gr[x] / s[x];  // p_k g = e_k g / s
-      for (int64_t k = 0; k < D; ++k) {
-        const int64_t lo = taps.lo[k] * R * W, hi = taps.hi[k] * R * W;
-        const T *a = u + lo, *c = u + hi;
-        T *ga = gu + lo, *gc = gu + hi;
-        const T p = wl[k], q = wh[k], level = T(k);
-#pragma omp simd
-        for (int64_t x = 0; x < W; ++x) dv[x] = std::exp(p * a[x] + q * c[x] - m[x]) * scale[x] * (level - disp[x]);
-        // lo and hi may coincide (clamped edge taps): two separate accumulations, never aliased
-#pragma omp simd
-        for (int64_t x = 0; x < W; ++x) ga[x] += p * dv[x];
-#pragma omp simd
-        for (int64_t x = 0; x < W; ++x) gc[x] += q * dv[x];
+      gather_row<T>(pu + (bb * d * R + r) * w, d, w, R * w, W, ip, rows.data());
+      for (int64_t x0 = 0; x0 < W; x0 += kBlock) {
+        const int64_t n = std::min(kBlock, W - x0);
+        T *o = po + task * W + x0, *m = pm + task * W + x0, *s = ps + task * W + x0;
+        levels_of_block<T>(rows.data(), W, x0, n, ip, v.data(), m);
+        for (int64_t x = 0; x < n; ++x) s[x] = t[x] = T(0);
+        for (int64_t k = 0; k < D; ++k) {
+          const T* vk = v.data() + k * n;
+          const T level = T(k);
+#pragma omp simd simdlen(16)
+          for (int64_t x = 0; x < n; ++x) {
+            const T e = std::exp(vk[x] - m[x]);
+            s[x] += e;
+            t[x] += level * e;
+          }
+        }
+        for (int64_t x = 0; x < n; ++x) o[x] = t[x] / s[x];
       }
     }
   });
 }
 
-// Checks U and the weights and returns the taps (one place for both entry points).
-Taps validated_taps(const torch::Tensor& U, const torch::Tensor& lo, const torch::Tensor& hi,
-                    const torch::Tensor& wl, const torch::Tensor& wh) {
-  TORCH_CHECK(U.dim() == 4 && U.is_contiguous(), "soft_argmin_cpp: U must be a contiguous (b, d, R, W) tensor");
-  TORCH_CHECK(wl.dim() == 1 && wh.sizes() == wl.sizes() && wl.scalar_type() == U.scalar_type() &&
-                  wh.scalar_type() == U.scalar_type() && wl.is_contiguous() && wh.is_contiguous(),
-              "soft_argmin_cpp: weights must be contiguous 1-D tensors of U's dtype");
-  Taps taps = taps_of(lo, hi, U.size(1));
-  TORCH_CHECK(static_cast<int64_t>(taps.lo.size()) == wl.numel(), "soft_argmin_cpp: taps and weights differ in length");
-  return taps;
+template <typename T>
+void backward_impl(const torch::Tensor& U, const Interp<T>& ip, int64_t W, const torch::Tensor& out,
+                   const torch::Tensor& max, const torch::Tensor& sum, const torch::Tensor& g, torch::Tensor& gU) {
+  const int64_t b = U.size(0), d = U.size(1), R = U.size(2), w = U.size(3), D = ip.D();
+  const T* pu = U.data_ptr<T>();
+  const T *pg = g.data_ptr<T>(), *po = out.data_ptr<T>(), *pm = max.data_ptr<T>(), *ps = sum.data_ptr<T>();
+  T* pgu = gU.data_ptr<T>();
+  at::parallel_for(0, b * R, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> rows(d * W), g_rows(d * W), scale(kBlock), dv(kBlock);
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t bb = task / R, r = task % R, offset = (bb * d * R + r) * w;
+      gather_row<T>(pu + offset, d, w, R * w, W, ip, rows.data());
+      std::fill(g_rows.begin(), g_rows.end(), T(0));
+      for (int64_t x0 = 0; x0 < W; x0 += kBlock) {
+        const int64_t n = std::min(kBlock, W - x0);
+        const T *gr = pg + task * W + x0, *disp = po + task * W + x0, *m = pm + task * W + x0,
+                *s = ps + task * W + x0;
+        for (int64_t x = 0; x < n; ++x) scale[x] = gr[x] / s[x];  // p_k g = e_k g / s
+        for (int64_t k = 0; k < D; ++k) {
+          const int64_t lo = ip.levels.lo[k] * W + x0, hi = ip.levels.hi[k] * W + x0;
+          const T *a = rows.data() + lo, *c = rows.data() + hi;
+          T *ga = g_rows.data() + lo, *gc = g_rows.data() + hi;
+          const T p = ip.wl[k], q = ip.wh[k], level = T(k);
+#pragma omp simd simdlen(16)
+          for (int64_t x = 0; x < n; ++x) dv[x] = std::exp(p * a[x] + q * c[x] - m[x]) * scale[x] * (level - disp[x]);
+          // lo and hi may coincide (clamped edge taps): two separate accumulations, never aliased
+#pragma omp simd simdlen(16)
+          for (int64_t x = 0; x < n; ++x) ga[x] += p * dv[x];
+#pragma omp simd simdlen(16)
+          for (int64_t x = 0; x < n; ++x) gc[x] += q * dv[x];
+        }
+      }
+      scatter_row<T>(g_rows.data(), d, w, R * w, W, ip, pgu + offset);
+    }
+  });
 }
 
-void check_row_map(const torch::Tensor& map, const torch::Tensor& U, const char* what) {
+void check_weights(const torch::Tensor& U, const torch::Tensor& wl, const torch::Tensor& wh, size_t n,
+                   const char* what) {
+  TORCH_CHECK(wl.dim() == 1 && wh.sizes() == wl.sizes() && wl.scalar_type() == U.scalar_type() &&
+                  wh.scalar_type() == U.scalar_type() && wl.is_contiguous() && wh.is_contiguous(),
+              "soft_argmin_cpp: ", what, " weights must be contiguous 1-D tensors of U's dtype");
+  TORCH_CHECK(static_cast<size_t>(wl.numel()) == n, "soft_argmin_cpp: ", what, " taps and weights differ in length");
+}
+
+// Checks U, the taps and the weights (one place for both entry points). Empty column taps: none.
+template <typename T>
+Interp<T> validated(const torch::Tensor& U, const torch::Tensor& lo, const torch::Tensor& hi, const torch::Tensor& wl,
+                    const torch::Tensor& wh, const torch::Tensor& clo, const torch::Tensor& chi,
+                    const torch::Tensor& cwl, const torch::Tensor& cwh) {
+  TORCH_CHECK(U.size(3) <= std::numeric_limits<int32_t>::max(), "soft_argmin_cpp: too many columns");
+  Interp<T> ip{taps_of(lo, hi, U.size(1), "level"), taps_of(clo, chi, U.size(3), "column"), nullptr, nullptr,
+               nullptr, nullptr, {}, {}};
+  check_weights(U, wl, wh, ip.levels.lo.size(), "level");
+  check_weights(U, cwl, cwh, ip.cols.lo.size(), "column");
+  ip.wl = wl.data_ptr<T>();
+  ip.wh = wh.data_ptr<T>();
+  ip.cwl = cwl.data_ptr<T>();
+  ip.cwh = cwh.data_ptr<T>();
+  ip.col_lo.assign(ip.cols.lo.begin(), ip.cols.lo.end());
+  ip.col_hi.assign(ip.cols.hi.begin(), ip.cols.hi.end());
+  return ip;
+}
+
+void check_U(const torch::Tensor& U) {
+  TORCH_CHECK(U.dim() == 4 && U.is_contiguous(), "soft_argmin_cpp: U must be a contiguous (b, d, R, W) tensor");
+}
+
+int64_t output_width(const torch::Tensor& U, const torch::Tensor& clo) {
+  return clo.numel() ? clo.numel() : U.size(3);
+}
+
+void check_row_map(const torch::Tensor& map, const torch::Tensor& U, int64_t W, const char* what) {
   TORCH_CHECK(map.is_contiguous() && map.dim() == 3 && map.size(0) == U.size(0) && map.size(1) == U.size(2) &&
-                  map.size(2) == U.size(3) && map.scalar_type() == U.scalar_type(),
+                  map.size(2) == W && map.scalar_type() == U.scalar_type(),
               "soft_argmin_cpp: ", what, " must be a contiguous (b, R, W) tensor of U's dtype");
 }
 
 // Returns {disparity, softmax max, softmax sum}; the last two are what the backward needs.
 std::vector<torch::Tensor> soft_argmin_forward(torch::Tensor U, torch::Tensor lo, torch::Tensor hi, torch::Tensor wl,
-                                               torch::Tensor wh) {
-  const Taps taps = validated_taps(U, lo, hi, wl, wh);
-  auto out = torch::empty({U.size(0), U.size(2), U.size(3)}, U.options());
+                                               torch::Tensor wh, torch::Tensor clo, torch::Tensor chi,
+                                               torch::Tensor cwl, torch::Tensor cwh) {
+  check_U(U);
+  const int64_t W = output_width(U, clo);
+  auto out = torch::empty({U.size(0), U.size(2), W}, U.options());
   auto max = torch::empty_like(out), sum = torch::empty_like(out);
   AT_DISPATCH_FLOATING_TYPES(U.scalar_type(), "soft_argmin_cpp_forward", [&] {
-    forward_impl<scalar_t>(U, taps, wl.data_ptr<scalar_t>(), wh.data_ptr<scalar_t>(), out, max, sum);
+    const auto ip = validated<scalar_t>(U, lo, hi, wl, wh, clo, chi, cwl, cwh);
+    forward_impl<scalar_t>(U, ip, W, out, max, sum);
   });
   return {out, max, sum};
 }
 
 torch::Tensor soft_argmin_backward(torch::Tensor U, torch::Tensor lo, torch::Tensor hi, torch::Tensor wl,
-                                   torch::Tensor wh, torch::Tensor out, torch::Tensor max, torch::Tensor sum,
+                                   torch::Tensor wh, torch::Tensor clo, torch::Tensor chi, torch::Tensor cwl,
+                                   torch::Tensor cwh, torch::Tensor out, torch::Tensor max, torch::Tensor sum,
                                    torch::Tensor g) {
-  const Taps taps = validated_taps(U, lo, hi, wl, wh);
-  check_row_map(out, U, "disparity");
-  check_row_map(max, U, "softmax max");
-  check_row_map(sum, U, "softmax sum");
-  check_row_map(g, U, "gradient");
+  check_U(U);
+  const int64_t W = output_width(U, clo);
+  check_row_map(out, U, W, "disparity");
+  check_row_map(max, U, W, "softmax max");
+  check_row_map(sum, U, W, "softmax sum");
+  check_row_map(g, U, W, "gradient");
   auto gU = torch::zeros_like(U);
   AT_DISPATCH_FLOATING_TYPES(U.scalar_type(), "soft_argmin_cpp_backward", [&] {
-    backward_impl<scalar_t>(U, taps, wl.data_ptr<scalar_t>(), wh.data_ptr<scalar_t>(), out, max, sum, g, gU);
+    const auto ip = validated<scalar_t>(U, lo, hi, wl, wh, clo, chi, cwl, cwh);
+    backward_impl<scalar_t>(U, ip, W, out, max, sum, g, gU);
   });
   return gU;
 }
@@ -154,6 +253,7 @@ torch::Tensor soft_argmin_backward(torch::Tensor U, torch::Tensor lo, torch::Ten
 }  // namespace
 
 void register_soft_argmin(pybind11::module& m) {
-  m.def("soft_argmin_forward", &soft_argmin_forward, "interpolate along disparity + softmax + expectation (CPU)");
+  m.def("soft_argmin_forward", &soft_argmin_forward,
+        "interpolate along columns and disparity + softmax + expectation (CPU)");
   m.def("soft_argmin_backward", &soft_argmin_backward, "its backward (CPU)");
 }
