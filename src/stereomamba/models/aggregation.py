@@ -8,8 +8,9 @@ Regression: each classifier gives logits of shape (B, 1, D/4, H/4, W/4); they ar
 trilinearly (align_corners=False) to (max_disp, H, W), soft-maxed over disparity and reduced to
 ``sum_k k * p_k``. This is done in row tiles with the separable form of the interpolation, so
 in eval mode the full max_disp x H x W volume never exists at once (at 1024x1280 it would be
-1 GB in float32 per image). On CPU the disparity axis, the softmax and the expectation are one
-fused C++ kernel that recomputes the levels instead of storing them, in training as well.
+1 GB in float32 per image). On CPU the width and disparity axes, the softmax and the expectation
+are one fused C++ kernel that recomputes the columns and levels instead of storing them, in
+training as well.
 """
 
 from __future__ import annotations

@@ -26,8 +26,8 @@ namespace {
 
 constexpr int64_t kBlock = 64;  // columns per block: a (D, kBlock) level buffer stays in L1/L2
 // The level loops ask for 16 lanes: with AVX-512 that is one zmm register and libmvec's 16-wide exp,
-// 1.4x faster here than gcc's default 8 (2026-12-16); other kernels keep the default width, since a
-// global -mprefer-vector-width=512 made the depth-tap gather's backward 2.5x slower.
+// 1.4x faster here than gcc's default 8 (2026-12-16). Asked per loop, so the other kernels keep
+// the compiler's default width.
 
 struct Taps {
   std::vector<int64_t> lo, hi;
