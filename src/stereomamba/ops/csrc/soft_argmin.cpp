@@ -54,38 +54,30 @@ struct Interp {
   int64_t D() const { return static_cast<int64_t>(levels.lo.size()); }
 };
 
-// rows (d, W) <- the task's row of U, (d, w) with plane stride `plane`, interpolated along columns.
-template <typename T>
-void gather_row(const T* u, int64_t d, int64_t w, int64_t plane, int64_t W, const Interp<T>& ip, T* rows) {
+// The column interpolation of one task's row and its adjoint, in one place. `coarse` is the task's
+// row of U (or of gU), (d, w) with plane stride `plane`; `fine` is the contiguous (d, W) buffer.
+// Forward: fine <- the interpolated rows (coarse is only read, hence the callers' const_cast).
+// Adjoint: coarse += the transpose applied to fine.
+template <typename T, bool kAdjoint>
+void interpolate_columns(T* coarse, T* fine, int64_t d, int64_t w, int64_t plane, int64_t W, const Interp<T>& ip) {
   const int32_t *lo = ip.col_lo.data(), *hi = ip.col_hi.data();
   const T *p = ip.cwl, *q = ip.cwh;
+  const bool none = ip.cols.lo.empty();
   for (int64_t j = 0; j < d; ++j) {
-    const T* __restrict__ src = u + j * plane;
-    T* __restrict__ dst = rows + j * W;
-    if (ip.cols.lo.empty()) {
-      std::copy(src, src + w, dst);
-    } else {
-#pragma omp simd simdlen(16)
-      for (int64_t x = 0; x < W; ++x) dst[x] = p[x] * src[lo[x]] + q[x] * src[hi[x]];
-    }
-  }
-}
-
-// The adjoint of gather_row: g_rows (d, W) added into the task's row of gU.
-template <typename T>
-void scatter_row(const T* g_rows, int64_t d, int64_t w, int64_t plane, int64_t W, const Interp<T>& ip, T* gu) {
-  const int32_t *lo = ip.col_lo.data(), *hi = ip.col_hi.data();
-  const T *p = ip.cwl, *q = ip.cwh;
-  for (int64_t j = 0; j < d; ++j) {
-    const T* __restrict__ src = g_rows + j * W;
-    T* __restrict__ dst = gu + j * plane;
-    if (ip.cols.lo.empty()) {
-      for (int64_t x = 0; x < w; ++x) dst[x] += src[x];
+    T* __restrict__ c = coarse + j * plane;
+    T* __restrict__ f = fine + j * W;
+    if (!kAdjoint && none) {
+      std::copy(c, c + w, f);
+    } else if (!kAdjoint) {
+#pragma omp simd
+      for (int64_t x = 0; x < W; ++x) f[x] = p[x] * c[lo[x]] + q[x] * c[hi[x]];
+    } else if (none) {
+      for (int64_t x = 0; x < w; ++x) c[x] += f[x];
     } else {
       // lo and hi may coincide (clamped edge taps), and neighbouring x share taps: a plain
       // sequential accumulation (a vectorised scatter would lose colliding updates)
-      for (int64_t x = 0; x < W; ++x) dst[lo[x]] += p[x] * src[x];
-      for (int64_t x = 0; x < W; ++x) dst[hi[x]] += q[x] * src[x];
+      for (int64_t x = 0; x < W; ++x) c[lo[x]] += p[x] * f[x];
+      for (int64_t x = 0; x < W; ++x) c[hi[x]] += q[x] * f[x];
     }
   }
 }
@@ -117,7 +109,7 @@ void forward_impl(const torch::Tensor& U, const Interp<T>& ip, int64_t W, torch:
     std::vector<T> rows(d * W), v(D * kBlock), t(kBlock);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t bb = task / R, r = task % R;
-      gather_row<T>(pu + (bb * d * R + r) * w, d, w, R * w, W, ip, rows.data());
+      interpolate_columns<T, false>(const_cast<T*>(pu) + (bb * d * R + r) * w, rows.data(), d, w, R * w, W, ip);
       for (int64_t x0 = 0; x0 < W; x0 += kBlock) {
         const int64_t n = std::min(kBlock, W - x0);
         T *o = po + task * W + x0, *m = pm + task * W + x0, *s = ps + task * W + x0;
@@ -150,7 +142,7 @@ void backward_impl(const torch::Tensor& U, const Interp<T>& ip, int64_t W, const
     std::vector<T> rows(d * W), g_rows(d * W), scale(kBlock), dv(kBlock);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t bb = task / R, r = task % R, offset = (bb * d * R + r) * w;
-      gather_row<T>(pu + offset, d, w, R * w, W, ip, rows.data());
+      interpolate_columns<T, false>(const_cast<T*>(pu) + offset, rows.data(), d, w, R * w, W, ip);
       std::fill(g_rows.begin(), g_rows.end(), T(0));
       for (int64_t x0 = 0; x0 < W; x0 += kBlock) {
         const int64_t n = std::min(kBlock, W - x0);
@@ -171,7 +163,7 @@ void backward_impl(const torch::Tensor& U, const Interp<T>& ip, int64_t W, const
           for (int64_t x = 0; x < n; ++x) gc[x] += q * dv[x];
         }
       }
-      scatter_row<T>(g_rows.data(), d, w, R * w, W, ip, pgu + offset);
+      interpolate_columns<T, true>(pgu + offset, g_rows.data(), d, w, R * w, W, ip);
     }
   });
 }
