@@ -216,8 +216,8 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     computes G consecutive output slices at once: it stacks the (G-1)*sd + kd input slices they
     read, and a banded weight (zeros where a slice is not read) gives G*O output channels. That
     multiplies some zeros, but oneDNN vectorises over output channels, and 8 of them fill half
-    an AVX-512 register: for the tiny model's 8 -> 8 convolutions G = 2 is 17 % faster forward +
-    backward (2026-12-16). The output depth must be a multiple of G.
+    an AVX-512 register: for the tiny model's 8 -> 8 convolutions G = 2 takes 35.6 instead of
+    43.9 ms forward + backward (2026-12-16). The output depth must be a multiple of G.
 
     The result is a channels-last-3d view of the 2D output (G = 1: no copy back to the
     contiguous layout; G > 1: one copy that moves the G slices out of the channels).
