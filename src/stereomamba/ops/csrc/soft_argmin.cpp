@@ -69,7 +69,7 @@ void interpolate_columns(T* coarse, T* fine, int64_t d, int64_t w, int64_t plane
     if (!kAdjoint && none) {
       std::copy(c, c + w, f);
     } else if (!kAdjoint) {
-#pragma omp simd
+#pragma omp simd simdlen(16)
       for (int64_t x = 0; x < W; ++x) f[x] = p[x] * c[lo[x]] + q[x] * c[hi[x]];
     } else if (none) {
       for (int64_t x = 0; x < w; ++x) c[x] += f[x];
