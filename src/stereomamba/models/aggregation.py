@@ -243,23 +243,8 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     if g == 1:
         return _planes_to_volume(y, b)
     h_out, w_out = y.shape[2:]
-    slots = _SlotsToDepth.apply(y.permute(0, 2, 3, 1).reshape(b, d_out // g, h_out, w_out, g, out_channels))
-    return slots.reshape(b, d_out, h_out, w_out, out_channels).permute(0, 4, 1, 2, 3)
-
-
-class _SlotsToDepth(torch.autograd.Function):
-    """(B, n, H, W, G, O) -> contiguous (B, n, G, H, W, O): the G output slices of a 2D sample moved
-    out of its channels. Both directions are one copy per slot: PyTorch's generic permuted copy
-    took 3.7 ms for the backward's transpose at 8 x 16 x 64 x 128 against 0.9 ms this way."""
-
-    @staticmethod
-    def forward(ctx, slots: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        return torch.stack(slots.unbind(4), dim=2)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
-        return torch.stack(grad.unbind(2), dim=4)
+    slices = y.permute(0, 2, 3, 1).reshape(b, d_out // g, h_out, w_out, g, out_channels)
+    return slices.permute(0, 1, 4, 2, 3, 5).reshape(b, d_out, h_out, w_out, out_channels).permute(0, 4, 1, 2, 3)
 
 
 def folded_slices_per_plane(out_channels: int, d_out: int, depth_stride: int) -> int:
