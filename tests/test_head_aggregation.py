@@ -428,6 +428,15 @@ def test_slices_per_plane_fold_matches_float64(slices, out_channels, kernel, str
     y = conv(x)
     assert y.shape[2] % slices == 0 and y.is_contiguous(memory_format=torch.channels_last_3d)
     _assert_conv_matches_float64(conv, x)
+    # the model's gradients arrive channels-last (the probe above is contiguous): same result
+    x64, w64 = x.detach().double().requires_grad_(), conv.weight.detach().double().requires_grad_()
+    b64 = None if conv.bias is None else conv.bias.detach().double()
+    y64 = conv3d_as_conv2d(x64, w64, b64, conv.stride, conv.padding, slices)
+    probe = torch.randn_like(y64).contiguous(memory_format=torch.channels_last_3d)
+    got = torch.autograd.grad(y64, (x64, w64), probe)
+    want = torch.autograd.grad(F.conv3d(x64, w64, b64, conv.stride, conv.padding), (x64, w64), probe)
+    for g, g_ref in zip(got, want):
+        torch.testing.assert_close(g, g_ref, rtol=0, atol=1e-10)
     with pytest.raises(ValueError, match="not a multiple of slices_per_plane 5"):
         conv3d_as_conv2d(x, conv.weight, None, conv.stride, conv.padding, 5)
 
