@@ -12,8 +12,8 @@
 //
 // Each task owns whole output rows. It first gathers the row's d coarse levels into one
 // contiguous (d, W) buffer: read straight from U, the levels lie a whole (R, w) plane apart, and
-// those power-of-two strides map every level to the same cache sets (the old kernel ran at a
-// quarter of this speed). The D levels are then recomputed per block of columns, never stored.
+// those power-of-two strides map every level to the same cache sets (reading in place, a
+// 16 x 256 x 512 band took 23.8 ms forward; through the buffer 13.4 ms, 2 threads, 2026-12-16). The D levels are then recomputed per block of columns, never stored.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -44,11 +44,11 @@ Taps taps_of(const torch::Tensor& lo, const torch::Tensor& hi, int64_t n, const 
   return t;
 }
 
-// Both interpolations; `cols` empty means none along the columns. The column taps are also kept
-// as int32 so that the row gathers vectorise (AVX-512 gathers take 32-bit indices).
+// Both interpolations; empty column taps mean none along the columns. The column taps are int32
+// so that the row gathers vectorise (AVX-512 gathers take 32-bit indices).
 template <typename T>
 struct Interp {
-  Taps levels, cols;
+  Taps levels;
   const T *wl, *wh, *cwl, *cwh;
   std::vector<int32_t> col_lo, col_hi;
   int64_t D() const { return static_cast<int64_t>(levels.lo.size()); }
@@ -62,7 +62,7 @@ template <typename T, bool kAdjoint>
 void interpolate_columns(T* coarse, T* fine, int64_t d, int64_t w, int64_t plane, int64_t W, const Interp<T>& ip) {
   const int32_t *lo = ip.col_lo.data(), *hi = ip.col_hi.data();
   const T *p = ip.cwl, *q = ip.cwh;
-  const bool none = ip.cols.lo.empty();
+  const bool none = ip.col_lo.empty();
   for (int64_t j = 0; j < d; ++j) {
     T* __restrict__ c = coarse + j * plane;
     T* __restrict__ f = fine + j * W;
@@ -182,16 +182,15 @@ Interp<T> validated(const torch::Tensor& U, const torch::Tensor& lo, const torch
                     const torch::Tensor& wh, const torch::Tensor& clo, const torch::Tensor& chi,
                     const torch::Tensor& cwl, const torch::Tensor& cwh) {
   TORCH_CHECK(U.size(3) <= std::numeric_limits<int32_t>::max(), "soft_argmin_cpp: too many columns");
-  Interp<T> ip{taps_of(lo, hi, U.size(1), "level"), taps_of(clo, chi, U.size(3), "column"), nullptr, nullptr,
-               nullptr, nullptr, {}, {}};
+  const Taps cols = taps_of(clo, chi, U.size(3), "column");
+  Interp<T> ip{taps_of(lo, hi, U.size(1), "level"), nullptr, nullptr, nullptr, nullptr,
+               std::vector<int32_t>(cols.lo.begin(), cols.lo.end()), std::vector<int32_t>(cols.hi.begin(), cols.hi.end())};
   check_weights(U, wl, wh, ip.levels.lo.size(), "level");
-  check_weights(U, cwl, cwh, ip.cols.lo.size(), "column");
+  check_weights(U, cwl, cwh, ip.col_lo.size(), "column");
   ip.wl = wl.data_ptr<T>();
   ip.wh = wh.data_ptr<T>();
   ip.cwl = cwl.data_ptr<T>();
   ip.cwh = cwh.data_ptr<T>();
-  ip.col_lo.assign(ip.cols.lo.begin(), ip.cols.lo.end());
-  ip.col_hi.assign(ip.cols.hi.begin(), ip.cols.hi.end());
   return ip;
 }
 
