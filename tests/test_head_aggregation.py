@@ -51,6 +51,63 @@ def test_gwc_volume_matches_hand_loop(levels: int) -> None:
     torch.testing.assert_close(got, _gwc_by_hand(left, right, levels, 4), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize(("shape", "levels", "groups", "channels_last"), [
+    ((2, 12, 3, 9), 5, 4, False),
+    ((2, 12, 3, 9), 12, 4, True),   # more levels than columns
+    ((1, 6, 2, 5), 3, 6, False),    # one channel per group
+    ((1, 8, 4, 7), 4, 1, True),     # one group of all channels
+])
+def test_gwc_volume_gradients_match_hand_loop(shape, levels, groups, channels_last: bool) -> None:
+    # on CPU this is the C++ kernel (when built): its values, its channels-last-3d layout and its
+    # hand-written backward against autograd through the per-pixel loop
+    from stereomamba.models import aggregation
+
+    torch.manual_seed(5)
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    left = torch.randn(shape, dtype=torch.float64).contiguous(memory_format=fmt).requires_grad_()
+    right = torch.randn(shape, dtype=torch.float64).contiguous(memory_format=fmt).requires_grad_()
+    got = build_gwc_volume(left, right, levels, groups)
+    want = _gwc_by_hand(left, right, levels, groups)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    probe = torch.randn_like(want)
+    grads = torch.autograd.grad((got * probe).sum(), (left, right))
+    grads_by_hand = torch.autograd.grad((want * probe).sum(), (left, right))
+    for g, g_hand in zip(grads, grads_by_hand):
+        torch.testing.assert_close(g, g_hand, rtol=1e-12, atol=1e-12)
+    if aggregation._cpp_kernels_usable(left):
+        assert got.is_contiguous(memory_format=torch.channels_last_3d)
+
+
+def test_gwc_volume_without_the_cpp_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
+    from stereomamba.models import aggregation
+
+    monkeypatch.setattr(aggregation, "_cpp_kernels_usable", lambda x: False)
+    left = torch.randn(1, 12, 3, 9, dtype=torch.float64, requires_grad=True)
+    right = torch.randn(1, 12, 3, 9, dtype=torch.float64, requires_grad=True)
+    got = build_gwc_volume(left, right, 6, 3)
+    want = _gwc_by_hand(left, right, 6, 3)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    probe = torch.randn_like(want)
+    for g, g_hand in zip(torch.autograd.grad((got * probe).sum(), (left, right)),
+                         torch.autograd.grad((want * probe).sum(), (left, right))):
+        torch.testing.assert_close(g, g_hand, rtol=1e-12, atol=1e-12)
+
+
+def test_gwc_volume_cpp_kernel_rejects_bad_input() -> None:
+    from stereomamba.ops import cpp_kernel
+
+    _require_cpp_kernel()
+    a = torch.randn(1, 3, 5, 12)
+    with pytest.raises(RuntimeError, match="cannot be split into 5 groups"):
+        cpp_kernel.gwc_volume_cpp(a, a, 4, 5)
+    with pytest.raises(RuntimeError, match="differ in shape"):
+        cpp_kernel.gwc_volume_cpp(a, torch.randn(1, 3, 6, 12), 4, 4)
+    with pytest.raises(RuntimeError, match=r"\(b, H, W, C\)"):
+        cpp_kernel.gwc_volume_cpp(a[0], a[0], 4, 4)
+    with pytest.raises(RuntimeError, match="does not fit"):
+        cpp_kernel.gwc_volume_grad_cpp(torch.randn(1, 4, 3, 6, 4), a, a)
+
+
 def test_gwc_volume_peaks_at_true_shift() -> None:
     # right(x - s) == left(x) with unit-norm features: by Cauchy-Schwarz d = s correlates best
     feat = F.normalize(torch.randn(1, 8, 4, 40), dim=1)

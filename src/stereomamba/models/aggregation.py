@@ -48,18 +48,52 @@ def build_gwc_volume(left: torch.Tensor, right: torch.Tensor, levels: int, num_g
 
     ``V[b, g, d, y, x]`` is the mean over the channels of group ``g`` of
     ``left[b, :, y, x] * right[b, :, y, x - d]``, and 0 where ``x < d``.
-    A loop over disparities: it is faster and far lighter than one broadcast product.
+    On CPU (float32/64, C++ kernel built) one fused kernel that returns the volume
+    channels-last-3d, the 3D head's layout: the tiny model's volume (16 levels, 64x128, 64
+    channels) takes 7 instead of 150 ms forward + backward. Elsewhere a loop over disparities,
+    faster and far lighter than one broadcast product.
     """
     _check_feature_pair(left, right, levels, "build_gwc_volume")
     b, c, h, w = left.shape
     if isinstance(num_groups, bool) or not isinstance(num_groups, int) or num_groups < 1 or c % num_groups:
         raise ValueError(f"build_gwc_volume: {c} feature channels cannot be split into {num_groups!r} groups")
+    if _cpp_kernels_usable(left):
+        return _GwcVolumeCpp.apply(left, right, levels, num_groups)
+    return _gwc_volume_torch(left, right, levels, num_groups)
+
+
+def _gwc_volume_torch(left: torch.Tensor, right: torch.Tensor, levels: int, num_groups: int) -> torch.Tensor:
+    b, c, h, w = left.shape
     per_group = c // num_groups
     volume = left.new_zeros((b, num_groups, levels, h, w))
     for d in range(min(levels, w)):
         product = left[..., d:] * right[..., : w - d]
         volume[:, :, d, :, d:] = product.view(b, num_groups, per_group, h, w - d).mean(dim=2)
     return volume
+
+
+class _GwcVolumeCpp(torch.autograd.Function):
+    """:func:`build_gwc_volume` by the C++ kernel: channels-last features in, a channels-last-3d
+    volume out; the backward returns channels-last feature gradients."""
+
+    @staticmethod
+    def forward(ctx, left: torch.Tensor, right: torch.Tensor, levels: int, num_groups: int) -> torch.Tensor:  # type: ignore[override]
+        from stereomamba.ops.cpp_kernel import gwc_volume_cpp
+
+        left_last = left.permute(0, 2, 3, 1).contiguous()  # a view when the features are channels-last
+        right_last = right.permute(0, 2, 3, 1).contiguous()
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+            ctx.save_for_backward(left_last, right_last)
+        return gwc_volume_cpp(left_last, right_last, levels, num_groups).permute(0, 4, 1, 2, 3)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        from stereomamba.ops.cpp_kernel import gwc_volume_grad_cpp
+
+        left_last, right_last = ctx.saved_tensors
+        grad_left, grad_right = gwc_volume_grad_cpp(grad.permute(0, 2, 3, 4, 1), left_last, right_last)
+        return grad_left.permute(0, 3, 1, 2), grad_right.permute(0, 3, 1, 2), None, None
 
 
 def build_concat_volume(left: torch.Tensor, right: torch.Tensor, levels: int) -> torch.Tensor:

@@ -1,9 +1,9 @@
 """Our own fused C++ kernels for CPU tensors: the scans (Mamba-1 selective scan, Mamba-2 SSD),
-the soft-argmin disparity regression, and for the 3D head the depth-tap gather of its folded
-convolutions and a channels-last training batch norm.
+the soft-argmin disparity regression, the group-wise correlation cost volume, and for the 3D
+head the depth-tap gather of its folded convolutions and a channels-last training batch norm.
 
 Built on first use with ``torch.utils.cpp_extension.load`` from ``csrc/*.cpp`` (our source,
-five translation units compiled in parallel by ninja) and cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
+six translation units compiled in parallel by ninja) and cached by torch (``TORCH_EXTENSIONS_DIR``, default ~/.cache/torch_extensions), so only the
 first process on a machine pays the ~30 s compile. Where no compiler (or ninja) is available
 the build fails, :func:`status` says why in one line, and the pure-PyTorch backend is used.
 """
@@ -21,7 +21,8 @@ from types import ModuleType
 import torch
 
 _SOURCES = [Path(__file__).with_name("csrc") / name
-            for name in ("selective_scan.cpp", "ssd.cpp", "soft_argmin.cpp", "depth_taps.cpp", "batch_norm.cpp")]
+            for name in ("selective_scan.cpp", "ssd.cpp", "soft_argmin.cpp", "depth_taps.cpp", "batch_norm.cpp",
+                          "gwc_volume.cpp")]
 # -ffast-math lets gcc vectorise exp (glibc libmvec); the state stays in the input precision
 _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 
@@ -175,3 +176,19 @@ def batch_norm_rows_grad_cpp(grad: torch.Tensor, x: torch.Tensor, mean: torch.Te
     """Gradients (input, weight, bias) of :func:`batch_norm_rows_cpp`."""
     return tuple(_loaded_module().batch_norm_rows_backward(grad.contiguous(), x, mean, invstd,
                                                            weight.contiguous()))  # type: ignore[return-value]
+
+
+def gwc_volume_cpp(left: torch.Tensor, right: torch.Tensor, levels: int, groups: int) -> torch.Tensor:
+    """Channels-last features (b, H, W, C) -> group-wise correlation volume (b, levels, H, W, groups).
+
+    No autograd: :func:`gwc_volume_grad_cpp` gives its gradients (``models.aggregation`` pairs them).
+    """
+    return _loaded_module().gwc_volume_forward(left.contiguous(), right.contiguous(), int(levels), int(groups))
+
+
+def gwc_volume_grad_cpp(grad: torch.Tensor, left: torch.Tensor,
+                        right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients (left, right), each (b, H, W, C), of :func:`gwc_volume_cpp` for ``grad`` (b, levels, H, W, groups)."""
+    grad_left, grad_right = _loaded_module().gwc_volume_backward(grad.contiguous(), left.contiguous(),
+                                                                 right.contiguous())
+    return grad_left, grad_right

@@ -244,12 +244,14 @@ void register_ssd(pybind11::module& m);  // csrc/ssd.cpp
 void register_soft_argmin(pybind11::module& m);  // csrc/soft_argmin.cpp
 void register_depth_taps(pybind11::module& m);  // csrc/depth_taps.cpp
 void register_batch_norm(pybind11::module& m);  // csrc/batch_norm.cpp
+void register_gwc_volume(pybind11::module& m);  // csrc/gwc_volume.cpp
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   register_ssd(m);
   register_soft_argmin(m);
   register_depth_taps(m);
   register_batch_norm(m);
+  register_gwc_volume(m);
   m.def("forward", &scan_forward, "selective scan forward (CPU)");
   m.def("backward", &scan_backward, "selective scan backward (CPU)");
 }
