@@ -563,6 +563,79 @@ def test_channels_last_batch_norm_matches_pytorch(momentum, affine, track) -> No
     assert torch.relu_(ours(x)).shape == x.shape  # its output is no view: in-place ops may follow
 
 
+@pytest.mark.parametrize(("in_channels", "out_channels", "depth", "stride", "relu"), [
+    (8, 8, 6, 1, True),    # G = 2 slot planes into the row kernel, ReLU fused
+    (8, 8, 6, 1, False),
+    (3, 4, 8, 1, True),    # G = 4
+    (8, 8, 6, 2, True),    # depth stride 2: G = 1, ReLU fused on the channels-last-3d volume
+    (5, 16, 4, 1, True),   # 16 outputs: G = 1
+])
+def test_convbn_fusions_match_conv_bn_relu_in_float64(in_channels, out_channels, depth, stride, relu: bool) -> None:
+    # ConvBN3d hands the folded convolution's slot planes to the batch norm kernel, which moves the
+    # slots back to depth and applies the ReLU as it normalises; values, gradients (input, conv
+    # weight, BN affine) and running statistics must be those of conv3d -> BatchNorm3d -> ReLU
+    # (the fold runs on float32 batch-1 CPU input; the reference is float64)
+    from stereomamba.models import aggregation
+
+    _require_cpp_kernel()
+    torch.manual_seed(6)
+    block = aggregation.convbn3d(in_channels, out_channels, stride=stride).train()
+    with torch.no_grad():
+        block[1].weight.uniform_(0.5, 2.0)
+        block[1].bias.uniform_(-1.0, 1.0)
+    reference = torch.nn.Sequential(torch.nn.Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
+                                    torch.nn.BatchNorm3d(out_channels)).double().train()
+    reference.load_state_dict(block.state_dict())
+    x = torch.randn(1, in_channels, depth, 6, 10).contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+    x64 = x.detach().double().requires_grad_()
+    folded = block[0].slot_planes(x)
+    assert (folded is not None) == (stride == 1 and out_channels < 16)
+    y = block(x, relu=relu)
+    expected = reference(x64)
+    expected = torch.relu(expected) if relu else expected
+    assert y.shape == expected.shape and y.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(y.double(), expected, rtol=1e-5, atol=1e-5)
+    probe = torch.randn_like(expected)
+    leaves = [x, block[0].weight, block[1].weight, block[1].bias]
+    reference_leaves = [x64, reference[0].weight, reference[1].weight, reference[1].bias]
+    for g, g_ref in zip(torch.autograd.grad((y * probe.float()).sum(), leaves),
+                        torch.autograd.grad((expected * probe).sum(), reference_leaves)):
+        torch.testing.assert_close(g.double(), g_ref, rtol=1e-4, atol=1e-4)
+    for name, buffer in reference[1].named_buffers():
+        torch.testing.assert_close(dict(block[1].named_buffers())[name].to(buffer.dtype), buffer, rtol=1e-5, atol=1e-6)
+
+
+def test_fused_sequential_keeps_keys_and_fuses_only_convbn_relu_pairs(monkeypatch: pytest.MonkeyPatch) -> None:
+    from stereomamba.models import aggregation
+
+    seq = aggregation.FusedSequential(aggregation.convbn3d(2, 2), torch.nn.ReLU(inplace=True),
+                                      aggregation.convbn3d(2, 2), aggregation.Conv3d(2, 1, 3, padding=1))
+    assert list(seq.state_dict())[:2] == ["0.0.weight", "0.1.weight"]
+    calls = []
+    real = aggregation.ConvBN3d.forward
+
+    def spy(self, x, relu=False):  # type: ignore[no-untyped-def]
+        calls.append(relu)
+        return real(self, x, relu=relu)
+
+    monkeypatch.setattr(aggregation.ConvBN3d, "forward", spy)
+    x = torch.randn(1, 2, 4, 5, 6)
+    y = seq(x)
+    assert calls == [True, False]
+    monkeypatch.setattr(aggregation.ConvBN3d, "forward", real)
+    plain = torch.nn.Sequential(*seq)
+    torch.testing.assert_close(y, plain(x))
+
+
+def test_batch_norm_slot_geometry_is_checked() -> None:
+    from stereomamba.ops import cpp_kernel
+
+    _require_cpp_kernel()
+    rows = torch.randn(12, 4)
+    with pytest.raises(RuntimeError, match="no whole number of planes of 5 pixels x 2 slots"):
+        cpp_kernel.batch_norm_rows_cpp(rows, torch.ones(4), torch.zeros(4), 1e-5, torch.empty(12, 4), 2, 5)
+
+
 def test_channels_last_batch_norm_is_used_only_for_batch_statistics() -> None:
     from stereomamba.models.aggregation import BatchNorm3d
     from stereomamba.ops import cpp_kernel
@@ -621,4 +694,4 @@ def test_folded_convolutions_and_row_kernels_reject_bad_geometry() -> None:
     with pytest.raises(RuntimeError, match="output and input differ"):
         cpp_kernel.batch_norm_rows_cpp(rows, weight, torch.zeros(4), 1e-5, torch.empty(9, 4))
     with pytest.raises(RuntimeError, match="gradient and input shapes differ"):
-        cpp_kernel.batch_norm_rows_grad_cpp(torch.randn(9, 4), rows, torch.zeros(4), torch.ones(4), weight)
+        cpp_kernel.batch_norm_rows_grad_cpp(torch.randn(9, 4), rows, torch.zeros(4), torch.ones(4), weight, torch.zeros(4))

@@ -240,6 +240,15 @@ def _planes_to_volume(y: torch.Tensor, b: int) -> torch.Tensor:
     return y.view(b, -1, y.shape[1], y.shape[2], y.shape[3]).transpose(1, 2)
 
 
+def _slot_planes_to_volume(y: torch.Tensor, g: int, b: int) -> torch.Tensor:
+    """(B*n, G*O, H, W) channels-last slot planes (:func:`conv3d_slot_planes`) -> the (B, O, n*G, H, W)
+    volume, channels-last-3d (one copy that moves the G slices out of the channels)."""
+    h, w = y.shape[2:]
+    o, n = y.shape[1] // g, y.shape[0] // b
+    slices = y.permute(0, 2, 3, 1).reshape(b, n, h, w, g, o)
+    return slices.permute(0, 1, 4, 2, 3, 5).reshape(b, n * g, h, w, o).permute(0, 4, 1, 2, 3)
+
+
 def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
                      stride: Sequence[int], padding: Sequence[int], slices_per_plane: int = 1) -> torch.Tensor:
     """``F.conv3d`` (groups 1, dilation 1, zero padding) computed as one ``F.conv2d``.
@@ -264,6 +273,19 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
         raise ValueError(f"conv3d_as_conv2d: depth {d} is too small for kernel depth {kd} with padding {pd}")
     if g < 1 or d_out % g:
         raise ValueError(f"conv3d_as_conv2d: output depth {d_out} is not a multiple of slices_per_plane {g}")
+    y = conv3d_slot_planes(x, weight, bias, stride, padding, g)
+    return _planes_to_volume(y, b) if g == 1 else _slot_planes_to_volume(y, g, b)
+
+
+def conv3d_slot_planes(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: Sequence[int],
+                       padding: Sequence[int], slices_per_plane: int) -> torch.Tensor:
+    """The 2D convolution of :func:`conv3d_as_conv2d` before its output is moved back to depth
+    slices: (B * D_out / G, G * O, H', W') channels-last, output slice ``j*G + s`` of batch ``b``
+    in sample ``b * D_out / G + j``, channels ``s*O .. s*O + O - 1``. Arguments already checked."""
+    b, c, d, h, w = x.shape
+    out_channels, _, kd, kh, kw = weight.shape
+    sd, pd, g = int(stride[0]), int(padding[0]), int(slices_per_plane)
+    d_out = (d + 2 * pd - kd) // sd + 1
     taps = (g - 1) * sd + kd
     planes = depth_taps(x, [k - pd for k in range(taps)], g * sd, d_out // g)
     planar_weight = weight.permute(0, 2, 1, 3, 4)  # (O, kd, C, kh, kw)
@@ -272,13 +294,8 @@ def conv3d_as_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
         for slot in range(g):
             band[slot, :, slot * sd: slot * sd + kd] = planar_weight
         planar_weight, bias = band, None if bias is None else bias.repeat(g)
-    y = F.conv2d(planes, planar_weight.reshape(g * out_channels, taps * c, kh, kw), bias,
-                 stride=tuple(stride[1:]), padding=tuple(padding[1:]))
-    if g == 1:
-        return _planes_to_volume(y, b)
-    h_out, w_out = y.shape[2:]
-    slices = y.permute(0, 2, 3, 1).reshape(b, d_out // g, h_out, w_out, g, out_channels)
-    return slices.permute(0, 1, 4, 2, 3, 5).reshape(b, d_out, h_out, w_out, out_channels).permute(0, 4, 1, 2, 3)
+    return F.conv2d(planes, planar_weight.reshape(g * out_channels, taps * c, kh, kw), bias,
+                    stride=tuple(stride[1:]), padding=tuple(padding[1:]))
 
 
 def folded_slices_per_plane(out_channels: int, d_out: int, depth_stride: int) -> int:
@@ -394,6 +411,13 @@ class Conv3d(nn.Conv3d):
         d_out = (x.shape[2] + 2 * self.padding[0] - self.kernel_size[0]) // self.stride[0] + 1  # type: ignore[index]
         return folded_slices_per_plane(self.out_channels, d_out, self.stride[0])  # type: ignore[index]
 
+    def slot_planes(self, x: torch.Tensor) -> tuple[torch.Tensor, int] | None:
+        """``(conv3d_slot_planes(...), G)`` where ``conv(x)`` folds with G > 1 slices per plane, else
+        None: for a consumer (:class:`ConvBN3d`) that moves the slots back to depth itself."""
+        if conv3d_route(self, x) != "fold" or (g := self._slices_per_plane(x)) == 1:
+            return None  # (G > 1 divides the output depth: folded_slices_per_plane)
+        return conv3d_slot_planes(x, self.weight, self.bias, self.stride, self.padding, g), g  # type: ignore[arg-type]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         route = conv3d_route(self, x)
         if route == "fold":
@@ -418,20 +442,34 @@ class ConvTranspose3d(nn.ConvTranspose3d):
 
 
 class _ChannelsLastBatchNorm(torch.autograd.Function):
-    """Training batch norm of a channels-last-3d (B, C, D, H, W) input through the C++ row kernel.
-    Returns (y, batch mean, biased batch variance); the statistics carry no gradient."""
+    """Training batch norm through the C++ row kernel, optionally with the following ReLU.
+    Returns (y, batch mean, biased batch variance); the statistics carry no gradient.
+
+    ``slots`` 1: ``source`` is a channels-last-3d (B, C, D, H, W) input. ``slots`` G > 1: it is a
+    folded convolution's (B * D / G, G * C, H, W) channels-last output (:func:`conv3d_slot_planes`),
+    and y the (B, C, D, H, W) volume it stands for: the kernel reorders the rows as it normalises.
+    """
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):  # type: ignore[override]
+    def forward(ctx, source: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float,  # type: ignore[override]
+                slots: int, relu: bool, batch: int):
         from stereomamba.ops.cpp_kernel import batch_norm_rows_cpp
 
-        b, c, d, h, w = x.shape
-        rows = x.permute(0, 2, 3, 4, 1).reshape(-1, c)  # a view of a channels-last-3d input
+        c = weight.shape[0]
+        if slots == 1:
+            b, _, d, h, w = source.shape
+            rows = source.permute(0, 2, 3, 4, 1).reshape(-1, c)  # a view of a channels-last-3d input
+        else:
+            b, h, w = batch, source.shape[2], source.shape[3]
+            d = source.shape[0] // b * slots
+            rows = source.permute(0, 2, 3, 1).reshape(-1, c)  # (plane, pixel, slot) rows: a view
         # written in place through a view, so the output itself is no view (in-place ops may follow)
-        y = torch.empty_like(x, memory_format=torch.channels_last_3d)
-        mean, var, invstd = batch_norm_rows_cpp(rows, weight, bias, eps, y.permute(0, 2, 3, 4, 1).view(-1, c))
-        ctx.save_for_backward(rows, mean, invstd, weight)
-        ctx.shape = (b, c, d, h, w)
+        y = torch.empty((b, c, d, h, w), dtype=source.dtype, device=source.device,
+                        memory_format=torch.channels_last_3d)
+        mean, var, invstd = batch_norm_rows_cpp(rows, weight, bias, eps, y.permute(0, 2, 3, 4, 1).view(-1, c),
+                                                slots, h * w, relu)
+        ctx.save_for_backward(rows, mean, invstd, weight, bias)
+        ctx.geometry = (tuple(source.shape), slots, h * w, relu)
         ctx.mark_non_differentiable(mean, var)
         return y, mean, var
 
@@ -440,11 +478,17 @@ class _ChannelsLastBatchNorm(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor, _grad_mean: torch.Tensor, _grad_var: torch.Tensor):  # type: ignore[override]
         from stereomamba.ops.cpp_kernel import batch_norm_rows_grad_cpp
 
-        rows, mean, invstd, weight = ctx.saved_tensors
-        b, c, d, h, w = ctx.shape
+        rows, mean, invstd, weight, bias = ctx.saved_tensors
+        shape, slots, pixels, relu = ctx.geometry
+        c = weight.shape[0]
         grad_rows = grad.permute(0, 2, 3, 4, 1).reshape(-1, c)
-        grad_x, grad_weight, grad_bias = batch_norm_rows_grad_cpp(grad_rows, rows, mean, invstd, weight)
-        return grad_x.view(b, d, h, w, c).permute(0, 4, 1, 2, 3), grad_weight, grad_bias, None
+        grad_x, grad_weight, grad_bias = batch_norm_rows_grad_cpp(grad_rows, rows, mean, invstd, weight, bias,
+                                                                  slots, pixels, relu)
+        if slots == 1:
+            grad_source = grad_x.view(shape[0], shape[2], shape[3], shape[4], c).permute(0, 4, 1, 2, 3)
+        else:
+            grad_source = grad_x.view(shape[0], shape[2], shape[3], shape[1]).permute(0, 3, 1, 2)
+        return grad_source, grad_weight, grad_bias, None, None, None, None
 
 
 class BatchNorm3d(nn.BatchNorm3d):
@@ -467,14 +511,32 @@ class BatchNorm3d(nn.BatchNorm3d):
             return False
         return _cpp_kernels_usable(x)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, relu: bool = False) -> torch.Tensor:
+        """``bn(x)``, or ``relu(bn(x))`` in one pass with ``relu`` where the row kernel runs."""
         if not self._uses_row_kernel(x):
-            return super().forward(x)
-        weight = self.weight if self.affine else x.new_ones(self.num_features)
-        bias = self.bias if self.affine else x.new_zeros(self.num_features)
-        y, mean, var = _ChannelsLastBatchNorm.apply(x, weight, bias, self.eps)
+            y = super().forward(x)
+            return F.relu(y, inplace=True) if relu else y
+        return self._row_kernel(x, 1, relu, x.shape[0])
+
+    def forward_slot_planes(self, planes: torch.Tensor, slots: int, batch: int, relu: bool = False) -> torch.Tensor | None:
+        """``(relu of) bn`` of the volume that :meth:`Conv3d.slot_planes` output stands for, the slots
+        moved back to depth by the row kernel; None where that kernel does not apply."""
+        if not (self.training or (self.running_mean is None and self.running_var is None)):
+            return None
+        if planes.shape[1] != slots * self.num_features or not planes.is_contiguous(memory_format=torch.channels_last):
+            return None
+        if self.affine and (self.weight.dtype != planes.dtype or self.weight.device != planes.device):
+            return None
+        if planes.numel() <= self.num_features or not _cpp_kernels_usable(planes):
+            return None
+        return self._row_kernel(planes, slots, relu, batch)
+
+    def _row_kernel(self, source: torch.Tensor, slots: int, relu: bool, batch: int) -> torch.Tensor:
+        weight = self.weight if self.affine else source.new_ones(self.num_features)
+        bias = self.bias if self.affine else source.new_zeros(self.num_features)
+        y, mean, var = _ChannelsLastBatchNorm.apply(source, weight, bias, self.eps, slots, relu, batch)
         if self.training and self.track_running_stats:
-            self._update_running_statistics(mean, var, x.numel() // self.num_features)
+            self._update_running_statistics(mean, var, source.numel() // self.num_features)
         return y
 
     @torch.no_grad()
@@ -489,9 +551,47 @@ class BatchNorm3d(nn.BatchNorm3d):
 # building blocks (official nesting: Sequential(conv, bn) so keys read "<name>.0.weight")
 
 
+class ConvBN3d(nn.Sequential):
+    """``Sequential(Conv3d, BatchNorm3d)`` (the official nesting and keys) that, in training on CPU,
+    lets the batch norm's row kernel take a G-slice folded convolution's output as it is (moving
+    the slots back to depth as it normalises, so no copy forward or backward) and apply a
+    following ReLU in the same pass (``forward(x, relu=True)``; see :class:`FusedSequential`)."""
+
+    def forward(self, x: torch.Tensor, relu: bool = False) -> torch.Tensor:  # type: ignore[override]
+        conv, bn = self[0], self[1]
+        if bn.training:
+            folded = conv.slot_planes(x)
+            if folded is not None:
+                y = bn.forward_slot_planes(folded[0], folded[1], x.shape[0], relu)
+                if y is not None:
+                    return y
+                return bn(_slot_planes_to_volume(folded[0], folded[1], x.shape[0]), relu=relu)
+        return bn(conv(x), relu=relu)
+
+
+class FusedSequential(nn.Sequential):
+    """``nn.Sequential`` (same keys, same printout) that runs each :class:`ConvBN3d` followed by an
+    ``nn.ReLU`` as one ``ConvBN3d.forward(x, relu=True)``: the ReLU is then part of the batch
+    norm's pass (no extra read and write of the volume, no mask pass backward). The ReLU
+    module's own hooks do not run for such a pair."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        modules = list(self)
+        i = 0
+        while i < len(modules):
+            module = modules[i]
+            if isinstance(module, ConvBN3d) and i + 1 < len(modules) and isinstance(modules[i + 1], nn.ReLU):
+                x = module(x, relu=True)
+                i += 2
+            else:
+                x = module(x)
+                i += 1
+        return x
+
+
 def convbn3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
-             padding: int = 1) -> nn.Sequential:
-    return nn.Sequential(
+             padding: int = 1) -> ConvBN3d:
+    return ConvBN3d(
         Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False),
         BatchNorm3d(out_channels),
     )
@@ -511,10 +611,10 @@ class Hourglass(nn.Module):
     def __init__(self, channels: int) -> None:
         super().__init__()
         c = channels
-        self.conv1 = nn.Sequential(convbn3d(c, 2 * c, stride=2), nn.ReLU(inplace=True))
-        self.conv2 = nn.Sequential(convbn3d(2 * c, 2 * c), nn.ReLU(inplace=True))
-        self.conv3 = nn.Sequential(convbn3d(2 * c, 4 * c, stride=2), nn.ReLU(inplace=True))
-        self.conv4 = nn.Sequential(convbn3d(4 * c, 4 * c), nn.ReLU(inplace=True))
+        self.conv1 = FusedSequential(convbn3d(c, 2 * c, stride=2), nn.ReLU(inplace=True))
+        self.conv2 = FusedSequential(convbn3d(2 * c, 2 * c), nn.ReLU(inplace=True))
+        self.conv3 = FusedSequential(convbn3d(2 * c, 4 * c, stride=2), nn.ReLU(inplace=True))
+        self.conv4 = FusedSequential(convbn3d(4 * c, 4 * c), nn.ReLU(inplace=True))
         self.conv5 = deconvbn3d(4 * c, 2 * c)
         self.conv6 = deconvbn3d(2 * c, c)
         self.redir1 = convbn3d(c, c, kernel_size=1, padding=0)
@@ -528,8 +628,8 @@ class Hourglass(nn.Module):
 
 
 def classifier(channels: int) -> nn.Sequential:
-    return nn.Sequential(convbn3d(channels, channels), nn.ReLU(inplace=True),
-                         Conv3d(channels, 1, 3, padding=1, bias=False))
+    return FusedSequential(convbn3d(channels, channels), nn.ReLU(inplace=True),
+                           Conv3d(channels, 1, 3, padding=1, bias=False))
 
 
 def init_gwc_weights(module: nn.Module) -> None:
@@ -701,9 +801,9 @@ class GwcAggregation(nn.Module):
         self.num_hourglasses = num_hourglasses
         self.max_tile_elements = max_tile_elements
         c = channels
-        self.dres0 = nn.Sequential(convbn3d(in_channels, c), nn.ReLU(inplace=True),
-                                   convbn3d(c, c), nn.ReLU(inplace=True))
-        self.dres1 = nn.Sequential(convbn3d(c, c), nn.ReLU(inplace=True), convbn3d(c, c))
+        self.dres0 = FusedSequential(convbn3d(in_channels, c), nn.ReLU(inplace=True),
+                                     convbn3d(c, c), nn.ReLU(inplace=True))
+        self.dres1 = FusedSequential(convbn3d(c, c), nn.ReLU(inplace=True), convbn3d(c, c))
         for i in range(num_hourglasses):
             self.add_module(f"dres{i + 2}", Hourglass(c))
         for i in range(num_hourglasses + 1):

@@ -163,19 +163,29 @@ def depth_taps_grad_cpp(grad: torch.Tensor, offsets: list[int], step: int, d: in
     return _loaded_module().depth_taps_backward(grad.contiguous(), list(offsets), int(step), int(d))
 
 
-def batch_norm_rows_cpp(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float,
-                        out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def batch_norm_rows_cpp(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float, out: torch.Tensor,
+                        slots: int = 1, pixels: int = 1,
+                        relu: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Training batch norm of (M, C) rows into ``out`` (contiguous (M, C), e.g. a view of a
-    channels-last tensor); returns (batch mean, biased batch variance, 1/sqrt(var + eps))."""
+    channels-last tensor); returns (batch mean, biased batch variance, 1/sqrt(var + eps)).
+
+    ``relu`` writes ``max(0, bn(x))``. ``slots`` G > 1: x's rows are in (plane, pixel, slot) order
+    (a folded convolution's G depth slices per 2D sample, ``pixels`` per plane) and ``out``'s in
+    (plane, slot, pixel) order, i.e. channels-last-3d with depth slice plane*G + slot.
+    """
     return tuple(_loaded_module().batch_norm_rows_forward(x.contiguous(), weight.contiguous(), bias.contiguous(),
-                                                          float(eps), out))  # type: ignore[return-value]
+                                                          float(eps), out, int(slots), int(pixels),
+                                                          bool(relu)))  # type: ignore[return-value]
 
 
 def batch_norm_rows_grad_cpp(grad: torch.Tensor, x: torch.Tensor, mean: torch.Tensor, invstd: torch.Tensor,
-                             weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gradients (input, weight, bias) of :func:`batch_norm_rows_cpp`."""
-    return tuple(_loaded_module().batch_norm_rows_backward(grad.contiguous(), x, mean, invstd,
-                                                           weight.contiguous()))  # type: ignore[return-value]
+                             weight: torch.Tensor, bias: torch.Tensor, slots: int = 1, pixels: int = 1,
+                             relu: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients (input, weight, bias) of :func:`batch_norm_rows_cpp` with the same options;
+    ``grad`` in ``out``'s row order, the input gradient in ``x``'s."""
+    return tuple(_loaded_module().batch_norm_rows_backward(
+        grad.contiguous(), x, mean, invstd, weight.contiguous(), bias.contiguous(), int(slots), int(pixels),
+        bool(relu)))  # type: ignore[return-value]
 
 
 def gwc_volume_cpp(left: torch.Tensor, right: torch.Tensor, levels: int, groups: int) -> torch.Tensor:

@@ -6,6 +6,13 @@
 // Reductions run over fixed chunks of rows, each summed in double and combined in chunk order, so
 // results do not depend on the thread count. The variance comes from double sums shifted by the
 // first row (as exact as PyTorch's Welford form for float data).
+//
+// Two fusions for the 3D head (stereomamba/models/aggregation.py, ConvBN3d):
+// - relu: y = max(0, bn(x)). The backward recomputes the mask from x, which it reads anyway.
+// - slots G > 1: x holds the rows of a folded convolution that computed G depth slices per 2D
+//   sample, in (plane q, pixel p, slot s) order; y is written channels-last-3d, depth slice
+//   q*G + s, i.e. row (q*G + s)*P + p. Statistics do not depend on row order, so the reorder
+//   that would otherwise be its own copy (forward and backward) happens in the normalisation.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -16,15 +23,37 @@ namespace {
 
 constexpr int64_t kRows = 2048;  // rows per reduction chunk
 
-// sums[k*C + c] over chunk k of f(row, c); the chunk results are then added in order
+// Row r of x (slot order, see above) is row depth_row of y and of its gradient.
+struct RowOrder {
+  int64_t slots = 1, pixels = 1;
+  // f(r, depth_row) for r in [r0, r1), stepping the indices instead of dividing per row
+  template <typename F>
+  void for_rows(int64_t r0, int64_t r1, F&& f) const {
+    if (slots == 1) {
+      for (int64_t r = r0; r < r1; ++r) f(r, r);
+      return;
+    }
+    int64_t s = r0 % slots, p = (r0 / slots) % pixels, q = r0 / slots / pixels;
+    for (int64_t r = r0; r < r1; ++r) {
+      f(r, (q * slots + s) * pixels + p);
+      if (++s == slots) {
+        s = 0;
+        if (++p == pixels) p = 0, ++q;
+      }
+    }
+  }
+};
+
+// sums[k*C + c] over chunk k of the terms row_terms(r, depth_row, acc) adds; the chunk results
+// are then added in order
 template <typename T, typename F>
-std::vector<double> column_sums(int64_t M, int64_t C, int64_t slots, F&& row_terms) {
+std::vector<double> column_sums(int64_t M, int64_t C, int64_t slots, const RowOrder& order, F&& row_terms) {
   const int64_t chunks = (M + kRows - 1) / kRows;
   std::vector<double> partial(static_cast<size_t>(chunks * slots * C), 0.0);
   at::parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
     for (int64_t k = begin; k < end; ++k) {
       double* acc = partial.data() + k * slots * C;
-      for (int64_t r = k * kRows, stop = std::min(M, (k + 1) * kRows); r < stop; ++r) row_terms(r, acc);
+      order.for_rows(k * kRows, std::min(M, (k + 1) * kRows), [&](int64_t r, int64_t o) { row_terms(r, o, acc); });
     }
   });
   std::vector<double> total(static_cast<size_t>(slots * C), 0.0);
@@ -38,6 +67,22 @@ void check_rows(const torch::Tensor& t, const char* what) {
               " must be a contiguous CPU (M, C) tensor");
 }
 
+// y = x * scale + shift, from the stored (rounded) statistics, so forward and backward agree exactly
+template <typename T>
+void affine_map(const T* mean, const T* invstd, const T* weight, const T* bias, int64_t C, T* scale, T* shift) {
+  for (int64_t c = 0; c < C; ++c) {
+    const double sc = static_cast<double>(invstd[c]) * weight[c];
+    scale[c] = static_cast<T>(sc);
+    shift[c] = static_cast<T>(bias[c] - static_cast<double>(mean[c]) * sc);
+  }
+}
+
+RowOrder row_order(int64_t M, int64_t slots, int64_t pixels) {
+  TORCH_CHECK(slots >= 1 && pixels >= 1 && M % (slots * pixels) == 0, "batch_norm_rows: ", M,
+              " rows are no whole number of planes of ", pixels, " pixels x ", slots, " slots");
+  return RowOrder{slots, pixels};
+}
+
 void check_vector(const torch::Tensor& t, int64_t C, const torch::Tensor& like, const char* what) {
   TORCH_CHECK(t.device().is_cpu() && t.dim() == 1 && t.size(0) == C && t.is_contiguous() &&
                   t.scalar_type() == like.scalar_type(),
@@ -46,7 +91,8 @@ void check_vector(const torch::Tensor& t, int64_t C, const torch::Tensor& like, 
 
 // y: the output rows, written in place (a view of a channels-last tensor the caller owns)
 std::vector<torch::Tensor> batch_norm_rows_forward(torch::Tensor x, torch::Tensor weight, torch::Tensor bias,
-                                                   double eps, torch::Tensor y) {
+                                                   double eps, torch::Tensor y, int64_t slots, int64_t pixels,
+                                                   bool relu) {
   check_rows(x, "input");
   check_rows(y, "output");
   TORCH_CHECK(y.sizes() == x.sizes() && y.scalar_type() == x.scalar_type(), "batch_norm_rows: output and input differ");
@@ -54,6 +100,7 @@ std::vector<torch::Tensor> batch_norm_rows_forward(torch::Tensor x, torch::Tenso
   TORCH_CHECK(M > 0, "batch_norm_rows: the input has no rows");
   check_vector(weight, C, x, "weight");
   check_vector(bias, C, x, "bias");
+  const RowOrder order = row_order(M, slots, pixels);
   auto mean = torch::empty({C}, x.options()), invstd = torch::empty({C}, x.options());
   auto var = torch::empty({C}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "batch_norm_rows_forward", [&] {
@@ -61,7 +108,7 @@ std::vector<torch::Tensor> batch_norm_rows_forward(torch::Tensor x, torch::Tenso
     // one pass of shifted sums: with the first row as the shift, sum (x - K) and sum (x - K)^2
     // in double lose nothing for float data (the shift is within the data's spread of the mean)
     std::vector<double> K(X, X + C);
-    const auto sums = column_sums<scalar_t>(M, C, 2, [&](int64_t r, double* acc) {
+    const auto sums = column_sums<scalar_t>(M, C, 2, RowOrder{}, [&](int64_t r, int64_t, double* acc) {
       const scalar_t* row = X + r * C;
       for (int64_t c = 0; c < C; ++c) {
         const double dev = row[c] - K[c];
@@ -75,31 +122,91 @@ std::vector<torch::Tensor> batch_norm_rows_forward(torch::Tensor x, torch::Tenso
       mu[c] = K[c] + shifted_mean;
       variance[c] = std::max(0.0, sums[C + c] / static_cast<double>(M) - shifted_mean * shifted_mean);
     }
-    std::vector<scalar_t> scale(C), shift(C);
-    const scalar_t *w = weight.data_ptr<scalar_t>(), *b = bias.data_ptr<scalar_t>();
     for (int64_t c = 0; c < C; ++c) {
       const double v = variance[c], is = 1.0 / std::sqrt(v + eps);
       mean.data_ptr<scalar_t>()[c] = static_cast<scalar_t>(mu[c]);
       var.data_ptr<scalar_t>()[c] = static_cast<scalar_t>(v);
       invstd.data_ptr<scalar_t>()[c] = static_cast<scalar_t>(is);
-      scale[c] = static_cast<scalar_t>(is * w[c]);
-      shift[c] = static_cast<scalar_t>(b[c] - mu[c] * is * w[c]);
     }
+    std::vector<scalar_t> scale(C), shift(C);
+    affine_map(mean.data_ptr<scalar_t>(), invstd.data_ptr<scalar_t>(), weight.data_ptr<scalar_t>(),
+               bias.data_ptr<scalar_t>(), C, scale.data(), shift.data());
     scalar_t* Y = y.data_ptr<scalar_t>();
     at::parallel_for(0, M, kRows, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
+      order.for_rows(begin, end, [&](int64_t r, int64_t o) {
         const scalar_t* row = X + r * C;
-        scalar_t* out = Y + r * C;
-        _Pragma("omp simd")
-        for (int64_t c = 0; c < C; ++c) out[c] = row[c] * scale[c] + shift[c];
-      }
+        scalar_t* out = Y + o * C;
+        if (relu) {
+          _Pragma("omp simd")
+          for (int64_t c = 0; c < C; ++c) out[c] = std::max(row[c] * scale[c] + shift[c], scalar_t(0));
+        } else {
+          _Pragma("omp simd")
+          for (int64_t c = 0; c < C; ++c) out[c] = row[c] * scale[c] + shift[c];
+        }
+      });
     });
   });
   return {mean, var, invstd};
 }
 
+template <typename T>
+struct BackwardArgs {
+  const T *G, *X, *mu, *is, *w, *bias;
+  T *GX, *gw, *gb;
+  int64_t M, C;
+};
+
+// the gradient behind the relu: g where the forward's output was positive
+template <bool kRelu, typename T>
+inline T gate(T x, T scale, T shift, T g) {
+  if constexpr (kRelu) return x * scale + shift > T(0) ? g : T(0);
+  else return g;
+}
+
+template <bool kRelu, typename T>
+void backward_rows(const BackwardArgs<T>& p, const RowOrder& order) {
+  const int64_t M = p.M, C = p.C;
+  // the forward's affine map, bit for bit, for the relu mask
+  std::vector<T> scale(C), shift(C);
+  affine_map(p.mu, p.is, p.w, p.bias, C, scale.data(), shift.data());
+  // slot 0: sum g; slot 1: sum g * (x - mean), with g the gradient behind the relu
+  const auto sums = column_sums<T>(M, C, 2, order, [&](int64_t r, int64_t o, double* acc) {
+    const T *row = p.X + r * C, *grow = p.G + o * C;
+    _Pragma("omp simd")
+    for (int64_t c = 0; c < C; ++c) {
+      const T gc = gate<kRelu>(row[c], scale[c], shift[c], grow[c]);
+      acc[c] += gc;
+      acc[C + c] += static_cast<double>(gc) * (row[c] - p.mu[c]);
+    }
+  });
+  // gx = (g - mean(g) - xhat * mean(g xhat)) * invstd * w, with xhat = (x - mean) * invstd
+  std::vector<T> a(C), k(C), offset(C);
+  for (int64_t c = 0; c < C; ++c) {
+    const double sum_g = sums[c], sum_gxhat = sums[C + c] * p.is[c];
+    p.gb[c] = static_cast<T>(sum_g);
+    p.gw[c] = static_cast<T>(sum_gxhat);
+    const double gain = static_cast<double>(p.is[c]) * p.w[c];
+    const double slope = sum_gxhat / static_cast<double>(M) * p.is[c];  // times (x - mean)
+    a[c] = static_cast<T>(gain);
+    k[c] = static_cast<T>(gain * slope);
+    offset[c] = static_cast<T>(gain * (sum_g / static_cast<double>(M)));
+  }
+  at::parallel_for(0, M, kRows, [&](int64_t begin, int64_t end) {
+    order.for_rows(begin, end, [&](int64_t r, int64_t o) {
+      const T *row = p.X + r * C, *grow = p.G + o * C;
+      T* out = p.GX + r * C;
+      _Pragma("omp simd")
+      for (int64_t c = 0; c < C; ++c)
+        out[c] = a[c] * gate<kRelu>(row[c], scale[c], shift[c], grow[c]) - k[c] * (row[c] - p.mu[c]) - offset[c];
+    });
+  });
+}
+
+// g: the gradient of y's rows (depth order); x, and the returned input gradient, in x's order.
+// With relu, bias is needed to recompute the mask y > 0 from x.
 std::vector<torch::Tensor> batch_norm_rows_backward(torch::Tensor g, torch::Tensor x, torch::Tensor mean,
-                                                    torch::Tensor invstd, torch::Tensor weight) {
+                                                    torch::Tensor invstd, torch::Tensor weight, torch::Tensor bias,
+                                                    int64_t slots, int64_t pixels, bool relu) {
   check_rows(g, "gradient");
   check_rows(x, "input");
   TORCH_CHECK(g.sizes() == x.sizes(), "batch_norm_rows: gradient and input shapes differ");
@@ -107,40 +214,17 @@ std::vector<torch::Tensor> batch_norm_rows_backward(torch::Tensor g, torch::Tens
   check_vector(mean, C, x, "mean");
   check_vector(invstd, C, x, "invstd");
   check_vector(weight, C, x, "weight");
+  check_vector(bias, C, x, "bias");
+  const RowOrder order = row_order(M, slots, pixels);
   auto gx = torch::empty_like(x);
   auto gw = torch::empty({C}, x.options()), gb = torch::empty({C}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "batch_norm_rows_backward", [&] {
-    const scalar_t *X = x.data_ptr<scalar_t>(), *G = g.data_ptr<scalar_t>();
-    const scalar_t *mu = mean.data_ptr<scalar_t>(), *is = invstd.data_ptr<scalar_t>(), *w = weight.data_ptr<scalar_t>();
-    // slot 0: sum g; slot 1: sum g * (x - mean)
-    const auto sums = column_sums<scalar_t>(M, C, 2, [&](int64_t r, double* acc) {
-      const scalar_t *row = X + r * C, *grow = G + r * C;
-      for (int64_t c = 0; c < C; ++c) {
-        acc[c] += grow[c];
-        acc[C + c] += static_cast<double>(grow[c]) * (row[c] - mu[c]);
-      }
-    });
-    // gx = (g - mean(g) - xhat * mean(g xhat)) * invstd * w, with xhat = (x - mean) * invstd
-    std::vector<scalar_t> a(C), k(C), offset(C);
-    for (int64_t c = 0; c < C; ++c) {
-      const double sum_g = sums[c], sum_gxhat = sums[C + c] * is[c];
-      gb.data_ptr<scalar_t>()[c] = static_cast<scalar_t>(sum_g);
-      gw.data_ptr<scalar_t>()[c] = static_cast<scalar_t>(sum_gxhat);
-      const double scale = static_cast<double>(is[c]) * w[c];
-      const double slope = sum_gxhat / static_cast<double>(M) * is[c];  // times (x - mean)
-      a[c] = static_cast<scalar_t>(scale);
-      k[c] = static_cast<scalar_t>(scale * slope);
-      offset[c] = static_cast<scalar_t>(scale * (sum_g / static_cast<double>(M)));
-    }
-    scalar_t* GX = gx.data_ptr<scalar_t>();
-    at::parallel_for(0, M, kRows, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        const scalar_t *row = X + r * C, *grow = G + r * C;
-        scalar_t* out = GX + r * C;
-        _Pragma("omp simd")
-        for (int64_t c = 0; c < C; ++c) out[c] = a[c] * grow[c] - k[c] * (row[c] - mu[c]) - offset[c];
-      }
-    });
+    const BackwardArgs<scalar_t> args{g.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), mean.data_ptr<scalar_t>(),
+                                      invstd.data_ptr<scalar_t>(), weight.data_ptr<scalar_t>(),
+                                      bias.data_ptr<scalar_t>(), gx.data_ptr<scalar_t>(), gw.data_ptr<scalar_t>(),
+                                      gb.data_ptr<scalar_t>(), M, C};
+    if (relu) backward_rows<true>(args, order);
+    else backward_rows<false>(args, order);
   });
   return {gx, gw, gb};
 }
