@@ -623,8 +623,10 @@ class Hourglass(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv2 = self.conv2(self.conv1(x))
         conv4 = self.conv4(self.conv3(conv2))
-        conv5 = F.relu(self.conv5(conv4) + self.redir2(conv2))
-        return F.relu(self.conv6(conv5) + self.redir1(x))
+        # relu(deconv + skip), in place on the batch norm's fresh output (which no backward keeps):
+        # no new volume per sum, 0.2-0.6 s of the default model's 5.5 s eval at 1024x1280
+        conv5 = F.relu_(self.conv5(conv4).add_(self.redir2(conv2)))
+        return F.relu_(self.conv6(conv5).add_(self.redir1(x)))
 
 
 def classifier(channels: int) -> nn.Sequential:
@@ -830,7 +832,7 @@ class GwcAggregation(nn.Module):
         volume = to_channels_last_on_cpu(volume)  # (the contiguous original is freed here)
         cost = self.dres0(volume)
         del volume
-        cost = self.dres1(cost) + cost
+        cost = self.dres1(cost).add_(cost)  # in place on the fresh BN output
         for i in range(self.num_hourglasses):
             cost = getattr(self, f"dres{i + 2}")(cost)
         logits = getattr(self, f"classif{self.num_hourglasses}")(cost)
@@ -842,7 +844,7 @@ class GwcAggregation(nn.Module):
             return self.infer([volume], out_size)
         self._check_volume(volume)
         cost = self.dres0(to_channels_last_on_cpu(volume))
-        cost = self.dres1(cost) + cost
+        cost = self.dres1(cost).add_(cost)  # in place on the fresh BN output
         stages = [cost]
         for i in range(self.num_hourglasses):
             stages.append(getattr(self, f"dres{i + 2}")(stages[-1]))
