@@ -105,14 +105,16 @@ def cross_reference(m: CrossMamba2, left: torch.Tensor, right: torch.Tensor) -> 
     return ssm(xr, br, cl, dtl, zl), ssm(xl, bl, cr, dtr, zr)
 
 
+@pytest.mark.parametrize("autograd", [True, False])  # without autograd the causal conv runs as a 2D one
 @pytest.mark.parametrize("quirk", [False, True])
-def test_cross_block_matches_the_token_loop(quirk):
+def test_cross_block_matches_the_token_loop(quirk, autograd):
     torch.manual_seed(0)
     m = CrossMamba2(d_model=8, d_state=3, headdim=4, expand=2, d_conv=4, chunk_size=4,
                     right_view_skips_conv=quirk).double()
     _randomise(m)
     left, right = torch.randn(2, 11, 8, dtype=torch.float64), torch.randn(2, 11, 8, dtype=torch.float64)
-    got = m(left, right)
+    with torch.set_grad_enabled(autograd):
+        got = m(left, right)
     want = cross_reference(m, left, right)
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w, rtol=1e-9, atol=1e-10)

@@ -71,11 +71,26 @@ class CrossMamba2(nn.Module):
         z, xbc, dt = torch.split(self.in_proj(tokens), [self.d_inner, self.d_inner + 2 * self.d_state, self.nheads],
                                  dim=-1)
         if use_conv:
-            # causal: pad d_conv-1 on both sides, keep the first L outputs
-            xbc = F.silu(self.conv1d(xbc.transpose(1, 2))[..., :length].transpose(1, 2))
+            xbc = F.silu(self._causal_conv(xbc))
         x, bmat, cmat = torch.split(xbc, [self.d_inner, self.d_state, self.d_state], dim=-1)
         x = x.reshape(b, length, self.nheads, self.headdim)
         return z, x, bmat.unsqueeze(2), cmat.unsqueeze(2), dt
+
+    def _causal_conv(self, xbc: torch.Tensor) -> torch.Tensor:
+        """The depthwise causal conv1d over tokens (B, L, C) -> (B, L, C): pad d_conv-1 on both
+        sides, keep the first L outputs."""
+        length = xbc.shape[1]
+        channels_first = xbc.transpose(1, 2)
+        conv = self.conv1d
+        if torch.is_grad_enabled() and (xbc.requires_grad or conv.weight.requires_grad):
+            out = conv(channels_first)
+        else:
+            # without autograd the same convolution as a 2D one of height 1: PyTorch's CPU depthwise
+            # 1D path is far slower than oneDNN's 2D one (81,920 tokens x 96 channels: 143 vs 5.8 ms
+            # forward, 2026-12-16); its backward is no faster, so training keeps conv1d
+            out = F.conv2d(channels_first.unsqueeze(2), conv.weight.unsqueeze(2), conv.bias,
+                           padding=(0, conv.padding[0]), groups=conv.groups).squeeze(2)
+        return out[..., :length].transpose(1, 2)
 
     def _mix(self, x_other: torch.Tensor, b_other: torch.Tensor, c_own: torch.Tensor, dt_own: torch.Tensor,
              z_own: torch.Tensor) -> torch.Tensor:
