@@ -636,6 +636,35 @@ def test_batch_norm_slot_geometry_is_checked() -> None:
         cpp_kernel.batch_norm_rows_cpp(rows, torch.ones(4), torch.zeros(4), 1e-5, torch.empty(12, 4), 2, 5)
 
 
+@pytest.mark.parametrize("affine", [True, False])
+@pytest.mark.parametrize("relu", [True, False])
+def test_eval_batch_norm_row_kernel_matches_pytorch(affine: bool, relu: bool) -> None:
+    # eval, no autograd, channels-last-3d: the C++ kernel applies the running statistics
+    from stereomamba.models.aggregation import BatchNorm3d
+
+    _require_cpp_kernel()
+    torch.manual_seed(7)
+    ours = BatchNorm3d(5, affine=affine).double().eval()
+    with torch.no_grad():
+        ours.running_mean.uniform_(-2.0, 2.0)
+        ours.running_var.uniform_(0.5, 3.0)
+        if affine:
+            ours.weight.uniform_(-2.0, 2.0)
+            ours.bias.uniform_(-1.0, 1.0)
+    reference = torch.nn.BatchNorm3d(5, affine=affine).double().eval()
+    reference.load_state_dict(ours.state_dict())
+    x = torch.randn(2, 5, 3, 4, 6, dtype=torch.float64).contiguous(memory_format=torch.channels_last_3d)
+    with torch.no_grad():
+        assert ours._applies_running_statistics(x)
+        y = ours(x, relu=relu)
+        expected = reference(x)
+    expected = torch.relu(expected) if relu else expected
+    torch.testing.assert_close(y, expected, rtol=0, atol=1e-12)
+    assert y.is_contiguous(memory_format=torch.channels_last_3d)
+    # with autograd (frozen-BN fine-tuning) PyTorch's own kernel runs, and the gradient flows
+    assert not ours._applies_running_statistics(x.clone().requires_grad_())
+
+
 def test_channels_last_batch_norm_is_used_only_for_batch_statistics() -> None:
     from stereomamba.models.aggregation import BatchNorm3d
     from stereomamba.ops import cpp_kernel

@@ -513,10 +513,40 @@ class BatchNorm3d(nn.BatchNorm3d):
 
     def forward(self, x: torch.Tensor, relu: bool = False) -> torch.Tensor:
         """``bn(x)``, or ``relu(bn(x))`` in one pass with ``relu`` where the row kernel runs."""
-        if not self._uses_row_kernel(x):
-            y = super().forward(x)
-            return F.relu(y, inplace=True) if relu else y
-        return self._row_kernel(x, 1, relu, x.shape[0])
+        if self._uses_row_kernel(x):
+            return self._row_kernel(x, 1, relu, x.shape[0])
+        if self._applies_running_statistics(x):
+            return self._apply_running_statistics(x, relu)
+        y = super().forward(x)
+        return F.relu(y, inplace=True) if relu else y
+
+    def _applies_running_statistics(self, x: torch.Tensor) -> bool:
+        """Eval with running statistics, no autograd, channels-last-3d CPU input: the C++ row kernel
+        applies the affine map (PyTorch's kernel is ~3x slower there, see csrc/batch_norm.cpp)."""
+        if self.training or self.running_mean is None or self.running_var is None or x.ndim != 5:
+            return False
+        if torch.is_grad_enabled() and (x.requires_grad or (self.affine and self.weight.requires_grad)):
+            return False
+        if x.shape[1] != self.num_features or not x.is_contiguous(memory_format=torch.channels_last_3d):
+            return False
+        if self.running_mean.dtype != x.dtype or self.running_mean.device != x.device:
+            return False
+        return _cpp_kernels_usable(x)
+
+    def _apply_running_statistics(self, x: torch.Tensor, relu: bool) -> torch.Tensor:
+        from stereomamba.ops.cpp_kernel import batch_norm_rows_apply_cpp
+
+        scale = torch.rsqrt(self.running_var + self.eps)
+        if self.affine:
+            scale = scale * self.weight
+        shift = -self.running_mean * scale
+        if self.affine:
+            shift = shift + self.bias
+        y = torch.empty_like(x, memory_format=torch.channels_last_3d)
+        c = self.num_features
+        batch_norm_rows_apply_cpp(x.permute(0, 2, 3, 4, 1).reshape(-1, c), scale, shift,
+                                  y.permute(0, 2, 3, 4, 1).view(-1, c), relu)
+        return y
 
     def forward_slot_planes(self, planes: torch.Tensor, slots: int, batch: int, relu: bool = False) -> torch.Tensor | None:
         """``(relu of) bn`` of the volume that :meth:`Conv3d.slot_planes` output stands for, the slots

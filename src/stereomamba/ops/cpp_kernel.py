@@ -188,6 +188,12 @@ def batch_norm_rows_grad_cpp(grad: torch.Tensor, x: torch.Tensor, mean: torch.Te
         bool(relu)))  # type: ignore[return-value]
 
 
+def batch_norm_rows_apply_cpp(x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, out: torch.Tensor,
+                              relu: bool = False) -> None:
+    """Eval batch norm of (M, C) rows into ``out``: ``x * scale + shift`` (``relu``: its max with 0). No autograd."""
+    _loaded_module().batch_norm_rows_apply(x.contiguous(), scale.contiguous(), shift.contiguous(), out, bool(relu))
+
+
 def gwc_volume_cpp(left: torch.Tensor, right: torch.Tensor, levels: int, groups: int) -> torch.Tensor:
     """Channels-last features (b, H, W, C) -> group-wise correlation volume (b, levels, H, W, groups).
 

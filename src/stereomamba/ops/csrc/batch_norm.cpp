@@ -89,6 +89,25 @@ void check_vector(const torch::Tensor& t, int64_t C, const torch::Tensor& like, 
               "batch_norm_rows: ", what, " must be a contiguous CPU vector of ", C, " values of the input's dtype");
 }
 
+// y rows (in order's depth order) = x rows * scale + shift, or its max with 0
+template <typename T>
+void normalise_rows(const T* X, T* Y, const T* scale, const T* shift, int64_t M, int64_t C, const RowOrder& order,
+                    bool relu) {
+  at::parallel_for(0, M, kRows, [&](int64_t begin, int64_t end) {
+    order.for_rows(begin, end, [&](int64_t r, int64_t o) {
+      const T* row = X + r * C;
+      T* out = Y + o * C;
+      if (relu) {
+        _Pragma("omp simd")
+        for (int64_t c = 0; c < C; ++c) out[c] = std::max(row[c] * scale[c] + shift[c], T(0));
+      } else {
+        _Pragma("omp simd")
+        for (int64_t c = 0; c < C; ++c) out[c] = row[c] * scale[c] + shift[c];
+      }
+    });
+  });
+}
+
 // y: the output rows, written in place (a view of a channels-last tensor the caller owns)
 std::vector<torch::Tensor> batch_norm_rows_forward(torch::Tensor x, torch::Tensor weight, torch::Tensor bias,
                                                    double eps, torch::Tensor y, int64_t slots, int64_t pixels,
@@ -131,22 +150,25 @@ std::vector<torch::Tensor> batch_norm_rows_forward(torch::Tensor x, torch::Tenso
     std::vector<scalar_t> scale(C), shift(C);
     affine_map(mean.data_ptr<scalar_t>(), invstd.data_ptr<scalar_t>(), weight.data_ptr<scalar_t>(),
                bias.data_ptr<scalar_t>(), C, scale.data(), shift.data());
-    scalar_t* Y = y.data_ptr<scalar_t>();
-    at::parallel_for(0, M, kRows, [&](int64_t begin, int64_t end) {
-      order.for_rows(begin, end, [&](int64_t r, int64_t o) {
-        const scalar_t* row = X + r * C;
-        scalar_t* out = Y + o * C;
-        if (relu) {
-          _Pragma("omp simd")
-          for (int64_t c = 0; c < C; ++c) out[c] = std::max(row[c] * scale[c] + shift[c], scalar_t(0));
-        } else {
-          _Pragma("omp simd")
-          for (int64_t c = 0; c < C; ++c) out[c] = row[c] * scale[c] + shift[c];
-        }
-      });
-    });
+    normalise_rows(X, y.data_ptr<scalar_t>(), scale.data(), shift.data(), M, C, order, relu);
   });
   return {mean, var, invstd};
+}
+
+// Eval mode: y = x * scale + shift (relu: its max with 0), scale and shift from the running
+// statistics; PyTorch's CPU kernel runs at about a third of memory speed on channels-last-3d
+// inputs with 8 channels (45 ms for the default model's 24x256x320 volumes, 2026-12-16).
+void batch_norm_rows_apply(torch::Tensor x, torch::Tensor scale, torch::Tensor shift, torch::Tensor y, bool relu) {
+  check_rows(x, "input");
+  check_rows(y, "output");
+  TORCH_CHECK(y.sizes() == x.sizes() && y.scalar_type() == x.scalar_type(), "batch_norm_rows: output and input differ");
+  const int64_t M = x.size(0), C = x.size(1);
+  check_vector(scale, C, x, "scale");
+  check_vector(shift, C, x, "shift");
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "batch_norm_rows_apply", [&] {
+    normalise_rows(x.data_ptr<scalar_t>(), y.data_ptr<scalar_t>(), scale.data_ptr<scalar_t>(),
+                   shift.data_ptr<scalar_t>(), M, C, RowOrder{}, relu);
+  });
 }
 
 template <typename T>
@@ -234,4 +256,5 @@ std::vector<torch::Tensor> batch_norm_rows_backward(torch::Tensor g, torch::Tens
 void register_batch_norm(pybind11::module& m) {
   m.def("batch_norm_rows_forward", &batch_norm_rows_forward, "training batch norm of (M, C) rows (CPU)");
   m.def("batch_norm_rows_backward", &batch_norm_rows_backward, "its backward (CPU)");
+  m.def("batch_norm_rows_apply", &batch_norm_rows_apply, "eval batch norm of (M, C) rows, given scale and shift (CPU)");
 }
