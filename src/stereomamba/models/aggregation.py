@@ -502,14 +502,20 @@ class BatchNorm3d(nn.BatchNorm3d):
     """
 
     def _uses_row_kernel(self, x: torch.Tensor) -> bool:
-        batch_statistics = self.training or (self.running_mean is None and self.running_var is None)
-        if not batch_statistics or x.ndim != 5 or x.shape[1] != self.num_features:
+        if x.ndim != 5 or x.shape[1] != self.num_features or not x.is_contiguous(memory_format=torch.channels_last_3d):
             return False
-        if not x.is_contiguous(memory_format=torch.channels_last_3d) or x.numel() <= x.shape[1]:
-            return False  # (one value per channel: nn.BatchNorm3d raises its own error)
-        if self.affine and (self.weight.dtype != x.dtype or self.weight.device != x.device):
+        return self._batch_statistics_kernel_applies(x)
+
+    def _batch_statistics_kernel_applies(self, source: torch.Tensor) -> bool:
+        """Batch statistics, a source of more than one value per channel (else nn.BatchNorm3d raises
+        its own error), matching parameters, C++ kernel built; the caller checks the layout."""
+        if not (self.training or (self.running_mean is None and self.running_var is None)):
             return False
-        return _cpp_kernels_usable(x)
+        if source.numel() <= self.num_features:
+            return False
+        if self.affine and (self.weight.dtype != source.dtype or self.weight.device != source.device):
+            return False
+        return _cpp_kernels_usable(source)
 
     def forward(self, x: torch.Tensor, relu: bool = False) -> torch.Tensor:
         """``bn(x)``, or ``relu(bn(x))`` in one pass with ``relu`` where the row kernel runs."""
@@ -551,13 +557,9 @@ class BatchNorm3d(nn.BatchNorm3d):
     def forward_slot_planes(self, planes: torch.Tensor, slots: int, batch: int, relu: bool = False) -> torch.Tensor | None:
         """``(relu of) bn`` of the volume that :meth:`Conv3d.slot_planes` output stands for, the slots
         moved back to depth by the row kernel; None where that kernel does not apply."""
-        if not (self.training or (self.running_mean is None and self.running_var is None)):
-            return None
         if planes.shape[1] != slots * self.num_features or not planes.is_contiguous(memory_format=torch.channels_last):
             return None
-        if self.affine and (self.weight.dtype != planes.dtype or self.weight.device != planes.device):
-            return None
-        if planes.numel() <= self.num_features or not _cpp_kernels_usable(planes):
+        if not self._batch_statistics_kernel_applies(planes):
             return None
         return self._row_kernel(planes, slots, relu, batch)
 
