@@ -50,7 +50,7 @@ def build_gwc_volume(left: torch.Tensor, right: torch.Tensor, levels: int, num_g
     ``left[b, :, y, x] * right[b, :, y, x - d]``, and 0 where ``x < d``.
     On CPU (float32/64, C++ kernel built) one fused kernel that returns the volume
     channels-last-3d, the 3D head's layout: the tiny model's volume (16 levels, 64x128, 64
-    channels) takes 7 instead of 150 ms forward + backward. Elsewhere a loop over disparities,
+    channels) takes 12-14 instead of 147-188 ms forward + backward (2026-12-16). Elsewhere a loop over disparities,
     faster and far lighter than one broadcast product.
     """
     _check_feature_pair(left, right, levels, "build_gwc_volume")
@@ -501,10 +501,11 @@ class BatchNorm3d(nn.BatchNorm3d):
     ``nn.BatchNorm3d`` does; everything else is ``nn.BatchNorm3d`` itself.
     """
 
+    def _is_channels_last_volume(self, x: torch.Tensor) -> bool:
+        return x.ndim == 5 and x.shape[1] == self.num_features and x.is_contiguous(memory_format=torch.channels_last_3d)
+
     def _uses_row_kernel(self, x: torch.Tensor) -> bool:
-        if x.ndim != 5 or x.shape[1] != self.num_features or not x.is_contiguous(memory_format=torch.channels_last_3d):
-            return False
-        return self._batch_statistics_kernel_applies(x)
+        return self._is_channels_last_volume(x) and self._batch_statistics_kernel_applies(x)
 
     def _batch_statistics_kernel_applies(self, source: torch.Tensor) -> bool:
         """Batch statistics, a source of more than one value per channel (else nn.BatchNorm3d raises
@@ -529,11 +530,11 @@ class BatchNorm3d(nn.BatchNorm3d):
     def _applies_running_statistics(self, x: torch.Tensor) -> bool:
         """Eval with running statistics, no autograd, channels-last-3d CPU input: the C++ row kernel
         applies the affine map (PyTorch's kernel is ~3x slower there, see csrc/batch_norm.cpp)."""
-        if self.training or self.running_mean is None or self.running_var is None or x.ndim != 5:
+        if self.training or self.running_mean is None or self.running_var is None:
             return False
         if torch.is_grad_enabled() and (x.requires_grad or (self.affine and self.weight.requires_grad)):
             return False
-        if x.shape[1] != self.num_features or not x.is_contiguous(memory_format=torch.channels_last_3d):
+        if not self._is_channels_last_volume(x):
             return False
         if self.running_mean.dtype != x.dtype or self.running_mean.device != x.device:
             return False
@@ -656,7 +657,7 @@ class Hourglass(nn.Module):
         conv2 = self.conv2(self.conv1(x))
         conv4 = self.conv4(self.conv3(conv2))
         # relu(deconv + skip), in place on the batch norm's fresh output (which no backward keeps):
-        # no new volume per sum, 0.2-0.6 s of the default model's 5.5 s eval at 1024x1280
+        # no new volume per sum (its time gain was within the machine's drift, docs/models.md)
         conv5 = F.relu_(self.conv5(conv4).add_(self.redir2(conv2)))
         return F.relu_(self.conv6(conv5).add_(self.redir1(x)))
 
