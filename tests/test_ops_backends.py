@@ -53,3 +53,116 @@ def test_report_names_the_active_backend(monkeypatch):
     assert report["scan_backend_setting"] == "torch"
     assert report["scan_backend_cpu"] == "torch"
     assert isinstance(report["scan_cpp_kernel"], str) and isinstance(report["scan_mamba_ssm"], str)
+
+
+# ---------------------------------------------------------------------------------------------
+# The mamba_ssm route, exercised without CUDA: a stand-in package with mamba_ssm's public
+# signatures (positional order included) whose functions are the sequential reference loops.
+# A wrong argument order or keyword in our forwarding changes the result or raises here.
+
+
+@pytest.fixture
+def fake_mamba_ssm(monkeypatch):
+    import math
+    import sys
+    import types
+
+    from ops_reference_loops import selective_scan_loop, ssd_loop
+
+    calls: dict[str, dict] = {}
+
+    def selective_scan_fn(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
+                          return_last_state=False):
+        if u.shape[-1] == 0:
+            raise RuntimeError("stand-in for a kernel that rejects an empty sequence")
+        calls["selective_scan_fn"] = dict(D=D, z=z, delta_bias=delta_bias, delta_softplus=delta_softplus)
+        return selective_scan_loop(u, delta, A, B, C, D, z, delta_bias, delta_softplus).to(u.dtype)
+
+    def mamba_chunk_scan_combined(x, dt, A, B, C, chunk_size, D=None, z=None, dt_bias=None,
+                                  initial_states=None, seq_idx=None, cu_seqlens=None, dt_softplus=False,
+                                  dt_limit=(0.0, math.inf), return_final_states=False):
+        assert z is None and initial_states is None, "stereomamba never passes z or initial states"
+        if x.shape[1] == 0:
+            raise RuntimeError("stand-in for a kernel that rejects an empty sequence")
+        calls["mamba_chunk_scan_combined"] = dict(chunk_size=chunk_size, D=D, dt_bias=dt_bias,
+                                                  dt_softplus=dt_softplus)
+        return ssd_loop(x, dt, A, B, C, D, dt_bias, dt_softplus).to(x.dtype)
+
+    names = ["mamba_ssm", "mamba_ssm.ops", "mamba_ssm.ops.selective_scan_interface", "mamba_ssm.ops.triton",
+             "mamba_ssm.ops.triton.ssd_combined"]
+    modules = {name: types.ModuleType(name) for name in names}
+    modules["mamba_ssm.ops.selective_scan_interface"].selective_scan_fn = selective_scan_fn
+    modules["mamba_ssm.ops.triton.ssd_combined"].mamba_chunk_scan_combined = mamba_chunk_scan_combined
+    for name, module in modules.items():
+        monkeypatch.setitem(sys.modules, name, module)
+    monkeypatch.delenv(backends.ENV_VAR, raising=False)
+    backends.mamba_ssm_status.cache_clear()  # the import result is cached per process
+    yield calls
+    backends.mamba_ssm_status.cache_clear()
+
+
+def test_cuda_prefers_an_importable_mamba_ssm(fake_mamba_ssm):
+    # choose() looks only at the device type, so a device object stands in for a GPU here
+    assert backends.choose(torch.device("cuda")) == "mamba_ssm"
+    assert backends.choose(torch.device("cpu")) in ("cpp", "torch")  # never mamba_ssm off CUDA
+
+
+def test_cuda_without_mamba_ssm_uses_pure_pytorch(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "mamba_ssm", None)  # makes the import fail
+    monkeypatch.delenv(backends.ENV_VAR, raising=False)
+    backends.mamba_ssm_status.cache_clear()
+    try:
+        assert backends.choose(torch.device("cuda")) == "torch"
+        assert "not importable" in backends.mamba_ssm_status()[1]
+    finally:
+        backends.mamba_ssm_status.cache_clear()
+
+
+def test_selective_scan_forwards_every_argument_to_mamba_ssm(fake_mamba_ssm, monkeypatch):
+    from ops_reference_loops import selective_scan_loop
+
+    g = torch.Generator().manual_seed(0)
+    b, d, n, length, groups = 2, 4, 3, 11, 2
+    inp = dict(u=torch.randn(b, d, length, generator=g), delta=torch.randn(b, d, length, generator=g),
+               A=-torch.rand(d, n, generator=g) - 0.1, B=torch.randn(b, groups, n, length, generator=g),
+               C=torch.randn(b, groups, n, length, generator=g), D=torch.randn(d, generator=g),
+               z=torch.randn(b, d, length, generator=g), delta_bias=torch.randn(d, generator=g),
+               delta_softplus=True)
+    monkeypatch.setattr(backends, "choose", lambda device: "mamba_ssm")
+    out = ops.selective_scan(**inp)
+    assert fake_mamba_ssm["selective_scan_fn"]["delta_softplus"] is True
+    assert fake_mamba_ssm["selective_scan_fn"]["z"] is inp["z"]
+    torch.testing.assert_close(out.double(), selective_scan_loop(**inp), rtol=1e-6, atol=1e-6)
+    monkeypatch.undo()  # the same call on our own backend gives the same numbers
+    torch.testing.assert_close(ops.selective_scan(**inp), out, rtol=1e-4, atol=1e-5)
+
+
+def test_ssd_forwards_every_argument_to_mamba_ssm(fake_mamba_ssm, monkeypatch):
+    from ops_reference_loops import ssd_loop
+
+    g = torch.Generator().manual_seed(1)
+    b, length, heads, p, groups, n = 1, 37, 4, 3, 2, 5
+    inp = dict(x=torch.randn(b, length, heads, p, generator=g), dt=torch.randn(b, length, heads, generator=g),
+               A=-torch.rand(heads, generator=g) - 0.1, B=torch.randn(b, length, groups, n, generator=g),
+               C=torch.randn(b, length, groups, n, generator=g), chunk_size=8,
+               D=torch.randn(heads, p, generator=g), dt_bias=torch.randn(heads, generator=g), dt_softplus=True)
+    monkeypatch.setattr(backends, "choose", lambda device: "mamba_ssm")
+    out = ops.ssd(**inp)
+    seen = fake_mamba_ssm["mamba_chunk_scan_combined"]
+    assert seen["chunk_size"] == 8 and seen["dt_softplus"] is True and seen["dt_bias"] is inp["dt_bias"]
+    expected = ssd_loop(inp["x"], inp["dt"], inp["A"], inp["B"], inp["C"], inp["D"], inp["dt_bias"], True)
+    torch.testing.assert_close(out.double(), expected, rtol=1e-6, atol=1e-6)
+    monkeypatch.undo()
+    torch.testing.assert_close(ops.ssd(**inp), out, rtol=1e-4, atol=1e-5)
+
+
+def test_empty_sequences_never_reach_mamba_ssm(fake_mamba_ssm, monkeypatch):
+    monkeypatch.setattr(backends, "choose", lambda device: "mamba_ssm")
+    y = ops.selective_scan(torch.zeros(1, 2, 0), torch.zeros(1, 2, 0), -torch.ones(2, 3), torch.zeros(1, 3, 0),
+                           torch.zeros(1, 3, 0))
+    assert y.shape == (1, 2, 0)
+    x = ops.ssd(torch.zeros(1, 0, 2, 4), torch.zeros(1, 0, 2), -torch.ones(2), torch.zeros(1, 0, 1, 3),
+                torch.zeros(1, 0, 1, 3))
+    assert x.shape == (1, 0, 2, 4) and not fake_mamba_ssm

@@ -102,12 +102,12 @@ def selective_scan(
     backend = backends.choose(u.device)
     optional = [t for t in (D, z, delta_bias) if t is not None]
     dtype = _compute_dtype(u, delta, A, B, C, *optional)
+    if length == 0:  # before any backend: not every compiled kernel accepts an empty sequence
+        return u.new_zeros(b, d, 0)
     if backend == "mamba_ssm":
         from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
 
         return selective_scan_fn(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
-    if length == 0:
-        return u.new_zeros(b, d, 0)
     uf, dl = u.to(dtype), delta.to(dtype)
     if delta_bias is not None:
         dl = dl + delta_bias.to(dtype).unsqueeze(-1)
@@ -166,6 +166,8 @@ def ssd(
     """
     _validate_ssd(x, dt, A, B, C, chunk_size, D, dt_bias)
     backend = backends.choose(x.device)
+    if x.shape[1] == 0:  # before any backend, as in selective_scan
+        return x.new_zeros(x.shape)
     if backend == "mamba_ssm":
         from mamba_ssm.ops.triton.ssd_combined import mamba_chunk_scan_combined
 
@@ -174,8 +176,6 @@ def ssd(
         )
     optional = [t for t in (D, dt_bias) if t is not None]
     dtype = _compute_dtype(x, dt, A, B, C, *optional)
-    if x.shape[1] == 0:
-        return x.new_zeros(x.shape)
     xf, dtf = x.to(dtype), dt.to(dtype)
     if dt_bias is not None:
         dtf = dtf + dt_bias.to(dtype)
