@@ -1,13 +1,15 @@
 """Speed and memory of stereomamba.ops at the paper model's sizes, against a per-step PyTorch loop.
 
     OMP_WAIT_POLICY=PASSIVE python benchmarks/scan.py [--lengths 8192 81920] [--torch-max-length 8192]
+    python benchmarks/scan.py --device cuda [--dtype bfloat16]
+
 
 Rows: SS2D stage 1 (batch 1, 4 directions x 192 channels = 768, N 16, B/C in 4 groups) and the
 cross SSD (16 heads x 16, N 64, one group, chunk 256). Columns: ms per call forward and
 forward+backward (best of --repeats: other jobs only ever slow a call down), the per-step loop
 measured in the same run the same way, the
-speed-ups, and the peak resident memory added by one forward+backward (Linux VmHWM after
-resetting it). Each row runs in a fresh process so that one row's freed memory cannot hide
+speed-ups, and the peak memory added by one forward+backward (on CPU the Linux VmHWM after
+resetting it, on CUDA torch's peak allocation). Each row runs in a fresh process so that one row's freed memory cannot hide
 the next row's peak. Rows use the automatic backend choice, plus the pure-PyTorch backend up
 to --torch-max-length tokens.
 
@@ -42,8 +44,15 @@ def _rss_kib(field: str) -> int:
     return 0
 
 
-def _peak_mib(fn: Callable[[], object]) -> float:
-    """Extra peak RSS of one call in MiB (resets the high-water mark first; Linux only)."""
+def _peak_mib(fn: Callable[[], object], device: torch.device) -> float:
+    """Extra peak memory of one call in MiB: CUDA allocations, or RSS on CPU (Linux only)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.memory_allocated(device)
+        fn()
+        torch.cuda.synchronize(device)
+        return (torch.cuda.max_memory_allocated(device) - before) / 2**20
     try:
         Path("/proc/self/clear_refs").write_text("5")
     except OSError:
@@ -53,12 +62,19 @@ def _peak_mib(fn: Callable[[], object]) -> float:
     return (_rss_kib("VmHWM") - before) / 1024
 
 
-def _best_ms(fn: Callable[[], object], repeats: int) -> float:
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _best_ms(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
     """Fastest of ``repeats`` calls: other jobs on a shared machine only ever slow a call down."""
     times = []
     for _ in range(repeats):
+        _sync(device)
         start = time.perf_counter()
         fn()
+        _sync(device)  # CUDA calls return before the kernels finish
         times.append((time.perf_counter() - start) * 1e3)
     return min(times)
 
@@ -148,28 +164,40 @@ def _truncate(kind: str, inputs: dict[str, torch.Tensor], steps: int) -> dict[st
     return {k: (v.narrow(seq_dim[k], 0, steps).contiguous() if k in seq_dim else v) for k, v in inputs.items()}
 
 
-def measure(kind: str, length: int, backend: str, repeats: int, loop_steps: int) -> dict[str, object]:
-    inputs = (ss2d_inputs if kind == "ss2d" else ssd_inputs)(length)
+def _on(inputs: dict[str, torch.Tensor], device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    """Inputs on ``device``; the activations in ``dtype``, the parameters (A, D, biases) kept float32
+    as a model under autocast passes them."""
+    params = {"A", "D", "delta_bias", "dt_bias"}
+    return {k: v.to(device, torch.float32 if k in params else dtype) for k, v in inputs.items()}
+
+
+def measure(kind: str, length: int, backend: str, repeats: int, loop_steps: int, device_name: str = "cpu",
+            dtype_name: str = "float32") -> dict[str, object]:
+    device, dtype = torch.device(device_name), getattr(torch, dtype_name)
+    inputs = _on((ss2d_inputs if kind == "ss2d" else ssd_inputs)(length), device, dtype)
     os.environ[backends.ENV_VAR] = backend
-    chosen = backends.choose(torch.device("cpu"))
+    chosen = backends.choose(device)
     ours = _ours(kind)
     _fwd_bwd(ours, _truncate(kind, inputs, min(length, 64)))()  # warm-up (loads the C++ kernel)
-    row: dict[str, object] = dict(kind=kind, L=length, backend=chosen)
-    row["peak_fwdbwd_mib"] = _peak_mib(_fwd_bwd(ours, inputs))
-    row["fwd_ms"] = _best_ms(_forward(ours, inputs), repeats)
-    row["fwdbwd_ms"] = _best_ms(_fwd_bwd(ours, inputs), repeats)
+    _fwd_bwd(ours, inputs)()  # and at full size (CUDA: allocator, Triton autotuning)
+    row: dict[str, object] = dict(kind=kind, L=length, backend=chosen, device=str(device), dtype=dtype_name)
+    row["peak_fwdbwd_mib"] = _peak_mib(_fwd_bwd(ours, inputs), device)
+    row["fwd_ms"] = _best_ms(_forward(ours, inputs), repeats, device)
+    row["fwdbwd_ms"] = _best_ms(_fwd_bwd(ours, inputs), repeats, device)
     steps = min(length, loop_steps)
     loop = ss2d_loop if kind == "ss2d" else ssd_loop
     short = _truncate(kind, inputs, steps)
     scale = length / steps
-    row["loop_fwd_ms"] = _best_ms(_forward(loop, short), repeats) * scale
-    row["loop_fwdbwd_ms"] = _best_ms(_fwd_bwd(loop, short), max(1, repeats - 1)) * scale
+    row["loop_fwd_ms"] = _best_ms(_forward(loop, short), repeats, device) * scale
+    row["loop_fwdbwd_ms"] = _best_ms(_fwd_bwd(loop, short), max(1, repeats - 1), device) * scale
     row["loop_extrapolated"] = steps < length
     return row
 
 
-def measure_in_subprocess(kind: str, length: int, backend: str, repeats: int, loop_steps: int) -> dict[str, object]:
-    cmd = [sys.executable, __file__, "--row", kind, str(length), backend, str(repeats), str(loop_steps)]
+def measure_in_subprocess(kind: str, length: int, backend: str, repeats: int, loop_steps: int, device: str,
+                          dtype: str) -> dict[str, object]:
+    cmd = [sys.executable, __file__, "--row", kind, str(length), backend, str(repeats), str(loop_steps),
+           "--device", device, "--dtype", dtype]
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"benchmark row {kind} L={length} {backend} failed:\n{done.stderr[-2000:]}")
@@ -178,15 +206,15 @@ def measure_in_subprocess(kind: str, length: int, backend: str, repeats: int, lo
 
 def format_table(rows: list[dict[str, object]]) -> str:
     head = (
-        "| op | L | backend | fwd ms | fwd+bwd ms | loop fwd ms | loop fwd+bwd ms | fwd speed-up | "
-        "fwd+bwd speed-up | peak MiB (fwd+bwd) |\n|---|---|---|---|---|---|---|---|---|---|"
+        "| op | L | backend | device, dtype | fwd ms | fwd+bwd ms | loop fwd ms | loop fwd+bwd ms | fwd speed-up | "
+        "fwd+bwd speed-up | peak MiB (fwd+bwd) |\n|---|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [head]
     for r in rows:
         mark = "~" if r["loop_extrapolated"] else ""
         name = "SS2D stage 1 (768 ch, N 16)" if r["kind"] == "ss2d" else "cross SSD (16x16, N 64)"
         lines.append(
-            f"| {name} | {r['L']:,} | {r['backend']} | {r['fwd_ms']:.0f} | {r['fwdbwd_ms']:.0f} | "
+            f"| {name} | {r['L']:,} | {r['backend']} | {r['device']}, {r['dtype']} | {r['fwd_ms']:.0f} | {r['fwdbwd_ms']:.0f} | "
             f"{mark}{r['loop_fwd_ms']:.0f} | {mark}{r['loop_fwdbwd_ms']:.0f} | "
             f"{r['loop_fwd_ms'] / r['fwd_ms']:.1f}x | {r['loop_fwdbwd_ms'] / r['fwdbwd_ms']:.1f}x | "
             f"{r['peak_fwdbwd_mib']:.0f} |"
@@ -202,19 +230,31 @@ def main() -> None:
                         help="also time the pure-PyTorch backend up to this L (0: never)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--loop-steps", type=int, default=1024, help="tokens the per-step loop is timed on")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (the backend is chosen for it)")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+                        help="dtype of the activations (A, D and the biases stay float32)")
+    parser.add_argument("--json", type=Path, help="also write the rows as JSON here")
     parser.add_argument("--row", nargs=5, help=argparse.SUPPRESS)  # internal: one row, JSON on stdout
     args = parser.parse_args()
     if args.row:
         kind, length, backend, repeats, loop_steps = args.row
-        print(json.dumps(measure(kind, int(length), backend, int(repeats), int(loop_steps))))
+        print(json.dumps(measure(kind, int(length), backend, int(repeats), int(loop_steps), args.device,
+                                 args.dtype)))
         return
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: torch {torch.__version__} sees no CUDA device")
     jobs = [(k, n, "auto") for k in args.ops for n in args.lengths]
     jobs += [(k, n, "torch") for k in args.ops for n in args.lengths if n <= args.torch_max_length]
-    rows = [measure_in_subprocess(*job, args.repeats, args.loop_steps) for job in tqdm(jobs, desc="scan benchmark")]
+    rows = [measure_in_subprocess(*job, args.repeats, args.loop_steps, args.device, args.dtype)
+            for job in tqdm(jobs, desc="scan benchmark")]
+    if args.device.startswith("cuda"):
+        print(f"{torch.cuda.get_device_name(args.device)}, torch {torch.__version__}, CUDA {torch.version.cuda}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.1f} at the end")
     print(format_table(rows))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
     if any(r["loop_extrapolated"] for r in rows):
         print(f"~ loop timed on the first {args.loop_steps} tokens and scaled linearly to L.")
 

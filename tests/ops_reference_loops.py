@@ -71,8 +71,30 @@ def backend_variants() -> list[str]:
     return ["torch", "torch-chunked"] + (["cpp"] if backends.cpp_status()[0] else [])
 
 
+def device_variants() -> list[str]:
+    """backend_variants() plus, where torch sees a GPU, the CUDA backends: "cuda-torch" (the chunked
+    pure-PyTorch formulation) and "cuda-mamba_ssm" when mamba_ssm is importable. Only tests that put
+    their inputs on ``variant_device(variant)`` may use these."""
+    from stereomamba.ops import backends
+
+    variants = backend_variants()
+    if torch.cuda.is_available():
+        variants.append("cuda-torch")
+        if backends.mamba_ssm_status()[0]:
+            variants.append("cuda-mamba_ssm")
+    return variants
+
+
+def variant_device(variant: str) -> torch.device:
+    return torch.device("cuda") if variant.startswith("cuda-") else torch.device("cpu")
+
+
 def use_backend(monkeypatch, variant: str) -> None:
     from stereomamba.ops import backends, selective_scan_torch
 
-    monkeypatch.setenv(backends.ENV_VAR, "torch" if variant.startswith("torch") else variant)
+    if variant.startswith("cuda-"):
+        forced = variant.removeprefix("cuda-")
+    else:
+        forced = "torch" if variant.startswith("torch") else variant
+    monkeypatch.setenv(backends.ENV_VAR, forced)
     monkeypatch.setattr(selective_scan_torch, "STEPWISE_ON_CPU", variant != "torch-chunked")

@@ -7,6 +7,8 @@ Bounds: float32 outputs and gradients within 1e-4 element-wise relative, plus 1e
 largest reference value; gradients may also differ by 1e-6 of the largest gradient of any input
 (a tiny dL/dA is a sum of large cancelling terms, whose float32 rounding lands there).
 Half precisions are bounded by their output rounding, see docs/scan.md.
+Where torch sees a GPU the same properties run on the CUDA backends too (inputs moved there, the
+reference loop kept on CPU in float64).
 """
 
 from __future__ import annotations
@@ -21,11 +23,11 @@ import torch.nn.functional as F
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ops_reference_loops import backend_variants, selective_scan_loop, ssd_loop, use_backend
+from ops_reference_loops import device_variants, selective_scan_loop, ssd_loop, use_backend, variant_device
 from stereomamba import ops
 from stereomamba.ops import selective_scan_torch, ssd_torch
 
-BACKENDS = backend_variants()
+BACKENDS = device_variants()
 # STEREOMAMBA_HYPOTHESIS_EXAMPLES raises the example count for a thorough run; the default suite draws
 # the same examples every time (a CI result must not depend on luck), STEREOMAMBA_HYPOTHESIS_RANDOM=1
 # explores new ones
@@ -47,7 +49,7 @@ def _log_uniform(gen: torch.Generator, shape, lo: float, hi: float) -> torch.Ten
 
 def _close(got: torch.Tensor, want: torch.Tensor, bound: float, what: str,
            floor: float | torch.Tensor = 0.0) -> None:
-    got, want = got.detach().double(), want.detach()
+    got, want = got.detach().cpu().double(), want.detach()
     assert torch.isfinite(got).all(), f"{what}: non-finite values"
     if not want.numel():
         return
@@ -136,7 +138,7 @@ def ssd_case(draw):
 
 
 def _grads(out: torch.Tensor, leaves: list[torch.Tensor], grad: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    return torch.autograd.grad(out, leaves, grad.to(out.dtype))
+    return torch.autograd.grad(out, leaves, grad.to(out.device, out.dtype))
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -144,8 +146,9 @@ def _grads(out: torch.Tensor, leaves: list[torch.Tensor], grad: torch.Tensor) ->
 @given(case=selective_case())
 def test_selective_scan_float32_dangerous_range(backend, monkeypatch, case):
     use_backend(monkeypatch, backend)
+    device = variant_device(backend)
     ref_in = {k: v.clone().requires_grad_() for k, v in case.items()}
-    f32_in = {k: v.float().requires_grad_() for k, v in case.items()}
+    f32_in = {k: v.float().to(device).requires_grad_() for k, v in case.items()}
     # the loop sees exactly the float32-rounded values, so only the computation is compared
     ref_in = {k: v.float().double().requires_grad_() for k, v in ref_in.items()}
     with mock.patch.object(selective_scan_torch, "_BLOCK_ELEMENTS", 1):  # several recompute blocks
@@ -166,7 +169,7 @@ def test_selective_scan_float32_dangerous_range(backend, monkeypatch, case):
 def test_ssd_float32_dangerous_range(backend, monkeypatch, case):
     use_backend(monkeypatch, backend)
     tensors, chunk = case
-    f32_in = {k: v.float().requires_grad_() for k, v in tensors.items()}
+    f32_in = {k: v.float().to(variant_device(backend)).requires_grad_() for k, v in tensors.items()}
     ref_in = {k: v.float().double().requires_grad_() for k, v in tensors.items()}
     with mock.patch.object(ssd_torch, "_BLOCK_ELEMENTS", 1):
         out = ops.ssd(**f32_in, chunk_size=chunk)
@@ -184,6 +187,7 @@ def test_ssd_float32_dangerous_range(backend, monkeypatch, case):
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_half_precision_inputs(backend, dtype, monkeypatch):
     use_backend(monkeypatch, backend)
+    device = variant_device(backend)
     gen = torch.Generator().manual_seed(1)
     sel = dict(
         u=torch.randn(2, 8, 150, generator=gen), delta=torch.rand(2, 8, 150, generator=gen) * 2,
@@ -191,10 +195,11 @@ def test_half_precision_inputs(backend, dtype, monkeypatch):
         C=torch.randn(2, 2, 16, 150, generator=gen), D=torch.randn(8, generator=gen),
         z=torch.randn(2, 8, 150, generator=gen),
     )
-    half = {k: v.to(dtype) for k, v in sel.items()}
+    half = {k: v.to(device, dtype) for k, v in sel.items()}
     out = ops.selective_scan(**half)
     assert out.dtype == dtype
-    _close(out, selective_scan_loop(**{k: v.double() for k, v in half.items()}), HALF_BOUND[dtype], "selective")
+    _close(out, selective_scan_loop(**{k: v.cpu().double() for k, v in half.items()}), HALF_BOUND[dtype],
+           "selective")
     leaves = {k: v.clone().requires_grad_() for k, v in half.items()}
     ops.selective_scan(**leaves).float().sum().backward()
     assert all(v.grad is not None and v.grad.dtype == dtype and torch.isfinite(v.grad).all() for v in leaves.values())
@@ -204,7 +209,7 @@ def test_half_precision_inputs(backend, dtype, monkeypatch):
         A=-torch.rand(4, generator=gen) * 10, B=torch.randn(1, 150, 1, 32, generator=gen),
         C=torch.randn(1, 150, 1, 32, generator=gen),
     )
-    half = {k: v.to(dtype) for k, v in ssd_in.items()}
+    half = {k: v.to(device, dtype) for k, v in ssd_in.items()}
     out = ops.ssd(**half, chunk_size=64)
     assert out.dtype == dtype
-    _close(out, ssd_loop(**{k: v.double() for k, v in half.items()}), HALF_BOUND[dtype], "ssd")
+    _close(out, ssd_loop(**{k: v.cpu().double() for k, v in half.items()}), HALF_BOUND[dtype], "ssd")

@@ -37,7 +37,7 @@ def _inputs(reference_io: Path, fixture: dict, dtype: torch.dtype) -> tuple[torc
 def assert_matches(name: str, ours: torch.Tensor, fixture: dict, disp_tol: float = DISP_TOL_PX,
                    rel_tol: float = REL_TOL) -> None:
     ref = fixture[name]
-    got = ours.detach().double().numpy()
+    got = ours.detach().cpu().double().numpy()
     assert got.shape == ref.shape, f"{name}: shape {got.shape} vs reference {ref.shape}"
     err = float(np.abs(got - ref).max())
     tol = disp_tol if name.startswith("disp_") else rel_tol * float(np.abs(ref).max())
@@ -228,6 +228,31 @@ def test_float64_within_reference_rounding(version, reference_io, monkeypatch):
     assert_matches("xattn_left", feat_l, fixture, rel_tol=1e-5)
     assert_matches("xattn_right", feat_r, fixture, rel_tol=1e-5)
     assert_matches("gwc_volume", volume, fixture, rel_tol=1e-5)
+
+
+def check_on_device(reference_io: Path, version: str, device: torch.device, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Every eval intermediate and the train pass, with the model and inputs on ``device``."""
+    model, fixture, left, right = _build(reference_io, version, "64x128")
+    model, left, right = model.to(device), left.to(device), right.to(device)
+    capture = Capture(model, monkeypatch)
+    check_eval(model, fixture, left, right, capture, full=True)
+    check_train_and_bn_stats(model, fixture, left, right, capture, version)
+
+
+@pytest.fixture
+def no_tf32():  # type: ignore[no-untyped-def]
+    # README section 7: TF32 matmuls/convs would exceed the float32 tolerances
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("version", ["A", "B"])
+def test_matches_official_on_cuda(version, reference_io, monkeypatch, no_tf32):
+    """The same thresholds on the CUDA scan backends (chunked PyTorch, or mamba_ssm where importable)."""
+    check_on_device(reference_io, version, torch.device("cuda"), monkeypatch)
 
 
 def test_symmetric_cross_branch_misses_the_official_outputs(reference_io, models_64):

@@ -18,6 +18,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=10, help="untimed warm-up runs (default 10)")
     parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default)")
     parser.add_argument("--dtype", default="float32", help="float32, bf16 or fp16 (autocast)")
+    parser.add_argument("--tf32", default="default", choices=["default", "on", "off"],
+                        help="CUDA float32: let matmuls and cuDNN convolutions use TF32 (default: torch's "
+                        "setting, matmul off / conv on); the table states which")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--max-disp", type=int, default=None, help="override the models' disparity range")
     parser.add_argument("--json", help="write the results as JSON here")
@@ -26,11 +29,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from stereomamba.inference.benchmark import markdown_table, parse_size, time_model
+    from stereomamba.inference.benchmark import markdown_table, parse_size, set_tf32, time_model
     from stereomamba.inference.predictor import load_model_for_inference, resolve_device, resolve_dtype
 
     sizes = [parse_size(s) for s in (args.size or ["256x512"])]
     device, dtype = resolve_device(args.device), resolve_dtype(args.dtype)
+    set_tf32(args.tf32)
     if args.threads is not None:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")

@@ -41,6 +41,7 @@ class BenchResult:
     peak_memory_mb: float
     memory_kind: str
     io_included: bool = False
+    tf32: str = "n/a (CPU)"
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -68,6 +69,25 @@ def device_name(device: torch.device) -> str:
     except OSError:
         pass
     return f"CPU {model} ({os.cpu_count()} logical cores)"
+
+
+def tf32_state(device: torch.device) -> str:
+    """Whether float32 matmuls and cuDNN convolutions may round to TF32 on this CUDA device: it
+    changes the float32 figures several-fold on Ampere and later, so every CUDA result records it."""
+    if device.type != "cuda":
+        return "n/a (CPU)"
+    matmul = torch.backends.cuda.matmul.allow_tf32
+    conv = torch.backends.cudnn.allow_tf32
+    return f"matmul {'on' if matmul else 'off'}, cuDNN conv {'on' if conv else 'off'}"
+
+
+def set_tf32(mode: str) -> None:
+    """``on`` / ``off`` for both float32 matmuls and cuDNN convolutions; ``default`` leaves torch's
+    own setting (matmul off, cuDNN conv on)."""
+    if mode not in ("default", "on", "off"):
+        raise ValueError(f"--tf32 must be default, on or off, got {mode!r}")
+    if mode != "default":
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = mode == "on"
 
 
 def _rss_bytes() -> int:
@@ -141,7 +161,8 @@ def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch
         model=name, height=h, width=w, device=device_name(device), dtype=dtype_name,
         threads=torch.get_num_threads(), parameters=sum(p.numel() for p in model.parameters()),
         warmup=warmup, runs=runs, median_ms=float(np.median(ms)), min_ms=float(ms.min()), max_ms=float(ms.max()),
-        iqr_ms=float(q3 - q1), fps=float(1000.0 / np.median(ms)), peak_memory_mb=peak / 2**20, memory_kind=kind)
+        iqr_ms=float(q3 - q1), fps=float(1000.0 / np.median(ms)), peak_memory_mb=peak / 2**20, memory_kind=kind,
+        tf32=tf32_state(device))
 
 
 def markdown_table(results: list[BenchResult]) -> str:
@@ -149,7 +170,8 @@ def markdown_table(results: list[BenchResult]) -> str:
     if not results:
         return "(no results)\n"
     first = results[0]
-    lines = [f"Device: {first.device}; dtype {first.dtype}; {first.threads} torch thread(s); batch 1; "
+    tf32 = "" if first.tf32.startswith("n/a") else f"TF32 {first.tf32}; "
+    lines = [f"Device: {first.device}; dtype {first.dtype}; {tf32}{first.threads} torch thread(s); batch 1; "
              f"device-synchronised; I/O not included; memory = {first.memory_kind}.", "",
              "| model | parameters | input HxW | warm-up + timed runs | median ms | min–max ms | IQR ms | FPS "
              "| peak memory MB |",

@@ -80,6 +80,11 @@ def _selective_core(u, delta, A, B, C, backend: str) -> torch.Tensor:
     return scan_core_torch(u, delta, A, B, C)
 
 
+def _float_or_none(t: torch.Tensor | None) -> torch.Tensor | None:
+    """Parameters (A, D, biases) as mamba_ssm's kernels take them: float32."""
+    return None if t is None else t.float()
+
+
 def selective_scan(
     u: torch.Tensor,
     delta: torch.Tensor,
@@ -107,7 +112,14 @@ def selective_scan(
     if backend == "mamba_ssm":
         from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
 
-        return selective_scan_fn(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+        # its CUDA kernel wants float32 weights (A, D, delta_bias), delta in u's dtype and B, C in
+        # u's dtype or float32; our API accepts any mix of float32 / float16 / bfloat16
+        def bc(t: torch.Tensor) -> torch.Tensor:
+            return t if t.dtype in (u.dtype, torch.float32) else t.to(u.dtype)
+
+        return selective_scan_fn(u, delta.to(u.dtype), A.float(), bc(B), bc(C), _float_or_none(D),
+                                 None if z is None else z.to(u.dtype), _float_or_none(delta_bias),
+                                 delta_softplus)
     uf, dl = u.to(dtype), delta.to(dtype)
     if delta_bias is not None:
         dl = dl + delta_bias.to(dtype).unsqueeze(-1)
@@ -172,7 +184,8 @@ def ssd(
         from mamba_ssm.ops.triton.ssd_combined import mamba_chunk_scan_combined
 
         return mamba_chunk_scan_combined(
-            x, dt, A, B, C, chunk_size, D=D, dt_bias=dt_bias, dt_softplus=dt_softplus
+            x, dt, A.float(), B, C, chunk_size, D=_float_or_none(D), dt_bias=_float_or_none(dt_bias),
+            dt_softplus=dt_softplus,
         )
     optional = [t for t in (D, dt_bias) if t is not None]
     dtype = _compute_dtype(x, dt, A, B, C, *optional)
