@@ -74,3 +74,13 @@ def shifted_pair() -> tuple[np.ndarray, np.ndarray, int]:
 @pytest.fixture(autouse=True)
 def _seed() -> None:
     torch.manual_seed(0)
+
+
+@pytest.fixture
+def no_tf32():  # type: ignore[no-untyped-def]
+    """Full float32 on CUDA for parity checks: TF32 matmuls/convolutions would exceed the
+    reference_io README's float32 tolerances (its section 7)."""
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved

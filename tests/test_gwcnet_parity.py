@@ -101,15 +101,6 @@ def test_train_mode_bn_is_per_view(reference_io: Path) -> None:
     assert float((batched - per_view).abs().max()) > 1e-3 * float(per_view.abs().max())
 
 
-@pytest.fixture
-def no_tf32():  # type: ignore[no-untyped-def]
-    # README section 7: TF32 matmuls/convs would exceed the float32 tolerances
-    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
-    yield
-    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("layout", ["gwcnet-g", "gwcnet-gc"])
 def test_gwcnet_matches_official_on_cuda(reference_io: Path, layout: str, no_tf32: None) -> None:

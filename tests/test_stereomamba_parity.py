@@ -239,15 +239,6 @@ def check_on_device(reference_io: Path, version: str, device: torch.device, monk
     check_train_and_bn_stats(model, fixture, left, right, capture, version)
 
 
-@pytest.fixture
-def no_tf32():  # type: ignore[no-untyped-def]
-    # README section 7: TF32 matmuls/convs would exceed the float32 tolerances
-    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
-    yield
-    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("version", ["A", "B"])
 def test_matches_official_on_cuda(version, reference_io, monkeypatch, no_tf32):
