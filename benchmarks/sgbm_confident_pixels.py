@@ -1,6 +1,7 @@
 """Compare a model with SGBM only where SGBM answers (non-occluded procedural pixels).
 
     python benchmarks/sgbm_confident_pixels.py --model default --count 20 --seed 2026 [--clean]
+    python benchmarks/sgbm_confident_pixels.py --weights runs/NAME/checkpoints/best   # a candidate
 
 `stereomamba evaluate` counts SGBM's holes as errors (the protocol); this script asks the other
 question, how accurate each method is on the pixels SGBM is confident about, and prints SGBM's
@@ -22,6 +23,7 @@ def main() -> int:
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", default="default")
+    parser.add_argument("--weights", help="a model directory (our format) instead of --model")
     parser.add_argument("--count", type=int, default=20)
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--size", default="256x512", help="HxW")
@@ -31,8 +33,11 @@ def main() -> int:
     height, width = (int(v) for v in args.size.split("x"))
     pairs = SyntheticStereo(height, width, length=args.count, seed=args.seed, max_disp=args.max_disp,
                             photometric=not args.clean)
-    names = (args.model, "sgbm")
-    predictors = {n: Predictor(load_model_for_inference(n), device="cpu") for n in names}
+    ours = args.weights or args.model
+    names = (ours, "sgbm")
+    predictors = {ours: Predictor(load_model_for_inference(weights=args.weights) if args.weights
+                                  else load_model_for_inference(args.model), device="cpu"),
+                  "sgbm": Predictor(load_model_for_inference("sgbm"), device="cpu")}
     bad3: dict[str, list[float]] = {n: [] for n in names}
     epe: dict[str, list[float]] = {n: [] for n in names}
     density = []
