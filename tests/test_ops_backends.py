@@ -101,10 +101,16 @@ def fake_mamba_ssm(monkeypatch):
     backends.mamba_ssm_status.cache_clear()
 
 
-def test_cuda_prefers_an_importable_mamba_ssm(fake_mamba_ssm):
+def test_cuda_prefers_an_importable_mamba_ssm(fake_mamba_ssm, monkeypatch):
     # choose() looks only at the device type, so a device object stands in for a GPU here
     assert backends.choose(torch.device("cuda")) == "mamba_ssm"
+    assert backends.choose(torch.device("cuda"), torch.bfloat16) == "mamba_ssm"
     assert backends.choose(torch.device("cpu")) in ("cpp", "torch")  # never mamba_ssm off CUDA
+    # its kernels have no float64 path: float64 tensors on CUDA get pure PyTorch, and forcing is an error
+    assert backends.choose(torch.device("cuda"), torch.float64) == "torch"
+    monkeypatch.setenv(backends.ENV_VAR, "mamba_ssm")
+    with pytest.raises(RuntimeError, match="float32, float16 or bfloat16"):
+        backends.choose(torch.device("cuda"), torch.float64)
 
 
 def test_cuda_without_mamba_ssm_uses_pure_pytorch(monkeypatch):
@@ -130,7 +136,7 @@ def test_selective_scan_forwards_every_argument_to_mamba_ssm(fake_mamba_ssm, mon
                C=torch.randn(b, groups, n, length, generator=g), D=torch.randn(d, generator=g),
                z=torch.randn(b, d, length, generator=g), delta_bias=torch.randn(d, generator=g),
                delta_softplus=True)
-    monkeypatch.setattr(backends, "choose", lambda device: "mamba_ssm")
+    monkeypatch.setattr(backends, "choose", lambda device, dtype=None: "mamba_ssm")
     out = ops.selective_scan(**inp)
     assert fake_mamba_ssm["selective_scan_fn"]["delta_softplus"] is True
     assert fake_mamba_ssm["selective_scan_fn"]["z"] is inp["z"]
@@ -148,7 +154,7 @@ def test_ssd_forwards_every_argument_to_mamba_ssm(fake_mamba_ssm, monkeypatch):
                A=-torch.rand(heads, generator=g) - 0.1, B=torch.randn(b, length, groups, n, generator=g),
                C=torch.randn(b, length, groups, n, generator=g), chunk_size=8,
                D=torch.randn(heads, p, generator=g), dt_bias=torch.randn(heads, generator=g), dt_softplus=True)
-    monkeypatch.setattr(backends, "choose", lambda device: "mamba_ssm")
+    monkeypatch.setattr(backends, "choose", lambda device, dtype=None: "mamba_ssm")
     out = ops.ssd(**inp)
     seen = fake_mamba_ssm["mamba_chunk_scan_combined"]
     assert seen["chunk_size"] == 8 and seen["dt_softplus"] is True and seen["dt_bias"] is inp["dt_bias"]
@@ -159,7 +165,7 @@ def test_ssd_forwards_every_argument_to_mamba_ssm(fake_mamba_ssm, monkeypatch):
 
 
 def test_empty_sequences_never_reach_mamba_ssm(fake_mamba_ssm, monkeypatch):
-    monkeypatch.setattr(backends, "choose", lambda device: "mamba_ssm")
+    monkeypatch.setattr(backends, "choose", lambda device, dtype=None: "mamba_ssm")
     y = ops.selective_scan(torch.zeros(1, 2, 0), torch.zeros(1, 2, 0), -torch.ones(2, 3), torch.zeros(1, 3, 0),
                            torch.zeros(1, 3, 0))
     assert y.shape == (1, 2, 0)

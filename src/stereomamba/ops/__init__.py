@@ -104,7 +104,7 @@ def selective_scan(
     Returns (batch, dim, L) in u's dtype.
     """
     b, d, length, groups, n = _validate_selective(u, delta, A, B, C, D, z, delta_bias)
-    backend = backends.choose(u.device)
+    backend = backends.choose(u.device, u.dtype)
     optional = [t for t in (D, z, delta_bias) if t is not None]
     dtype = _compute_dtype(u, delta, A, B, C, *optional)
     if length == 0:  # before any backend: not every compiled kernel accepts an empty sequence
@@ -177,7 +177,7 @@ def ssd(
     beyond rounding.
     """
     _validate_ssd(x, dt, A, B, C, chunk_size, D, dt_bias)
-    backend = backends.choose(x.device)
+    backend = backends.choose(x.device, x.dtype)
     if x.shape[1] == 0:  # before any backend, as in selective_scan
         return x.new_zeros(x.shape)
     if backend == "mamba_ssm":

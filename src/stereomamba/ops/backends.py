@@ -1,8 +1,9 @@
-"""Which implementation runs a scan: chosen per call from the tensors' device.
+"""Which implementation runs a scan: chosen per call from the tensors' device and dtype.
 
 ``STEREOMAMBA_SCAN_BACKEND`` = ``torch`` | ``cpp`` | ``mamba_ssm`` forces one (an error if it
-cannot handle the device); unset or ``auto`` picks: CUDA -> mamba_ssm when importable, else
-torch; CPU -> our compiled C++ kernel when it builds, else torch.
+cannot handle the device or dtype); unset or ``auto`` picks: CUDA -> mamba_ssm when importable
+and the inputs are float32 / float16 / bfloat16 (it has no float64 kernels), else torch;
+CPU -> our compiled C++ kernel when it builds, else torch.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import torch
 
 ENV_VAR = "STEREOMAMBA_SCAN_BACKEND"
 BACKENDS = ("torch", "cpp", "mamba_ssm")
+_MAMBA_SSM_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
 @functools.lru_cache(maxsize=1)
@@ -33,7 +35,7 @@ def cpp_status() -> tuple[bool, str]:
     return cpp_kernel.status()
 
 
-def _usable(name: str, device: torch.device) -> tuple[bool, str]:
+def _usable(name: str, device: torch.device, dtype: torch.dtype | None = None) -> tuple[bool, str]:
     if name == "torch":
         return True, "pure PyTorch runs on every device"
     if name == "cpp":
@@ -43,6 +45,8 @@ def _usable(name: str, device: torch.device) -> tuple[bool, str]:
     if name == "mamba_ssm":
         if device.type != "cuda":
             return False, f"mamba_ssm kernels need CUDA tensors, got device {device}"
+        if dtype is not None and dtype not in _MAMBA_SSM_DTYPES:
+            return False, f"mamba_ssm kernels take float32, float16 or bfloat16 inputs, got {dtype}"
         return mamba_ssm_status()
     raise ValueError(f"{ENV_VAR}={name!r} is not one of {', '.join(BACKENDS)} (or auto)")
 
@@ -51,17 +55,18 @@ def requested() -> str:
     return os.environ.get(ENV_VAR, "auto").strip().lower() or "auto"
 
 
-def choose(device: torch.device) -> str:
-    """The backend for tensors on ``device``; raises RuntimeError if a forced one cannot run there."""
+def choose(device: torch.device, dtype: torch.dtype | None = None) -> str:
+    """The backend for tensors on ``device`` (of ``dtype`` where given); raises RuntimeError if a
+    forced one cannot run there."""
     name = requested()
     if name != "auto":
-        ok, reason = _usable(name, device)
+        ok, reason = _usable(name, device, dtype)
         if not ok:
             raise RuntimeError(f"{ENV_VAR}={name} cannot run here: {reason}")
         return name
     preferred = ("mamba_ssm", "torch") if device.type == "cuda" else ("cpp", "torch")
     for candidate in preferred:
-        if _usable(candidate, device)[0]:
+        if _usable(candidate, device, dtype)[0]:
             return candidate
     return "torch"
 
