@@ -79,7 +79,7 @@ def _seed() -> None:
 @pytest.fixture
 def no_tf32():  # type: ignore[no-untyped-def]
     """Full float32 on CUDA for parity checks: TF32 matmuls/convolutions would exceed the
-    reference_io README's float32 tolerances (its section 7)."""
+    reference_io README's float32 tolerances (its section 7). Restores torch's flags afterwards."""
     saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
     yield

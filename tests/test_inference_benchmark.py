@@ -59,23 +59,19 @@ def test_benchmark_cli_writes_json_for_each_model_and_size(tmp_path, capsys):
     assert main(["benchmark", "--model", "no-such-model", "--size", "32x96"]) == 1
 
 
-def test_tf32_switch_sets_and_reports_both_flags():
+def test_tf32_switch_sets_and_reports_both_flags(no_tf32):
     from stereomamba.inference.benchmark import set_tf32, tf32_state
 
-    # saved and restored by hand: the flags are properties of torch's backend modules, which
-    # pytest's monkeypatch cannot always restore (it may try to delete them)
-    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    try:
-        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = False, True  # torch's defaults
-        assert tf32_state(torch.device("cpu")) == "n/a (CPU)"
-        assert tf32_state(torch.device("cuda")) == "matmul off, cuDNN conv on"
-        set_tf32("default")
-        assert tf32_state(torch.device("cuda")) == "matmul off, cuDNN conv on"
-        set_tf32("on")
-        assert tf32_state(torch.device("cuda")) == "matmul on, cuDNN conv on"
-        set_tf32("off")
-        assert tf32_state(torch.device("cuda")) == "matmul off, cuDNN conv off"
-        with pytest.raises(ValueError, match="--tf32"):
-            set_tf32("maybe")
-    finally:
-        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+    # no_tf32 (conftest) saves torch's flags and restores them afterwards; pytest's monkeypatch
+    # cannot always restore these properties of torch's backend modules (it may try to delete them)
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = False, True  # torch's defaults
+    assert tf32_state(torch.device("cpu")) == "n/a (CPU)"
+    assert tf32_state(torch.device("cuda")) == "matmul off, cuDNN conv on"
+    set_tf32("default")
+    assert tf32_state(torch.device("cuda")) == "matmul off, cuDNN conv on"
+    set_tf32("on")
+    assert tf32_state(torch.device("cuda")) == "matmul on, cuDNN conv on"
+    set_tf32("off")
+    assert tf32_state(torch.device("cuda")) == "matmul off, cuDNN conv off"
+    with pytest.raises(ValueError, match="--tf32"):
+        set_tf32("maybe")
