@@ -3,14 +3,13 @@
     OMP_WAIT_POLICY=PASSIVE python benchmarks/scan.py [--lengths 8192 81920] [--torch-max-length 8192]
     python benchmarks/scan.py --device cuda [--dtype bfloat16]
 
-
 Rows: SS2D stage 1 (batch 1, 4 directions x 192 channels = 768, N 16, B/C in 4 groups) and the
 cross SSD (16 heads x 16, N 64, one group, chunk 256). Columns: ms per call forward and
 forward+backward (best of --repeats: other jobs only ever slow a call down), the per-step loop
 measured in the same run the same way, the
 speed-ups, and the peak memory added by one forward+backward (on CPU the Linux VmHWM after
-resetting it, on CUDA torch's peak allocation). Each row runs in a fresh process so that one row's freed memory cannot hide
-the next row's peak. Rows use the automatic backend choice, plus the pure-PyTorch backend up
+resetting it, on CUDA torch's peak allocation). Each row runs in a fresh process so that one
+row's freed memory cannot hide the next row's peak. Rows use the automatic backend choice, plus the pure-PyTorch backend up
 to --torch-max-length tokens.
 
 The per-step loop is timed on at most --loop-steps tokens and scaled linearly to L (its cost per
@@ -44,14 +43,19 @@ def _rss_kib(field: str) -> int:
     return 0
 
 
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def _peak_mib(fn: Callable[[], object], device: torch.device) -> float:
     """Extra peak memory of one call in MiB: CUDA allocations, or RSS on CPU (Linux only)."""
     if device.type == "cuda":
-        torch.cuda.synchronize(device)
+        _sync(device)
         torch.cuda.reset_peak_memory_stats(device)
         before = torch.cuda.memory_allocated(device)
         fn()
-        torch.cuda.synchronize(device)
+        _sync(device)
         return (torch.cuda.max_memory_allocated(device) - before) / 2**20
     try:
         Path("/proc/self/clear_refs").write_text("5")
@@ -60,11 +64,6 @@ def _peak_mib(fn: Callable[[], object], device: torch.device) -> float:
     before = _rss_kib("VmRSS")
     fn()
     return (_rss_kib("VmHWM") - before) / 1024
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def _best_ms(fn: Callable[[], object], repeats: int, device: torch.device) -> float:

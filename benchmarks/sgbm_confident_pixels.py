@@ -35,8 +35,8 @@ def main() -> int:
                             photometric=not args.clean)
     ours = args.weights or args.model
     names = (ours, "sgbm")
-    predictors = {ours: Predictor(load_model_for_inference(weights=args.weights) if args.weights
-                                  else load_model_for_inference(args.model), device="cpu"),
+    candidate = load_model_for_inference(None if args.weights else args.model, weights=args.weights)
+    predictors = {ours: Predictor(candidate, device="cpu"),
                   "sgbm": Predictor(load_model_for_inference("sgbm"), device="cpu")}
     bad3: dict[str, list[float]] = {n: [] for n in names}
     epe: dict[str, list[float]] = {n: [] for n in names}
