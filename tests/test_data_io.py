@@ -103,6 +103,19 @@ def test_read_image_formats(tmp_path):
     assert io.read_image(tmp_path / "w.png").max() == 1.0
 
 
+def test_write_image_float_and_uint8_round_trip_and_refuses_the_rest(tmp_path):
+    rgb = (np.random.default_rng(2).random((5, 7, 3)) * 255).astype(np.uint8)
+    io.write_image(tmp_path / "u8.png", rgb)  # uint8 is written unchanged, not scaled by 255
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "u8.png"))[..., ::-1], rgb)
+    io.write_image(tmp_path / "f.png", rgb / 255.0)
+    np.testing.assert_allclose(io.read_image(tmp_path / "f.png"), rgb / 255.0, atol=1e-7)
+    io.write_image(tmp_path / "ulp.png", np.full((2, 2), 1.0 + 1e-7))  # rounding overshoot is fine
+    for bad, match in [(np.full((2, 2, 3), 2.0), r"\[0, 1\]"), (np.full((2, 2), np.nan), "finite"),
+                       (np.zeros((2, 2, 3), np.uint16), "uint16"), (np.zeros((2, 2, 4)), "shape")]:
+        with pytest.raises(ValueError, match=match):
+            io.write_image(tmp_path / "bad.png", bad)
+
+
 @pytest.mark.parametrize("content", [b"", b"not an image at all", b"\x89PNG\r\n\x1a\n\x00\x00"])
 def test_corrupt_image_names_file(tmp_path, content):
     path = tmp_path / "broken.png"

@@ -67,3 +67,34 @@ def test_sgbm_rejects_images_narrower_than_its_search_range():
     narrow = torch.zeros(1, 3, 16, 192)
     with pytest.raises(ValueError, match="width 192 must exceed"):
         model(narrow, narrow)
+
+
+def test_background_fill_takes_the_farther_neighbour_on_rows_then_columns():
+    from stereomamba.models.sgbm import fill_holes_background
+
+    sparse = np.array([[0, 5, 0, 0, 3, 0],
+                       [0, 0, 0, 0, 0, 0],  # no match on the whole row: filled along the columns
+                       [2, 0, 7, np.nan, 8, -1]], np.float32)
+    expected = np.array([[5, 5, 3, 3, 3, 3],
+                         [2, 2, 3, 3, 3, 3],
+                         [2, 2, 7, 7, 8, 8]], np.float32)
+    np.testing.assert_array_equal(fill_holes_background(sparse), expected)
+    np.testing.assert_array_equal(fill_holes_background(np.zeros((3, 4))), np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="H×W"):
+        fill_holes_background(np.zeros((1, 3, 4)))
+
+
+def test_sgbm_filled_is_dense_and_keeps_every_sgbm_match():
+    left, right = make_shifted_pair(48, 288, 7)
+    sparse_model, dense_model = create_model("sgbm").eval(), create_model("sgbm-filled").eval()
+    assert dense_model.config.sgbm_fill == "background" and "sgbm-filled" in list_models()
+    lt, rt = _normalised(left, sparse_model), _normalised(right, sparse_model)
+    sparse, dense = sparse_model(lt, rt)[0].numpy(), dense_model(lt, rt)[0].numpy()
+    assert (dense > 0).all()
+    matched = sparse > 0
+    np.testing.assert_array_equal(dense[matched], sparse[matched])
+    # the unmatched left border takes each row's first match
+    first = sparse[np.arange(48), np.argmax(matched, axis=1)]
+    np.testing.assert_array_equal(dense[:, 0], first)
+    with pytest.raises(ValueError, match="sgbm_fill"):
+        create_model("sgbm", sgbm_fill="nearest")

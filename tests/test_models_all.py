@@ -28,7 +28,8 @@ PAPER_PARTS = {
 }
 # odd sizes: every model has to pad to its multiple and crop back
 H, W = 37, 75
-LEARNED = [n for n in list_models() if n != "sgbm"]
+# the classical matchers (sgbm, sgbm-filled) have nothing to learn
+LEARNED = [n for n in list_models() if "classical" not in get_entry(n).tags]
 
 
 def n_params(module: torch.nn.Module) -> int:

@@ -88,6 +88,9 @@ class ModelConfig:
     sgbm_speckle_range: int = 2
     sgbm_disp12_max_diff: int = 1
     sgbm_pre_filter_cap: int = 63
+    # "none": holes stay 0 (counted as errors); "background": each hole takes the smaller (farther)
+    # of its nearest valid neighbours, along rows then columns (KITTI devkit style); "sgbm-filled"
+    sgbm_fill: str = "none"
 
 
 @dataclass

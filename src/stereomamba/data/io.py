@@ -123,11 +123,22 @@ def _to_rgb_float(img: np.ndarray, path: PathLike) -> np.ndarray:
 
 
 def write_image(path: PathLike, img: np.ndarray) -> None:
-    """Write float RGB in [0, 1] (H×W×3 or H×W) as an 8-bit image (format from the suffix)."""
+    """Write RGB (H×W×3 or H×W) as an 8-bit image (format from the suffix): float in [0, 1], or
+    uint8 written unchanged. Anything else is refused rather than guessed (a uint8 image scaled
+    as if it were float would saturate to white)."""
     arr = np.asarray(img)
     if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3):
         raise ValueError(f"write_image({path}): expected H×W or H×W×3, got shape {arr.shape}")
-    u8 = np.clip(np.rint(arr.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
+    if arr.dtype == np.uint8:
+        u8 = arr
+    elif np.issubdtype(arr.dtype, np.floating):
+        # float rounding (interpolation of values in [0, 1]) may overshoot by an ulp: tolerated
+        if arr.size and (not np.isfinite(arr).all() or arr.min() < -1e-4 or arr.max() > 1 + 1e-4):
+            raise ValueError(f"write_image({path}): float images must be finite and in [0, 1] "
+                             f"(got {np.min(arr):.4g}..{np.max(arr):.4g})")
+        u8 = np.clip(np.rint(arr.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
+    else:
+        raise ValueError(f"write_image({path}): expected float in [0, 1] or uint8, got {arr.dtype}")
     if u8.ndim == 3:
         u8 = u8[..., ::-1]
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,11 @@ works in predict / evaluate / benchmark), undoes the normalisation with ``config
 converts each view to uint8 grayscale and runs ``cv2.StereoSGBM``. Pixels SGBM cannot match
 (occlusions, the left border, uniqueness or speckle rejects) are returned as 0, the value every
 metric in :mod:`stereomamba.metrics` treats as "no answer" and counts as an error.
+
+``sgbm-filled`` (``sgbm_fill="background"``) is the dense variant for a like-for-like comparison
+with networks: every hole takes the smaller, i.e. farther, of the nearest valid disparities on its
+row (KITTI's development kit fills sparse submissions the same way, because holes are mostly
+occlusions, which belong to the background), then along its column for rows with no match at all.
 """
 
 from __future__ import annotations
@@ -49,11 +54,45 @@ def build_matcher(cfg: ModelConfig) -> cv2.StereoSGBM:
         speckleRange=cfg.sgbm_speckle_range, mode=_MODES[cfg.sgbm_mode])
 
 
+FILL_MODES = ("none", "background")
+
+
+def _fill_rows_background(disp: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fill each row's holes with min(previous valid, next valid); a run at a row's end takes its one
+    neighbour. Rows without any valid pixel stay holes. Returns (filled, valid after filling)."""
+    h, w = disp.shape
+    cols = np.broadcast_to(np.arange(w), (h, w))
+    prev_idx = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
+    next_idx = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(h)[:, None]
+    prev_val = np.where(prev_idx >= 0, disp[rows, np.clip(prev_idx, 0, w - 1)], np.inf)
+    next_val = np.where(next_idx < w, disp[rows, np.clip(next_idx, 0, w - 1)], np.inf)
+    fill = np.minimum(prev_val, next_val)
+    has = np.isfinite(fill)
+    return np.where(valid, disp, np.where(has, fill, 0.0)).astype(disp.dtype), valid | has
+
+
+def fill_holes_background(disp: np.ndarray) -> np.ndarray:
+    """Dense disparity from a sparse one (holes <= 0 or non-finite): background interpolation along
+    rows, then along columns for rows that had no valid pixel. An image with no valid pixel stays 0."""
+    disp = np.asarray(disp, dtype=np.float32)
+    if disp.ndim != 2:
+        raise ValueError(f"fill_holes_background: expected an H×W map, got shape {disp.shape}")
+    valid = np.isfinite(disp) & (disp > 0)
+    filled, valid = _fill_rows_background(np.where(valid, disp, 0.0).astype(np.float32), valid)
+    if not valid.all():
+        filled_t, _ = _fill_rows_background(filled.T, valid.T)
+        filled = filled_t.T
+    return np.ascontiguousarray(filled)
+
+
 class SGBM(nn.Module):
     """StereoSGBM with the ``nn.Module`` interface of our networks (eval only, no parameters)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
+        if cfg.sgbm_fill not in FILL_MODES:
+            raise ValueError(f"sgbm_fill must be one of {FILL_MODES}, got {cfg.sgbm_fill!r}")
         self.config = cfg
         self.matcher = build_matcher(cfg)
         self.register_buffer("_mean", torch.tensor(cfg.mean).view(1, 3, 1, 1), persistent=False)
@@ -80,6 +119,8 @@ class SGBM(nn.Module):
             disp = raw.astype(np.float32) / 16.0
             disp[raw < self.config.sgbm_min_disparity * 16] = 0.0
             disp[disp < 0] = 0.0
+            if self.config.sgbm_fill == "background":
+                disp = fill_holes_background(disp)
             out.append(torch.from_numpy(disp))
         return torch.stack(out).to(left.device)
 
@@ -91,4 +132,8 @@ def _build(cfg: ModelConfig) -> nn.Module:
 register_model(ModelEntry(
     name="sgbm", builder=_build, default_config=ModelConfig(architecture="sgbm"),
     description="OpenCV StereoSGBM baseline (3-way, 192 disparities; holes returned as 0)",
+    size_multiple=1, tags=("baseline", "classical")))
+register_model(ModelEntry(
+    name="sgbm-filled", builder=_build, default_config=ModelConfig(architecture="sgbm", sgbm_fill="background"),
+    description="OpenCV StereoSGBM with holes filled from the background neighbours (dense, KITTI devkit style)",
     size_multiple=1, tags=("baseline", "classical")))
