@@ -42,6 +42,10 @@ def test_predictor_returns_full_resolution_float32_and_rejects_unrectified_pairs
         pred(left[..., 0], right[..., 0])
     with pytest.raises(ValueError, match="float RGB"):
         pred((left * 255).astype(np.uint8), (right * 255).astype(np.uint8))
+    with pytest.raises(ValueError, match=r"right image .* got values 10\.\.245 \(divide 8-bit values by 255\)"):
+        pred(left, np.round(right * 255))  # 0-255 floats
+    with pytest.raises(ValueError, match="nan"):
+        pred(np.where(left > 0.5, np.nan, left), right)
 
 
 def test_predictor_scale_maps_disparity_back_to_full_resolution():

@@ -116,6 +116,11 @@ class Predictor:
             if not np.issubdtype(img.dtype, np.floating):
                 raise ValueError(f"{name} image must be float RGB in [0, 1] (e.g. from data.io.read_image), "
                                  f"got dtype {img.dtype}")
+            lo, hi = (float(img.min()), float(img.max())) if img.size else (0.0, 0.0)
+            # 0-255 floats would be normalised into nonsense without any error further down
+            if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1e-3 or hi > 1 + 1e-3:
+                raise ValueError(f"{name} image must be float RGB in [0, 1], got values {lo:.4g}..{hi:.4g}"
+                                 + (" (divide 8-bit values by 255)" if hi > 1.5 else ""))
         if left.shape != right.shape:
             raise ValueError(f"left image is {left.shape[1]}x{left.shape[0]} but right is "
                              f"{right.shape[1]}x{right.shape[0]}: a stereo pair must be rectified to one size")
