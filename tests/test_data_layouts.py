@@ -115,8 +115,12 @@ def test_kitti(tmp_path, year, names):
     assert calib["fx"] == 721.5377 and calib["baseline"] == pytest.approx((44.85728 + 339.5242) / 721.5377)
     assert "calib" not in ds[1]
     assert float(build_dataset(year, tmp_path, occ=False)[1]["disparity"][2, 2]) == 3.0
+    # the split folder itself as the root (a copy of training/)
+    flat = build_dataset(year, tmp_path / "training")
+    assert [e.name for e in flat.entries] == [e.name for e in ds.entries] and "calib" in flat[0]
+    (tmp_path / "empty").mkdir()
     with pytest.raises(LayoutError, match=names[0]):
-        build_dataset(year, tmp_path / "training")
+        build_dataset(year, tmp_path / "empty")
 
 
 def test_middlebury_conventions(tmp_path):
@@ -180,3 +184,62 @@ def test_ris2017_and_stereomis(tmp_path):
     assert len(mis) == 1 and mis[0]["sequence"] == "P2_1" and mis.entries[0].name == "P2_1/000000"
     with pytest.raises(LayoutError, match="stereomis-prepare"):
         build_dataset("stereomis", tmp_path / "ris")
+
+
+def _folder_tree(root):
+    for i in range(2):
+        _pair(root / "left" / f"{i:03d}.png", root / "right" / f"{i:03d}.png", i)
+
+
+def _kitti_tree(root, names):
+    for i in range(2):
+        _pair(root / "training" / names[0] / f"{i:06d}_10.png", root / "training" / names[1] / f"{i:06d}_10.png", i)
+        io.write_disparity_png(root / "training" / names[2] / f"{i:06d}_10.png", np.full((H, W), 10.5), 256)
+
+
+def _middlebury_tree(root):
+    _pair(root / "Adirondack" / "im0.png", root / "Adirondack" / "im1.png")
+    io.write_pfm(root / "Adirondack" / "disp0GT.pfm", np.full((H, W), 30.5, np.float32))
+    _pair(root / "Cones" / "im2.png", root / "Cones" / "im6.png")
+
+
+def _ris_tree(root):
+    _pair(root / "instrument_dataset_1" / "left_frames" / "frame000.png",
+          root / "instrument_dataset_1" / "right_frames" / "frame000.png")
+
+
+def _stereomis_tree(root):
+    _folder_tree(root / "P2_1")
+    _folder_tree(root / "P2_2")
+
+
+@pytest.mark.parametrize("expected,build,split", [
+    ("sceneflow", _sceneflow_tree, "test"),
+    ("scared", _scared_tree, "train"),
+    ("kitti2015", lambda r: _kitti_tree(r, ("image_2", "image_3", "disp_occ_0")), None),
+    ("kitti2012", lambda r: _kitti_tree(r, ("colored_0", "colored_1", "disp_occ")), None),
+    ("kitti2015", lambda r: _kitti_tree(r, ("image_2", "image_3", "disp_occ_0")), "training"),
+    ("ris2017", _ris_tree, None),
+    ("folder", _folder_tree, None),
+    ("stereomis", _stereomis_tree, None),
+    ("middlebury", _middlebury_tree, None),
+    ("middlebury", lambda r: _middlebury_tree(r / "Q"), "Q"),  # the split as a sub-folder
+    ("middlebury", lambda r: _pair(r / "im0.png", r / "im1.png"), None),  # one scene as the root
+])
+def test_auto_recognises_each_layout_and_loads_what_the_named_one_loads(tmp_path, expected, build, split):
+    from stereomamba.data.layouts import detect_layout
+
+    build(tmp_path)
+    assert detect_layout(tmp_path, split) == expected
+    auto, named = build_dataset("auto", tmp_path, split=split), build_dataset(expected, tmp_path, split=split)
+    assert [e.name for e in auto.entries] == [e.name for e in named.entries] and len(auto) > 0
+    assert f"{expected} (recognised by 'auto')" in auto.description
+
+
+def test_auto_names_every_layout_it_looked_for(tmp_path):
+    (tmp_path / "notes").mkdir()
+    _img(tmp_path / "notes" / "photo.png")
+    with pytest.raises(LayoutError, match=r"could not recognise .*KITTI .*SCARED .*im0.png \+ im1.png"):
+        build_dataset("auto", tmp_path)
+    with pytest.raises(LayoutError, match="no sub-folder 'val'"):
+        build_dataset("auto", tmp_path, split="val")

@@ -15,16 +15,15 @@ import pytest
 
 from stereomamba.data import LayoutError, build_dataset
 
-LAYOUTS = ("middlebury", "kitti2015", "kitti2012", "folder", "scared", "sceneflow")
-
 
 def _load_any(folder: Path):
-    for name in LAYOUTS:
-        try:
-            return name, build_dataset(name, folder)
-        except (LayoutError, FileNotFoundError):
-            continue
-    return None, None
+    """(layout name, dataset) as ``--dataset auto`` recognises it, or (None, None)."""
+    from stereomamba.data.layouts import detect_layout
+
+    try:
+        return detect_layout(folder), build_dataset("auto", folder)
+    except (LayoutError, FileNotFoundError):
+        return None, None
 
 
 def _pair_folders(shared: Path) -> list[Path]:
@@ -66,7 +65,7 @@ def test_every_shared_pair_loads(shared_data: Path):
                 assert np.isfinite(d).all() and (d >= 0).all(), folder
                 assert s["valid"].float().mean() > 0.05, f"{folder}: almost no ground truth"
         loaded += 1
-    assert loaded, f"none of the folders in {shared_data} matched our layouts ({', '.join(LAYOUTS)})"
+    assert loaded, f"none of the folders in {shared_data} matched a layout that --dataset auto recognises"
 
 
 def test_sizes_stated_in_sources(shared_data: Path):

@@ -82,7 +82,7 @@ def test_evaluate_reproduces_the_sgbm_figures_of_sources_md(shared_data: Path, t
         root = shared_data / pair
         assert root.is_dir(), f"SOURCES.md names pair {pair!r} but {root} does not exist"
         out = tmp_path / pair
-        argv = ["evaluate", "--model", "sgbm", "--device", "cpu", "--dataset", "folder", "--root", str(root),
+        argv = ["evaluate", "--model", "sgbm", "--device", "cpu", "--dataset", "auto", "--root", str(root),
                 "--out", str(out)] + [a for k, v in params.items() for a in ("--model-set", f"{k}={v}")]
         assert main(argv) == 0
         overall = json.loads((out / "summary.json").read_text())["overall"]

@@ -11,7 +11,8 @@ from .predict import add_model_arguments, build_predictor
 def configure(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser, multiple=True)
     parser.add_argument("--dataset", required=True,
-                        help="dataset layout name (folder, synthetic, scared, ...: see stereomamba.data.dataset_names)")
+                        help="dataset layout name (auto, folder, middlebury, kitti, scared, synthetic, ...: "
+                             "see stereomamba.data.dataset_names; auto recognises the layout)")
     parser.add_argument("--root", default=None, help="dataset root folder (not needed for synthetic)")
     parser.add_argument("--dataset-option", action="append", default=[], metavar="KEY=VALUE",
                         help="layout option, e.g. disparity_scale=256 or (synthetic) length=8 (repeatable)")

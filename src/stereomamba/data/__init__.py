@@ -31,13 +31,14 @@ def _load_layouts() -> None:
 
 def dataset_names() -> list[str]:
     _load_layouts()
-    return sorted([*_LAYOUTS, "synthetic"])
+    return sorted([*_LAYOUTS, "synthetic", "auto"])
 
 
 def build_dataset(name: str, root: str | Path | None = None, split: str | None = None,
                   transform: Callable[[dict], dict] | None = None, **options: Any) -> Dataset:
     """The dataset ``name`` (see :func:`dataset_names`) found under ``root``.
 
+    ``auto`` recognises the layout from the root's content (:func:`~stereomamba.data.layouts.detect_layout`).
     ``synthetic`` needs no root; its options are those of :class:`SyntheticStereo` (``height``,
     ``width``, ``length``, ``seed``, ``max_disp``, ...). Other layouts raise :class:`LayoutError`
     naming what they expected where when ``root`` does not match.
@@ -45,15 +46,22 @@ def build_dataset(name: str, root: str | Path | None = None, split: str | None =
     _load_layouts()
     if name == "synthetic":
         return SyntheticStereo(transform=transform, **options)
-    if name not in _LAYOUTS:
+    if name not in _LAYOUTS and name != "auto":
         raise ValueError(f"unknown dataset {name!r}; known: {', '.join(dataset_names())}")
     if root is None or str(root) == "":
         raise ValueError(f"dataset {name!r} needs a root folder (--root DIR)")
     root = Path(root)
     if not root.is_dir():
         raise LayoutError(f"dataset {name!r}: root {root} is not a folder")
+    if name == "auto":
+        from .layouts import detect_layout
+
+        name = detect_layout(root, split)
+        label = f"{name} (recognised by 'auto')"
+    else:
+        label = name
     entries = _LAYOUTS[name](root, split, **options)
-    return StereoDataset(entries, transform=transform, description=f"{name} at {root}" + (f" ({split})" if split else ""))
+    return StereoDataset(entries, transform=transform, description=f"{label} at {root}" + (f" ({split})" if split else ""))
 
 
 def concat_datasets(datasets: Sequence[Dataset]) -> ConcatDataset:

@@ -207,7 +207,8 @@ def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ:
     if folder is None:
         raise ValueError(f"KITTI split must be 'training' or 'testing', got {split!r}")
     left_name, right_name, occ_name, noc_name = names
-    base = root / folder
+    # a root that holds the split's folders itself (e.g. a copy of training/) is accepted as that split
+    base = root if (root / left_name).is_dir() and not (root / folder).is_dir() else root / folder
     left_dir = require_dir(base / left_name, f"KITTI {year} left images ({folder}/{left_name}/000000_10.png)")
     right_dir = require_dir(base / right_name, f"KITTI {year} right images ({folder}/{right_name}/)")
     disp_dir = base / (occ_name if occ else noc_name)
@@ -235,7 +236,8 @@ def _kitti_calib(base: Path, frame: str) -> dict[str, Any] | None:
 
 
 def kitti2015_layout(root: Path, split: str | None = None, occ: bool = True, **_: Any) -> list[PairEntry]:
-    """``training/{image_2,image_3,disp_occ_0,disp_noc_0}/NNNNNN_10.png`` (``occ=False``: disp_noc_0)."""
+    """``training/{image_2,image_3,disp_occ_0,disp_noc_0}/NNNNNN_10.png`` (``occ=False``: disp_noc_0);
+    a root holding ``image_2/`` itself is taken as the split folder."""
     return _kitti(root, split, ("image_2", "image_3", "disp_occ_0", "disp_noc_0"), occ, "2015")
 
 
@@ -355,6 +357,65 @@ def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[s
             e.extra = {"sequence": seq.name}
             entries.append(e)
     return entries
+
+
+# ---------------------------------------------------------------------------------------------
+# auto: the layout recognised from the root's content
+
+
+def _has_dirs(base: Path, *names: str) -> bool:
+    return all((base / n).is_dir() for n in names)
+
+
+def _subdirs(base: Path) -> list[Path]:
+    return sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def _is_middlebury_scene(folder: Path) -> bool:
+    return any(_image(folder, a) is not None and _image(folder, b) is not None
+               for a, b in (("im0", "im1"), ("view1", "view5"), ("im2", "im6")))
+
+
+def detect_layout(root: Path, split: str | None = None) -> str:
+    """The name of the layout that ``root`` (``root/split`` for the layouts that take the split as
+    a sub-folder) follows, recognised from marker folders and file names, without reading images.
+
+    Checked in this order: SceneFlow (``*/frames_cleanpass|frames_finalpass``), KITTI 2015
+    (``[training|testing/]image_2``), KITTI 2012 (``[training|testing/]colored_0``), SCARED
+    (``test_data|training_data``), RIS2017 (``instrument_dataset_*``), the plain folder layout
+    (``left/ right/``), prepared StereoMIS (``<sequence>/left/, right/``) and
+    Middlebury / ETH3D (a scene, or scene folders, with ``im0 im1``, ``view1 view5`` or ``im2 im6``).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise LayoutError(f"dataset root {root} is not a folder")
+    if any(_has_dirs(root / sub, "frames_cleanpass") or _has_dirs(root / sub, "frames_finalpass")
+           for sub in SCENEFLOW_SUBSETS):
+        return "sceneflow"
+    if any(_has_dirs(root / f, "image_2", "image_3") for f in ("training", "testing", "")):
+        return "kitti2015"
+    if any(_has_dirs(root / f, "colored_0", "colored_1") for f in ("training", "testing", "")):
+        return "kitti2012"
+    if _has_dirs(root, "test_data") or _has_dirs(root, "training_data"):
+        return "scared"
+    base = root / split if split else root
+    if not base.is_dir():
+        raise LayoutError(f"dataset root {root}: no sub-folder {split!r} for the split")
+    if any(base.glob("instrument_dataset_*")):
+        return "ris2017"
+    if _has_dirs(base, "left", "right"):
+        return "folder"
+    subdirs = _subdirs(base)
+    if any(_has_dirs(d, "left", "right") for d in subdirs):
+        return "stereomis"
+    if _is_middlebury_scene(base) or any(_is_middlebury_scene(d) for d in subdirs):
+        return "middlebury"
+    raise LayoutError(
+        f"could not recognise the layout of {base}: expected one of SceneFlow (FlyingThings3D/frames_cleanpass/), "
+        "KITTI ([training/]image_2/ or [training/]colored_0/), SCARED (test_data/, training_data/), RIS2017 "
+        "(instrument_dataset_K/), a plain folder (left/, right/, [disparity/]), prepared StereoMIS "
+        "(<sequence>/left/, right/) or Middlebury/ETH3D scenes (im0.png + im1.png, "
+        "view1 + view5, im2 + im6); name the layout with --dataset to get its own message")
 
 
 register_layout("sceneflow", sceneflow_layout)
