@@ -89,7 +89,8 @@ class ModelConfig:
     sgbm_disp12_max_diff: int = 1
     sgbm_pre_filter_cap: int = 63
     # "none": holes stay 0 (counted as errors); "background": each hole takes the smaller (farther)
-    # of its nearest valid neighbours, along rows then columns (KITTI devkit style); "sgbm-filled"
+    # of its nearest valid neighbours, along rows then columns (KITTI devkit style; the model
+    # "sgbm-filled")
     sgbm_fill: str = "none"
 
 
