@@ -98,3 +98,18 @@ def test_sgbm_filled_is_dense_and_keeps_every_sgbm_match():
     np.testing.assert_array_equal(dense[:, 0], first)
     with pytest.raises(ValueError, match="sgbm_fill"):
         create_model("sgbm", sgbm_fill="nearest")
+
+
+def test_sgbm_color_matches_a_texture_that_grayscale_cannot_see():
+    # isoluminant texture: red and green vary, 0.299 R + 0.587 G stays 0.4, so the grey views are flat
+    rng = np.random.default_rng(3)
+    red = np.kron(rng.random((12, 75)), np.ones((4, 4)))[:, :300] * 0.6
+    base = np.stack([red, (0.4 - 0.299 * red) / 0.587, np.zeros_like(red)], axis=-1).astype(np.float32)
+    shift = 9
+    left, right = base[:, :256], base[:, shift:shift + 256]  # left x sees right x - shift
+    gray_model, color_model = create_model("sgbm", max_disp=32).eval(), create_model("sgbm", max_disp=32,
+                                                                                        sgbm_color=True).eval()
+    lt, rt = _normalised(left, gray_model), _normalised(right, gray_model)
+    gray, color = gray_model(lt, rt)[0].numpy()[:, 40:], color_model(lt, rt)[0].numpy()[:, 40:]
+    assert np.mean(np.abs(color - shift) < 0.5) > 0.9
+    assert np.mean(np.abs(gray - shift) < 0.5) < 0.2

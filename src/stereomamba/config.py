@@ -92,6 +92,8 @@ class ModelConfig:
     # of its nearest valid neighbours, along rows then columns (KITTI devkit style; the model
     # "sgbm-filled")
     sgbm_fill: str = "none"
+    # match the 3-channel colour images (as OpenCV's samples do) instead of their grayscale
+    sgbm_color: bool = False
 
 
 @dataclass

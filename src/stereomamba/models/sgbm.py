@@ -2,7 +2,8 @@
 
 It takes the same normalised B x 3 x H x W tensors as every registered model (so ``--model sgbm``
 works in predict / evaluate / benchmark), undoes the normalisation with ``config.mean/std``,
-converts each view to uint8 grayscale and runs ``cv2.StereoSGBM``. Pixels SGBM cannot match
+converts each view to uint8 grayscale (or keeps its three colour channels, ``sgbm_color``) and
+runs ``cv2.StereoSGBM``. Pixels SGBM cannot match
 (occlusions, the left border, uniqueness or speckle rejects) are returned as 0, the value every
 metric in :mod:`stereomamba.metrics` treats as "no answer" and counts as an error.
 
@@ -98,9 +99,13 @@ class SGBM(nn.Module):
         self.register_buffer("_mean", torch.tensor(cfg.mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(cfg.std).view(1, 3, 1, 1), persistent=False)
 
-    def _to_gray_uint8(self, images: torch.Tensor) -> np.ndarray:
+    def _to_uint8(self, images: torch.Tensor) -> np.ndarray:
+        """B×H×W grayscale (default) or B×H×W×3 colour uint8 images, as StereoSGBM takes them."""
         rgb = (images.float() * self._std.to(images.device) + self._mean.to(images.device)).clamp(0, 1)
         rgb8 = (rgb * 255.0 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        if self.config.sgbm_color:
+            # the matching cost sums over channels, so RGB and BGR order give the same result
+            return np.ascontiguousarray(rgb8)
         return np.stack([cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in rgb8])
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
@@ -112,9 +117,9 @@ class SGBM(nn.Module):
             # OpenCV would fail with a bogus allocation error: say what is wrong instead
             raise ValueError(f"sgbm: image width {left.shape[-1]} must exceed minDisparity + numDisparities "
                              f"= {search}; lower max_disp (--max-disp) or use wider images")
-        grays_left, grays_right = self._to_gray_uint8(left), self._to_gray_uint8(right)
+        views_left, views_right = self._to_uint8(left), self._to_uint8(right)
         out = []
-        for gl, gr in zip(grays_left, grays_right):
+        for gl, gr in zip(views_left, views_right):
             raw = self.matcher.compute(gl, gr)  # int16, 16 x disparity, (minDisparity - 1) * 16 = invalid
             disp = raw.astype(np.float32) / 16.0
             disp[raw < self.config.sgbm_min_disparity * 16] = 0.0
