@@ -134,10 +134,11 @@ def test_evaluate_cli_on_a_folder_dataset_with_calibration(tmp_path, capsys):
         write_image(tmp_path / "ds" / "right" / f"{i:02d}.png", right)
         write_pfm(tmp_path / "ds" / "disparity" / f"{i:02d}.pfm", np.full((40, 224), float(shift), np.float32))
     out = tmp_path / "eval"
-    rc = main(["evaluate", "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--dataset", "folder",
+    rc = main(["evaluate", "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--dataset", "auto",
                "--root", str(tmp_path / "ds"), "--out", str(out)])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
+    assert summary["dataset_description"].startswith("folder (recognised by 'auto') at ")
     with (out / "per_image.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [r["name"] for r in rows] == ["00", "01"]

@@ -51,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     for label, model_name, weights in targets:
         predictor = build_predictor(args, model_name, weights)
         rows, summary = evaluate(predictor, dataset, opts)
-        summary.update({"dataset": args.dataset, "root": None if args.root is None else str(args.root),
+        summary.update({"dataset": args.dataset, "dataset_description": getattr(dataset, "description", None),
+                        "root": None if args.root is None else str(args.root),
                         "split": args.split, "model": model_name, "weights": weights,
                         "device": str(predictor.device), "dtype": predictor.dtype_name, "scale": predictor.scale,
                         "title": f"{label} on {args.dataset} ({args.protocol})"})
