@@ -29,6 +29,9 @@ def main() -> int:
     parser.add_argument("--size", default="256x512", help="HxW")
     parser.add_argument("--max-disp", type=float, default=80.0)
     parser.add_argument("--clean", action="store_true", help="pairs without the photometric stage")
+    parser.add_argument("--sgbm-range", type=int, default=96,
+                        help="SGBM's search range (default 96, the bundled model's; it cannot match the "
+                             "left range columns, so a larger one only adds holes)")
     args = parser.parse_args()
     height, width = (int(v) for v in args.size.split("x"))
     pairs = SyntheticStereo(height, width, length=args.count, seed=args.seed, max_disp=args.max_disp,
@@ -37,7 +40,7 @@ def main() -> int:
     names = (ours, "sgbm")
     candidate = load_model_for_inference(None if args.weights else args.model, weights=args.weights)
     predictors = {ours: Predictor(candidate, device="cpu"),
-                  "sgbm": Predictor(load_model_for_inference("sgbm"), device="cpu")}
+                  "sgbm": Predictor(load_model_for_inference("sgbm", max_disp=args.sgbm_range), device="cpu")}
     bad3: dict[str, list[float]] = {n: [] for n in names}
     epe: dict[str, list[float]] = {n: [] for n in names}
     density = []
