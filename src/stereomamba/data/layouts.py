@@ -259,29 +259,36 @@ def _middlebury_third_or_half(width: int) -> float:
     return 1.0 if width >= 1000 else (2.0 if width >= 550 else 3.0)
 
 
+# the views of each Middlebury convention: 2014 / 2021 / ETH3D, 2005 / 2006, 2003 (quarter size, x4)
+MIDDLEBURY_VIEWS = {"2014": ("im0", "im1"), "2005": ("view1", "view5"), "2003": ("im2", "im6")}
+
+
+def middlebury_convention(scene: Path) -> str | None:
+    """Which of :data:`MIDDLEBURY_VIEWS` the folder holds both views of (None when none)."""
+    return next((year for year, (a, b) in MIDDLEBURY_VIEWS.items() if _image(scene, a) and _image(scene, b)), None)
+
+
 def middlebury_scene(scene: Path, nonocc: bool = False, factor: float | None = None) -> PairEntry | None:
     """One scene folder in whichever Middlebury convention it follows (None when none fits)."""
     from ..geometry.calibration import load_middlebury_calib
 
-    if _image(scene, "im0") and _image(scene, "im1"):  # 2014 / 2021 / ETH3D
+    convention = middlebury_convention(scene)
+    if convention is None:
+        return None
+    left, right = (_image(scene, stem) for stem in MIDDLEBURY_VIEWS[convention])
+    if convention == "2014":
         disp = find_with_stem(scene, "disp0GT", (".pfm",)) or find_with_stem(scene, "disp0", (".pfm",))
         mask = _image(scene, "mask0nocc") if nonocc else None
         calib = load_middlebury_calib(scene / "calib.txt").to_dict() if (scene / "calib.txt").is_file() else None
-        return PairEntry(scene.name, _image(scene, "im0"), _image(scene, "im1"), disp, "pfm",  # type: ignore[arg-type]
-                         mask=mask, calib=calib)
-    if _image(scene, "view1") and _image(scene, "view5"):  # 2005 / 2006
-        left = _image(scene, "view1")
-        disp = _image(scene, "disp1")
+        return PairEntry(scene.name, left, right, disp, "pfm", mask=mask, calib=calib)  # type: ignore[arg-type]
+    if convention == "2005":
         if factor is None:
             from .io import read_image
 
             factor = _middlebury_third_or_half(read_image(left).shape[1])  # type: ignore[arg-type]
-        return PairEntry(scene.name, left, _image(scene, "view5"), disp, "middlebury-2005",  # type: ignore[arg-type]
+        return PairEntry(scene.name, left, right, _image(scene, "disp1"), "middlebury-2005",  # type: ignore[arg-type]
                          disparity_factor=factor)
-    if _image(scene, "im2") and _image(scene, "im6"):  # 2003 (quarter size, x4)
-        return PairEntry(scene.name, _image(scene, "im2"), _image(scene, "im6"), _image(scene, "disp2"),  # type: ignore[arg-type]
-                         "middlebury-2003")
-    return None
+    return PairEntry(scene.name, left, right, _image(scene, "disp2"), "middlebury-2003")  # type: ignore[arg-type]
 
 
 def middlebury_layout(root: Path, split: str | None = None, nonocc: bool = False, factor: float | None = None,
@@ -371,11 +378,6 @@ def _subdirs(base: Path) -> list[Path]:
     return sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith("."))
 
 
-def _is_middlebury_scene(folder: Path) -> bool:
-    return any(_image(folder, a) is not None and _image(folder, b) is not None
-               for a, b in (("im0", "im1"), ("view1", "view5"), ("im2", "im6")))
-
-
 def detect_layout(root: Path, split: str | None = None) -> str:
     """The name of the layout that ``root`` (``root/split`` for the layouts that take the split as
     a sub-folder) follows, recognised from marker folders and file names, without reading images.
@@ -408,7 +410,7 @@ def detect_layout(root: Path, split: str | None = None) -> str:
     subdirs = _subdirs(base)
     if any(_has_dirs(d, "left", "right") for d in subdirs):
         return "stereomis"
-    if _is_middlebury_scene(base) or any(_is_middlebury_scene(d) for d in subdirs):
+    if middlebury_convention(base) or any(middlebury_convention(d) for d in subdirs):
         return "middlebury"
     raise LayoutError(
         f"could not recognise the layout of {base}: expected one of SceneFlow (FlyingThings3D/frames_cleanpass/), "
