@@ -107,3 +107,37 @@ def test_predict_and_benchmark_run_the_onnx_file(tmp_path, tiny_onnx, capsys):
     assert disp.shape == (50, 80) and np.isfinite(disp).all()
     assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--runs", "2", "--warmup", "0"]) == 0
     assert "onnxruntime" in capsys.readouterr().out
+
+
+def test_predict_with_onnx_scales_the_disparity_range_and_refuses_flags_it_cannot_honour(tmp_path, tiny_onnx, capsys):
+    import json
+
+    import cv2
+    import numpy as np
+
+    from conftest import make_shifted_pair
+    from stereomamba.inference.outputs import png_scale_for
+
+    model, path = tiny_onnx
+    left, right = make_shifted_pair(64, 384, 4)  # 4x the exported width: disparities come back 4x larger
+    for name, img in (("l.png", left), ("r.png", right)):
+        cv2.imwrite(str(tmp_path / name), (img[..., ::-1] * 255).round().astype(np.uint8))
+    pair = [str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--onnx", str(path)]
+    out = tmp_path / "pred"
+    assert main(["predict", *pair, "--out", str(out), "--device", "cpu"]) == 0
+    summary = json.loads((out / "predict.json").read_text())
+    full_range = model.config.max_disp * 384 / 96
+    assert summary["max_disp_full_resolution"] == pytest.approx(full_range)
+    assert summary["color"]["vmax"] == pytest.approx(full_range)
+    assert summary["disparity_png"]["scale"] == png_scale_for(full_range * 1.25) < 256
+    assert summary["device"] == "onnxruntime CPUExecutionProvider" and summary["onnx"] == str(path)
+    capsys.readouterr()
+    for flags, message in ((["--scale", "0.5"], "--scale does not apply"), (["--dtype", "bf16"], "--dtype"),
+                           (["--max-disp", "48"], "--max-disp"), (["--model-set", "max_disp=48"], "--model-set")):
+        assert main(["predict", *pair, "--out", str(tmp_path / "x"), *flags]) == 1
+        assert message in capsys.readouterr().err
+    import onnxruntime
+
+    if "CUDAExecutionProvider" not in onnxruntime.get_available_providers():
+        assert main(["predict", *pair, "--out", str(tmp_path / "x"), "--device", "cuda"]) == 1
+        assert "no CUDAExecutionProvider" in capsys.readouterr().err

@@ -54,7 +54,7 @@ def test_predictor_scale_maps_disparity_back_to_full_resolution():
     assert disp.shape == (64, 384)
     # the network saw a 6 px shift; the answer is reported in full-resolution pixels
     assert np.median(disp[:, 80:]) == pytest.approx(12.0, abs=0.5)
-    assert _sgbm_predictor(scale=0.5).max_disp == 64
+    assert _sgbm_predictor(scale=0.5).max_disp_for(384) == 64
 
 
 def test_predict_single_pair_writes_lossless_png_colour_depth_and_ply(tmp_path):
@@ -277,3 +277,51 @@ def _has_cuda():
     import torch
 
     return torch.cuda.is_available()
+
+
+def test_folder_with_two_images_of_one_name_is_an_error(tmp_path, capsys):
+    for i in range(2):
+        left, right = make_shifted_pair(H, W, SHIFT, seed=i)
+        write_image(tmp_path / "L" / f"{i:03d}.png", left)
+        write_image(tmp_path / "R" / f"{i:03d}.png", right)
+    write_image(tmp_path / "L" / "001.jpg", make_shifted_pair(H, W, SHIFT, seed=5)[0])
+    rc = main(["predict", "--left-dir", str(tmp_path / "L"), "--right-dir", str(tmp_path / "R"),
+               "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "001.jpg" in err and "001.png" in err and "share the name" in err
+
+
+def test_colour_video_of_pairs_of_different_sizes_is_an_error_and_predict_json_says_so(tmp_path, capsys):
+    sizes = {"000": W, "001": W - 16}  # the second pair is narrower: an mp4 cannot hold it
+    for stem, w in sizes.items():
+        left, right = make_shifted_pair(H, w, SHIFT)
+        write_image(tmp_path / "L" / f"{stem}.png", left)
+        write_image(tmp_path / "R" / f"{stem}.png", right)
+    out = tmp_path / "o"
+    rc = main(["predict", "--left-dir", str(tmp_path / "L"), "--right-dir", str(tmp_path / "R"),
+               "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(out), "--save-video"])
+    err = capsys.readouterr().err
+    assert rc == 1 and f"this frame is {W - 16}x{H} but the video is {W}x{H}" in err
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["completed"] is False and "video is" in summary["error"]
+    assert summary["frames"] == 2  # both pairs were predicted; the video write failed on the second
+    # without the video the same folders are fine, and the summary says the run completed
+    assert main(["predict", "--left-dir", str(tmp_path / "L"), "--right-dir", str(tmp_path / "R"),
+                 "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(out)]) == 0
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["completed"] is True and summary["error"] is None and summary["frames"] == 2
+
+
+def test_failure_mid_run_still_writes_predict_json(tmp_path, capsys):
+    for stem in ("000", "001"):
+        left, right = make_shifted_pair(H, W, SHIFT)
+        write_image(tmp_path / "L" / f"{stem}.png", left)
+        write_image(tmp_path / "R" / f"{stem}.png", right)
+    (tmp_path / "R" / "001.png").write_bytes(b"corrupt")
+    out = tmp_path / "o"
+    rc = main(["predict", "--left-dir", str(tmp_path / "L"), "--right-dir", str(tmp_path / "R"),
+               "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(out)])
+    assert rc == 1 and "001.png" in capsys.readouterr().err
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["completed"] is False and "001.png" in summary["error"] and summary["frames"] == 1
+    assert (out / "000_disp.pfm").is_file() and not (out / "001_disp.pfm").exists()

@@ -12,7 +12,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="registered model name (repeat to compare), e.g. --model stereomamba --model sgbm")
     parser.add_argument("--weights", action="append", default=[], help="also time a model directory (repeatable)")
     parser.add_argument("--onnx", action="append", default=[],
-                        help="also time an exported .onnx file on onnxruntime (CPU; only at its exported size)")
+                        help="also time an exported .onnx file on onnxruntime (only at its exported size; --device "
+                        "picks the provider)")
     parser.add_argument("--size", action="append", default=None, help="input HxW (repeatable; default 256x512)")
     parser.add_argument("--runs", type=int, default=30, help="timed runs per model and size (default 30)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed warm-up runs (default 10)")
@@ -45,11 +46,16 @@ def run(args: argparse.Namespace) -> int:
     targets += [(Path(w).name, dict(weights=w)) for w in args.weights]
     targets += [(f"{Path(f).name} (onnxruntime)", dict(onnx=f)) for f in args.onnx]
     results = []
+    if args.onnx and dtype != torch.float32:
+        raise ValueError(f"--dtype {args.dtype} cannot change an exported graph's precision (fixed at export)")
     for label, source in targets:
+        run_device = device
         if "onnx" in source:
-            from stereomamba.export import OnnxStereoModel
+            from stereomamba.export import OnnxStereoModel, providers_for
 
-            model = OnnxStereoModel(source["onnx"])
+            model = OnnxStereoModel(source["onnx"], providers=providers_for(args.device))
+            label = f"{Path(source['onnx']).name} (onnxruntime {model.providers[0]})"
+            run_device = torch.device("cpu")  # the graph takes CPU arrays whichever provider runs it
         else:
             model = load_model_for_inference(max_disp=args.max_disp, **source)
         for size in sizes:
@@ -57,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{label}: skipped at {size[0]}x{size[1]} (exported at "
                       f"{model.fixed_input_size[0]}x{model.fixed_input_size[1]})", flush=True)
                 continue
-            result = time_model(model, label, size, device, dtype, args.dtype, runs=args.runs, warmup=args.warmup)
+            result = time_model(model, label, size, run_device, dtype, args.dtype, runs=args.runs, warmup=args.warmup)
             results.append(result)
             print(f"{label} {size[0]}x{size[1]}: median {result.median_ms:.1f} ms, {result.fps:.3g} FPS, "
                   f"peak {result.peak_memory_mb:.0f} MB", flush=True)

@@ -39,14 +39,29 @@ def build_predictor(args: argparse.Namespace, model_name: str | None = None,
     from stereomamba.inference.predictor import Predictor, load_model_for_inference
 
     if model_name is None and weights is None and getattr(args, "onnx", None):
-        from stereomamba.export import OnnxStereoModel
-
-        return Predictor(OnnxStereoModel(args.onnx), device="cpu", dtype="float32", scale=args.scale)
+        return _onnx_predictor(args)
     if model_name is None and weights is None:
         model_name, weights = args.model, args.weights
     overrides = dict(parse_override(item) for item in args.model_set)
     model = load_model_for_inference(model_name, weights, max_disp=args.max_disp, overrides=overrides)
     return Predictor(model, device=args.device, dtype=args.dtype, scale=args.scale)
+
+
+def _onnx_predictor(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """An exported graph fixes size, disparity range and precision: the flags that would change
+    them are refused rather than ignored; --device picks onnxruntime's provider."""
+    from stereomamba.export import OnnxStereoModel, providers_for
+    from stereomamba.inference.predictor import Predictor
+
+    fixed = {"--max-disp": args.max_disp is not None, "--model-set": bool(args.model_set),
+             "--dtype": args.dtype not in ("float32", "fp32")}
+    refused = [flag for flag, given in fixed.items() if given]
+    if refused:
+        raise ValueError(f"{', '.join(refused)} cannot change an exported graph (its size, disparity range and "
+                         "precision were fixed at export): export again with the settings you want")
+    model = OnnxStereoModel(args.onnx, providers=providers_for(args.device))
+    # the graph takes and returns CPU arrays whichever provider runs it
+    return Predictor(model, device="cpu", dtype="float32", scale=args.scale)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -138,16 +153,22 @@ def _calibration(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return DepthCalibration(args.fx, args.baseline, args.cx, args.cy, args.doffs)
 
 
+def _output_options(args: argparse.Namespace, predictor, calib, out: Path, width: int):  # type: ignore[no-untyped-def]
+    """Output settings, fixed for the whole run from the first pair's width (an exported graph's
+    disparity range grows with the images it is stretched back to)."""
+    from stereomamba.inference.outputs import OutputOptions, png_scale_for
+
+    max_disp = predictor.max_disp_for(width)
+    vmax = args.vmax if args.vmax is not None else max_disp
+    png_scale = args.png_scale if args.png_scale is not None else png_scale_for(max_disp * 1.25)
+    return OutputOptions(out, args.save_numpy, png_scale, vmax, args.colormap, calib, args.ply)
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from stereomamba.inference.outputs import (
-        ColorVideoWriter,
-        OutputOptions,
-        png_scale_for,
-        write_frame_outputs,
-    )
+    from stereomamba.inference.outputs import ColorVideoWriter, write_frame_outputs
 
     _check_output_arguments(args)
     source = _source(args)
@@ -155,20 +176,22 @@ def run(args: argparse.Namespace) -> int:
     predictor = build_predictor(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    vmax = args.vmax if args.vmax is not None else predictor.max_disp
-    png_scale = args.png_scale if args.png_scale is not None else png_scale_for(predictor.max_disp * 1.25)
-    opts = OutputOptions(out, args.save_numpy, png_scale,
-                         vmax, args.colormap, calib, args.ply)
-    video = ColorVideoWriter(out / "disparity_color.mp4", source.fps, vmax, args.colormap) if args.save_video else None
+    opts, video, width = None, None, None
     # some video streams do not report their frame count (0): then the bar has no total
     known = len(source) or None
     total = args.max_frames if known is None else min(known, args.max_frames or known)
     times: list[float] = []
+    failure: str | None = None
     bar = tqdm(total=total, desc="predict", unit="pair")
     try:
         for index, frame in enumerate(source):
             if args.max_frames is not None and index >= args.max_frames:
                 break
+            if opts is None:
+                width = frame.left.shape[1]
+                opts = _output_options(args, predictor, calib, out, width)
+                if args.save_video:
+                    video = ColorVideoWriter(out / "disparity_color.mp4", source.fps, opts.vmax, args.colormap)
             start = time.perf_counter()
             try:
                 disp = predictor(frame.left, frame.right)
@@ -182,36 +205,47 @@ def run(args: argparse.Namespace) -> int:
                 video.add(disp)
             bar.update(1)
             bar.set_postfix(fps=f"{len(times) / sum(times):.2f}")
+    except BaseException as e:
+        failure = "interrupted" if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}"
+        raise
     finally:
         bar.close()
         if video is not None:
             video.close()
+        # also after a failure: predict.json says how far the run got and why it stopped
+        _write_summary(args, predictor, opts, out, width, times, failure)
     if known is not None and args.max_frames is None and len(times) < known:
         # a truncated or damaged video decodes fewer frames than its header announces
         warnings.warn(f"the input announced {known} frames but only {len(times)} could be read: the outputs "
                       "stop there (a truncated or damaged file?)", stacklevel=2)
-    _write_summary(args, predictor, opts, times)
     fps = len(times) / sum(times) if times else 0.0
-    print(f"{len(times)} pair(s) -> {out}; network time {fps:.2f} FPS on {predictor.device} "
+    print(f"{len(times)} pair(s) -> {out}; network time {fps:.2f} FPS on {predictor.device_name} "
           f"({predictor.dtype_name}, I/O not included)")
     return 0
 
 
-def _write_summary(args, predictor, opts, times) -> None:  # type: ignore[no-untyped-def]
+def _write_summary(args, predictor, opts, out: Path, width: int | None,  # type: ignore[no-untyped-def]
+                   times: list[float], failure: str | None) -> None:
     import torch
 
+    calib = None if opts is None else opts.calib
     summary = {
-        "model": args.model, "weights": args.weights, "architecture": predictor.config.architecture,
-        "device": str(predictor.device), "dtype": predictor.dtype_name, "threads": torch.get_num_threads(),
-        "scale": predictor.scale, "max_disp_full_resolution": predictor.max_disp,
-        "disparity_png": {"scale": opts.png_scale, "meaning": "disparity_px = value / scale; 0 = invalid"},
-        "color": {"vmin": 0.0, "vmax": opts.vmax, "colormap": opts.colormap, "invalid": "black"},
-        "depth": None if opts.calib is None else {
-            "fx": opts.calib.fx, "baseline": opts.calib.baseline, "doffs": opts.calib.doffs,
+        "completed": failure is None, "error": failure,
+        "model": args.model, "weights": args.weights, "onnx": getattr(args, "onnx", None),
+        "architecture": predictor.config.architecture,
+        "device": predictor.device_name, "dtype": predictor.dtype_name, "threads": torch.get_num_threads(),
+        "scale": predictor.scale,
+        "max_disp_full_resolution": None if width is None else predictor.max_disp_for(width),
+        "disparity_png": None if opts is None else {
+            "scale": opts.png_scale, "meaning": "disparity_px = value / scale; 0 = invalid"},
+        "color": None if opts is None else {
+            "vmin": 0.0, "vmax": opts.vmax, "colormap": opts.colormap, "invalid": "black"},
+        "depth": None if calib is None else {
+            "fx": calib.fx, "baseline": calib.baseline, "doffs": calib.doffs,
             "unit": "the baseline's unit (mm for stereo_calib.json / calib.txt)",
             "png": "uint16 rounded depth in that unit; 0 = none or > 65535"},
         "frames": len(times),
         "network_seconds_per_frame": (sum(times) / len(times)) if times else None,
         "fps_network_only": (len(times) / sum(times)) if times else None,
     }
-    (opts.out_dir / "predict.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "predict.json").write_text(json.dumps(summary, indent=2) + "\n")

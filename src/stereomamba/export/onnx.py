@@ -83,6 +83,30 @@ def export_onnx(model: nn.Module, path: str | Path, height: int, width: int, bat
     return path
 
 
+def providers_for(device: str) -> list[Any]:
+    """onnxruntime execution providers for a ``--device`` value: ``auto`` takes CUDA when this
+    onnxruntime build has it; an explicit ``cuda[:N]`` without it is an error, not a CPU run."""
+    try:
+        import onnxruntime as ort
+    except ImportError as e:
+        raise RuntimeError("onnxruntime is not installed: pip install 'stereomamba[onnx]'") from e
+    has_cuda = "CUDAExecutionProvider" in ort.get_available_providers()
+    if device == "auto":
+        return (["CUDAExecutionProvider"] if has_cuda else []) + ["CPUExecutionProvider"]
+    try:
+        chosen = torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"--device {device!r} is not a device ({e})") from None
+    if chosen.type == "cpu":
+        return ["CPUExecutionProvider"]
+    if chosen.type != "cuda":
+        raise ValueError(f"--device {device}: onnxruntime runs here on cpu or cuda only")
+    if not has_cuda:
+        raise RuntimeError(f"--device {device}: this onnxruntime has no CUDAExecutionProvider "
+                           "(install onnxruntime-gpu, or use --device cpu)")
+    return [("CUDAExecutionProvider", {"device_id": chosen.index or 0}), "CPUExecutionProvider"]
+
+
 class OnnxStereoModel(nn.Module):
     """An exported model run by onnxruntime, usable wherever a model is (eval mode only)."""
 
@@ -105,6 +129,7 @@ class OnnxStereoModel(nn.Module):
             self.session = ort.InferenceSession(str(self.path), providers=providers or ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for corrupt files
             raise RuntimeError(f"{self.path}: onnxruntime cannot load it ({e})") from None
+        self.providers: list[str] = list(self.session.get_providers())
         self.eval()
 
     @property

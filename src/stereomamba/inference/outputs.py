@@ -151,12 +151,18 @@ class ColorVideoWriter:
     def __init__(self, path: Path, fps: float | None, vmax: float, colormap: str = "turbo") -> None:
         self.path, self.fps, self.vmax, self.colormap = path, fps or 10.0, vmax, colormap
         self._writer: cv2.VideoWriter | None = None
+        self._size = (0, 0)
 
     def add(self, disp: np.ndarray) -> None:
         frame = colorize_disparity(disp, self.vmax, colormap=self.colormap)
+        h, w = frame.shape[:2]
+        if self._writer is not None and (w, h) != self._size:
+            # OpenCV drops frames of another size without a word: the video would be short
+            raise ValueError(f"{self.path}: this frame is {w}x{h} but the video is {self._size[0]}x{self._size[1]}; "
+                             "a video needs every pair the same size (leave out --save-video)")
         if self._writer is None:
+            self._size = (w, h)
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            h, w = frame.shape[:2]
             self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
             if not self._writer.isOpened():
                 raise RuntimeError(f"{self.path}: OpenCV cannot write an mp4 video here")

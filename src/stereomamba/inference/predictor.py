@@ -101,8 +101,9 @@ class Predictor:
 
     ``scale`` < 1 feeds the network a resized pair (less memory and time) and maps the answer
     back to full resolution: the disparity map is resized and multiplied by ``1 / scale``.
-    ``max_disp`` is the full-resolution disparity range covered, ``model.config.max_disp / scale``
-    unless given (it is what a fixed colour range should default to).
+    A model with a ``fixed_input_size`` (an exported graph) gets every pair resized to that size
+    instead, so ``scale`` must stay 1. :meth:`max_disp_for` is the full-resolution disparity range
+    covered (what a fixed colour range and the PNG scale should default to); ``max_disp`` fixes it.
     """
 
     def __init__(self, model: nn.Module, device: str | torch.device = "cpu", dtype: str = "float32",
@@ -115,12 +116,31 @@ class Predictor:
         self.device = device if isinstance(device, torch.device) else resolve_device(device)
         self.dtype_name = dtype
         self.dtype = resolve_dtype(dtype)
+        fixed = getattr(model, "fixed_input_size", None)
+        if fixed is not None and scale != 1.0:
+            raise ValueError(f"--scale does not apply to a graph exported at a fixed {fixed[0]}x{fixed[1]}: every "
+                             "pair is resized to that size (export it at another --size instead)")
         self.scale = float(scale)
         self.config = cfg
-        self.max_disp = float(max_disp) if max_disp is not None else cfg.max_disp / self.scale
+        self._max_disp = float(max_disp) if max_disp is not None else None
         self.model = model.to(self.device).eval()
         self._mean = torch.tensor(cfg.mean, device=self.device).view(1, 3, 1, 1)
         self._std = torch.tensor(cfg.std, device=self.device).view(1, 3, 1, 1)
+
+    def max_disp_for(self, width: int) -> float:
+        """The largest disparity (full-resolution px) the model can answer for ``width``-px images."""
+        if self._max_disp is not None:
+            return self._max_disp
+        fixed = getattr(self.model, "fixed_input_size", None)
+        if fixed is not None:  # the pair is resized to the graph's width, the answer stretched back
+            return self.config.max_disp * width / fixed[1]
+        return self.config.max_disp / self.scale
+
+    @property
+    def device_name(self) -> str:
+        """Where the network runs, as a person would say it (an ONNX graph: its runtime provider)."""
+        providers = getattr(self.model, "providers", None)
+        return f"onnxruntime {providers[0]}" if providers else str(self.device)
 
     def _check_pair(self, left: np.ndarray, right: np.ndarray) -> None:
         for name, img in (("left", left), ("right", right)):

@@ -50,9 +50,19 @@ def single_pair(left: str | Path, right: str | Path) -> PairSource:
 
 
 def _images_in(folder: Path) -> dict[str, Path]:
+    """{stem: image} of a folder; two images with one stem (a.png, a.jpg) are an error, because
+    pairs are matched by stem and one of them would be dropped without a word."""
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: not a directory")
-    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
+    images: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in IMAGE_SUFFIXES:
+            continue
+        if p.stem in images:
+            raise ValueError(f"{folder}: {images[p.stem].name} and {p.name} share the name {p.stem!r}; pairs are "
+                             "matched by name without extension, so keep one of them")
+        images[p.stem] = p
+    return images
 
 
 def folder_pairs(left_dir: str | Path, right_dir: str | Path) -> PairSource:
