@@ -81,8 +81,12 @@ def test_predict_single_pair_writes_lossless_png_colour_depth_and_ply(tmp_path):
     valid = disp > 0
     np.testing.assert_allclose(depth[valid], fx * baseline / disp[valid], rtol=1e-6)
     assert (depth[~valid] == 0).all()
+    # the depth PNG keeps fractions of the unit: fx*B = 2000 at 1 px, so 32 (2000 * 32 <= 65535 < 2000 * 64)
+    depth_scale = summary["depth"]["png"]["scale"]
+    assert depth_scale == 32.0
     depth16 = cv2.imread(str(out / "pair_L_depth16.png"), cv2.IMREAD_UNCHANGED)
-    np.testing.assert_array_equal(depth16[valid], np.rint(depth[valid]).astype(np.uint16))
+    np.testing.assert_array_equal(depth16[valid], np.rint(depth[valid].astype(np.float64) * 32).astype(np.uint16))
+    assert (depth16[~valid] == 0).all()
     _check_ply(out / "pair_L.ply", disp, fx, baseline)
 
 
@@ -325,3 +329,23 @@ def test_failure_mid_run_still_writes_predict_json(tmp_path, capsys):
     summary = json.loads((out / "predict.json").read_text())
     assert summary["completed"] is False and "001.png" in summary["error"] and summary["frames"] == 1
     assert (out / "000_disp.pfm").is_file() and not (out / "001_disp.pfm").exists()
+
+
+def test_depth_png_scale_for_a_metre_calibration_keeps_millimetres(tmp_path):
+    lp, rp = _write_pair(tmp_path / "in")
+    out = tmp_path / "out"
+    fx, baseline = 700.0, 0.54  # KITTI-like, in metres: 1 px of disparity is 378 m away
+    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--max-disp", "32", "--device", "cpu",
+                 "--out", str(out), "--fx", str(fx), "--baseline", str(baseline)]) == 0
+    depth_scale = json.loads((out / "predict.json").read_text())["depth"]["png"]["scale"]
+    assert depth_scale == 128.0  # 378 * 128 <= 65535: resolution 1/128 m, where rounding to metres kept nothing
+    depth = read_pfm(out / "pair_L_depth.pfm")
+    depth16 = cv2.imread(str(out / "pair_L_depth16.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    valid = depth > 0
+    assert np.abs(depth16[valid] / depth_scale - depth[valid]).max() <= 0.5 / depth_scale + 1e-9
+    # an explicit scale is honoured and recorded
+    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--max-disp", "32", "--device", "cpu",
+                 "--out", str(out), "--fx", str(fx), "--baseline", str(baseline), "--depth-png-scale", "1000"]) == 0
+    assert json.loads((out / "predict.json").read_text())["depth"]["png"]["scale"] == 1000.0
+    depth16 = cv2.imread(str(out / "pair_L_depth16.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    np.testing.assert_allclose(depth16[valid] / 1000, depth[valid], atol=0.5e-3 + 1e-9)

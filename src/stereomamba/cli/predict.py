@@ -83,6 +83,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--colormap", default="turbo", help="turbo (default), jet, magma, inferno, viridis, gray")
     parser.add_argument("--png-scale", type=float, default=None,
                         help="uint16 PNG stores disparity x this (default 256, lowered if the range needs it)")
+    parser.add_argument("--depth-png-scale", type=float, default=None,
+                        help="uint16 depth PNG stores depth x this (default: the largest power of two that holds "
+                             "the depth of a 1 px disparity)")
     parser.add_argument("--calib", help="calibration for depth: stereo_calib.json, Middlebury calib.txt, "
                                         "OpenCV YAML or StereoMIS .ini")
     parser.add_argument("--fx", type=float, help="rectified focal length in px (instead of --calib)")
@@ -100,8 +103,9 @@ def _check_output_arguments(args: argparse.Namespace) -> None:
 
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
-    if args.png_scale is not None and args.png_scale <= 0:
-        raise ValueError(f"--png-scale must be positive, got {args.png_scale}")
+    for flag, value in (("--png-scale", args.png_scale), ("--depth-png-scale", args.depth_png_scale)):
+        if value is not None and value <= 0:
+            raise ValueError(f"{flag} must be positive, got {value}")
     if args.vmax is not None and args.vmax <= 0:
         raise ValueError(f"--vmax must be positive (the top of the colour range in px), got {args.vmax}")
     if args.colormap not in COLORMAPS:
@@ -161,7 +165,10 @@ def _output_options(args: argparse.Namespace, predictor, calib, out: Path, width
     max_disp = predictor.max_disp_for(width)
     vmax = args.vmax if args.vmax is not None else max_disp
     png_scale = args.png_scale if args.png_scale is not None else png_scale_for(max_disp * 1.25)
-    return OutputOptions(out, args.save_numpy, png_scale, vmax, args.colormap, calib, args.ply)
+    depth_scale = args.depth_png_scale
+    if depth_scale is None:
+        depth_scale = 1.0 if calib is None else png_scale_for(calib.farthest_depth(), largest=2.0**16)
+    return OutputOptions(out, args.save_numpy, png_scale, vmax, args.colormap, calib, args.ply, depth_scale)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -243,7 +250,8 @@ def _write_summary(args, predictor, opts, out: Path, width: int | None,  # type:
         "depth": None if calib is None else {
             "fx": calib.fx, "baseline": calib.baseline, "doffs": calib.doffs,
             "unit": "the baseline's unit (mm for stereo_calib.json / calib.txt)",
-            "png": "uint16 rounded depth in that unit; 0 = none or > 65535"},
+            "png": {"scale": opts.depth_scale,
+                    "meaning": "depth = value / scale in that unit; 0 = none or beyond 65535 / scale"}},
         "frames": len(times),
         "network_seconds_per_frame": (sum(times) / len(times)) if times else None,
         "fps_network_only": (len(times) / sum(times)) if times else None,

@@ -8,8 +8,9 @@ For a frame named ``N`` under ``--out DIR``:
 * ``N_color.png``: colour map over the **fixed** range [0, vmax] so video frames do not flicker;
   pixels without a disparity (<= 0) are black;
 * with a calibration: ``N_depth.pfm``/``.npy`` (depth in the baseline's unit) and
-  ``N_depth16.png`` (uint16 depth in the baseline's unit, i.e. mm for the usual calibrations;
-  0 = no depth or beyond 65,535);
+  ``N_depth16.png``, uint16 ``round(depth * depth_scale)``: the scale (a power of two, in
+  ``predict.json``) is the largest that still holds the depth of a 1 px disparity, so a metre
+  calibration keeps millimetres and a millimetre one keeps fractions; 0 = no depth or beyond;
 * with ``--ply``: ``N.ply``, the valid pixels as coloured 3-D points (binary PLY).
 
 Depth, points and PLY come from :mod:`stereomamba.geometry`.
@@ -46,6 +47,10 @@ class DepthCalibration:
         if not (self.fx > 0 and self.baseline > 0):
             raise ValueError(f"calibration needs fx > 0 and baseline > 0, got fx={self.fx}, baseline={self.baseline}")
 
+    def farthest_depth(self) -> float:
+        """Depth at a 1 px disparity (with doffs): the farthest a stereo match can place a point."""
+        return self.fx * self.baseline / max(1.0 + self.doffs, 1.0)
+
     def check_image(self, width: int, height: int, name: str) -> None:
         """Refuse images of another size than the calibration's: focal length and principal point
         would be wrong by that ratio, and so would every depth."""
@@ -73,10 +78,11 @@ def colorize_disparity(disp: np.ndarray, vmax: float, vmin: float = 0.0, colorma
     return bgr
 
 
-def png_scale_for(max_disp: float) -> float:
-    """The largest power-of-two PNG scale (<= 256, KITTI's) that stores ``max_disp`` in 16 bits."""
-    scale = 256.0
-    while max_disp * scale > 65535 and scale > 1 / 64:
+def png_scale_for(max_value: float, largest: float = 256.0) -> float:
+    """The largest power-of-two PNG scale (at most ``largest``; 256 is KITTI's for disparity) that
+    stores ``max_value`` in 16 bits (at least 1/64)."""
+    scale = float(largest)
+    while max_value * scale > 65535 and scale > 1 / 64:
         scale /= 2
     return scale
 
@@ -87,9 +93,12 @@ def _write_png(path: Path, image: np.ndarray) -> None:
         raise RuntimeError(f"{path}: OpenCV could not write this PNG")
 
 
-def depth_png(depth: np.ndarray) -> np.ndarray:
-    """uint16 rounded depth; 0 where there is none or it does not fit in 16 bits."""
-    coded = np.rint(depth)
+def depth_png(depth: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """uint16 ``round(depth * scale)``; 0 where there is none or it does not fit in 16 bits."""
+    if scale <= 0:
+        raise ValueError(f"the depth PNG scale must be positive, got {scale}")
+    with np.errstate(invalid="ignore", over="ignore"):
+        coded = np.rint(np.asarray(depth, dtype=np.float64) * scale)
     coded[(coded <= 0) | (coded > 65535) | ~np.isfinite(coded)] = 0
     return coded.astype(np.uint16)
 
@@ -103,6 +112,7 @@ class OutputOptions:
     colormap: str = "turbo"
     calib: DepthCalibration | None = None
     ply: bool = False
+    depth_scale: float = 1.0  # N_depth16.png stores round(depth * depth_scale)
 
 
 def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_rgb: np.ndarray) -> dict[str, Path]:
@@ -124,7 +134,7 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
         written["depth"] = out / f"{name}_depth.{'npy' if opts.save_numpy else 'pfm'}"
         _write_float(written["depth"], depth.astype(np.float32), write_pfm)
         written["depth_png"] = out / f"{name}_depth16.png"
-        _write_png(written["depth_png"], depth_png(depth))
+        _write_png(written["depth_png"], depth_png(depth, opts.depth_scale))
     if opts.ply:
         if opts.calib is None:
             raise ValueError("--ply needs a calibration (--calib FILE or --fx F --baseline B)")
