@@ -44,24 +44,34 @@ def test_crop_larger_than_sample_pads_invalid():
     assert not c["valid"][10:].any() and (c["disparity"][:, 10:] == 0).all()
 
 
-def test_color_augment_shared_vs_asymmetric():
+def test_crop_without_padding_refuses_a_small_sample():
+    with pytest.raises(ValueError, match="smaller than the crop 16x12"):
+        T.random_crop(_sample(10, 10), (16, 12), np.random.default_rng(0), pad=False)
+
+
+def test_photometric_jitter_matches_its_formula():
+    img = torch.rand(3, 5, 7, generator=torch.Generator().manual_seed(2))
+    rng = np.random.default_rng(9)
+    brightness, contrast, gamma = rng.uniform(0.8, 1.2, size=3)
+    gain = rng.uniform(0.95, 1.05, size=3)
+    ref = np.clip(((img.numpy() - img.numpy().mean()) * contrast + img.numpy().mean()) * brightness
+                  * gain[:, None, None], 0, 1) ** gamma
+    got = T.photometric_jitter(img, np.random.default_rng(9))
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_jitter_views_shared_vs_asymmetric_and_keyed():
     s = _sample()
     s["right"] = s["left"].clone()
-    same = T.color_augment(s, np.random.default_rng(3), asymmetric=False)
+    same = T.jitter_views(s, (5, 0, 3), asymmetric=False)
     assert torch.equal(same["left"], same["right"]) and not torch.equal(same["left"], s["left"])
-    asym = T.color_augment(s, np.random.default_rng(3), asymmetric=True)
-    assert not torch.equal(asym["left"], asym["right"])
+    asym = T.jitter_views(s, (5, 0, 3), asymmetric=True)
+    assert torch.equal(asym["left"], same["left"]) and not torch.equal(asym["left"], asym["right"])
     assert torch.equal(asym["disparity"], s["disparity"])
-    assert asym["left"].min() >= 0 and asym["left"].max() <= 1
-
-
-def test_train_augment_reproducible_and_keyed_by_sample():
-    a, b = T.TrainAugment((8, 8), seed=5), T.TrainAugment((8, 8), seed=5)
-    s = _sample()
-    assert torch.equal(a(s)["left"], b(s)["left"])
-    # two workers' copies on their first call: different samples must not get the same change
-    other = dict(s, name="y")
-    assert not torch.equal(T.TrainAugment(None, seed=5)(s)["left"], T.TrainAugment(None, seed=5)(other)["left"])
+    # the key alone decides: the same key repeats, another epoch or index draws anew
+    assert torch.equal(T.jitter_views(s, (5, 0, 3))["right"], asym["right"])
+    assert not torch.equal(T.jitter_views(s, (5, 1, 3))["left"], asym["left"])
+    assert not torch.equal(T.jitter_views(s, (5, 0, 4))["left"], asym["left"])
 
 
 def test_normalize_for_model_config():

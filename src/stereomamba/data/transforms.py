@@ -8,7 +8,6 @@ photometric ones touch only the images. Randomness comes from an explicit
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -91,9 +90,13 @@ def pad_to(sample: Sample, height: int, width: int) -> Sample:
     return out
 
 
-def random_crop(sample: Sample, size: tuple[int, int], rng: np.random.Generator) -> Sample:
-    """A uniformly placed ``size`` = (H, W) crop; smaller samples are padded first (padding invalid)."""
+def random_crop(sample: Sample, size: tuple[int, int], rng: np.random.Generator, pad: bool = True) -> Sample:
+    """A uniformly placed ``size`` = (H, W) crop. A smaller sample is padded first (padding
+    invalid), or with ``pad=False`` refused: training crops must not learn from padding."""
     height, width = size
+    h, w = sample["left"].shape[-2:]
+    if not pad and (h < height or w < width):
+        raise ValueError(f"sample {sample.get('name', '?')!r} is {h}x{w}, smaller than the crop {height}x{width}")
     sample = pad_to(sample, height, width)
     h, w = sample["left"].shape[-2:]
     top = int(rng.integers(0, h - height + 1))
@@ -105,54 +108,30 @@ def random_crop(sample: Sample, size: tuple[int, int], rng: np.random.Generator)
 # photometry
 
 
-def _adjust(img: torch.Tensor, gain: float, bias: float, gamma: float, saturation: float) -> torch.Tensor:
-    grey = img.mean(dim=-3, keepdim=True)
-    img = grey + (img - grey) * saturation
-    img = img.clamp(0, 1) ** gamma
-    return (img * gain + bias).clamp(0, 1)
+def photometric_jitter(img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """Brightness, contrast and gamma in [0.8, 1.2] and a per-channel gain in [0.95, 1.05]: the
+    jitter of GwcNet-style recipes, on a 3 x H x W image in [0, 1]."""
+    brightness = rng.uniform(0.8, 1.2)
+    contrast = rng.uniform(0.8, 1.2)
+    gamma = rng.uniform(0.8, 1.2)
+    gain = torch.from_numpy(rng.uniform(0.95, 1.05, size=(3, 1, 1)).astype(np.float32))
+    mean = img.mean()
+    out = ((img - mean) * contrast + mean) * brightness * gain
+    return out.clamp(0.0, 1.0) ** gamma
 
 
-def color_augment(sample: Sample, rng: np.random.Generator, asymmetric: bool = False,
-                  strength: float = 1.0) -> Sample:
-    """Random gain, bias, gamma, saturation and per-channel tint, shared by both views.
+def jitter_views(sample: Sample, key: Sequence[int], asymmetric: bool = True) -> Sample:
+    """The training colour augmentation: :func:`photometric_jitter` on each view.
 
-    With ``asymmetric`` the right view gets its own, smaller extra change, mimicking the
-    left/right brightness and colour differences of real stereo endoscopes.
+    The draws come from generators seeded by ``key`` (the trainer's ``(seed, epoch, index)``), so a
+    sample's augmentation does not depend on the DataLoader worker, the rank or what ran before it.
+    ``asymmetric`` gives the right view its own jitter (real stereo endoscopes differ in brightness
+    and colour between views); otherwise both views share the left's.
     """
-    def draw(scale: float) -> tuple[float, float, float, float, torch.Tensor]:
-        s = strength * scale
-        return (float(np.exp(rng.normal(0, 0.15 * s))), float(rng.normal(0, 0.05 * s)),
-                float(np.exp(rng.normal(0, 0.15 * s))), float(np.clip(1 + rng.normal(0, 0.2 * s), 0, 2)),
-                torch.as_tensor(np.exp(rng.normal(0, 0.05 * s, size=3)), dtype=torch.float32).view(3, 1, 1))
-
-    gain, bias, gamma, sat, tint = draw(1.0)
+    key = [int(k) for k in key]
     out = dict(sample)
-    out["left"] = _adjust(sample["left"] * tint, gain, bias, gamma, sat)
-    out["right"] = _adjust(sample["right"] * tint, gain, bias, gamma, sat)
-    if asymmetric:
-        g2, b2, gm2, s2, t2 = draw(0.4)
-        out["right"] = _adjust(out["right"] * t2, g2, b2, gm2, s2)
+    out["left"] = photometric_jitter(torch.as_tensor(sample["left"], dtype=torch.float32),
+                                     np.random.default_rng([*key, 1]))
+    out["right"] = photometric_jitter(torch.as_tensor(sample["right"], dtype=torch.float32),
+                                      np.random.default_rng([*key, 2 if asymmetric else 1]))
     return out
-
-
-class TrainAugment:
-    """Random crop (+ optional shared / asymmetric colour changes) for training samples."""
-
-    def __init__(self, crop_size: tuple[int, int] | None, color: bool = True, asymmetric: bool = True,
-                 seed: int = 0) -> None:
-        self.crop_size = crop_size
-        self.color = color
-        self.asymmetric = asymmetric
-        self.seed = seed
-        self.calls = 0
-
-    def __call__(self, sample: Sample) -> Sample:
-        # a fresh stream per call, keyed by the sample's name too: DataLoader workers each hold a
-        # copy of this object (and its counter), and must not replay each other's augmentations
-        rng = np.random.default_rng([self.seed, zlib.crc32(str(sample.get("name", "")).encode()), self.calls])
-        self.calls += 1
-        if self.crop_size is not None:
-            sample = random_crop(sample, self.crop_size, rng)
-        if self.color:
-            sample = color_augment(sample, rng, asymmetric=self.asymmetric)
-        return sample

@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from ..config import ExperimentConfig
+from ..data.transforms import jitter_views, random_crop
 
 
 class EpochOrder:
@@ -70,31 +71,6 @@ class _FixedBatches(Sampler[list[tuple[int, int]]]):
         return len(self.batches)
 
 
-def _random_crop(sample: dict[str, Any], size: tuple[int, int], rng: np.random.Generator) -> dict[str, Any]:
-    h, w = sample["left"].shape[-2:]
-    ch, cw = size
-    if h < ch or w < cw:
-        raise ValueError(f"sample {sample.get('name', '?')!r} is {h}x{w}, smaller than data.crop_size "
-                         f"{ch}x{cw}")
-    y = int(rng.integers(0, h - ch + 1))
-    x = int(rng.integers(0, w - cw + 1))
-    out = dict(sample)
-    for key in ("left", "right", "disparity", "valid"):
-        out[key] = sample[key][..., y:y + ch, x:x + cw]
-    return out
-
-
-def _photometric(img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
-    # brightness, contrast, gamma and a per-channel gain: the jitter GwcNet-style recipes use
-    brightness = rng.uniform(0.8, 1.2)
-    contrast = rng.uniform(0.8, 1.2)
-    gamma = rng.uniform(0.8, 1.2)
-    gain = torch.from_numpy(rng.uniform(0.95, 1.05, size=(3, 1, 1)).astype(np.float32))
-    mean = img.mean()
-    out = ((img - mean) * contrast + mean) * brightness * gain
-    return out.clamp(0.0, 1.0) ** gamma
-
-
 class TrainView(Dataset):
     """Crops, augments and normalises samples of a stereo dataset, reproducibly per (epoch, index)."""
 
@@ -114,16 +90,14 @@ class TrainView(Dataset):
     def __getitem__(self, key: tuple[int, int] | int) -> dict[str, Any]:
         index, epoch = key if isinstance(key, tuple) else (key, 0)
         sample = self.dataset[index]
-        rng = np.random.default_rng([self.seed, epoch, index])
+        key = (self.seed, epoch, index)
         if self.crop:
-            sample = _random_crop(sample, self.crop_size, rng)  # type: ignore[arg-type]
+            sample = random_crop(sample, self.crop_size, np.random.default_rng(key), pad=False)  # type: ignore[arg-type]
+        shown = sample
+        if self.color_augment:
+            sample = jitter_views(sample, key, asymmetric=self.asymmetric)
         left = torch.as_tensor(sample["left"], dtype=torch.float32)
         right = torch.as_tensor(sample["right"], dtype=torch.float32)
-        if self.color_augment:
-            # separate streams per view; a symmetric jitter gives the right view the left's stream
-            left = _photometric(left, np.random.default_rng([self.seed, epoch, index, 1]))
-            right_stream = 2 if self.asymmetric else 1
-            right = _photometric(right, np.random.default_rng([self.seed, epoch, index, right_stream]))
         disparity = torch.as_tensor(sample["disparity"], dtype=torch.float32)
         valid = torch.as_tensor(sample["valid"], dtype=torch.bool)
         return {
@@ -131,7 +105,7 @@ class TrainView(Dataset):
             "right": (right - self.mean) / self.std,
             # invalid pixels become 0, which the loss and the metrics ignore
             "disparity": torch.where(valid, disparity, torch.zeros_like(disparity)),
-            "raw_left": torch.as_tensor(sample["left"], dtype=torch.float32),
+            "raw_left": torch.as_tensor(shown["left"], dtype=torch.float32),  # cropped, not jittered
             "name": str(sample.get("name", index)),
         }
 
