@@ -233,6 +233,16 @@ def test_bf16_autocast_trains_on_cpu_and_fp16_is_refused_without_cuda(tmp_path: 
             Trainer.new(tiny_config("train.amp=fp16"), tmp_path / "fp16")
 
 
+def test_bf16_is_refused_on_a_gpu_without_native_bf16(monkeypatch) -> None:
+    from stereomamba.engine.trainer import _check_amp
+
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: False)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Tesla V100-SXM2-16GB")
+    with pytest.raises(ValueError, match="V100-SXM2-16GB has no native bfloat16; use --set train.amp=fp16"):
+        _check_amp("bf16", torch.device("cuda"))
+    _check_amp("bf16", torch.device("cpu"))  # CPU autocast does bf16 itself
+
+
 def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path) -> None:
     import signal
     import time

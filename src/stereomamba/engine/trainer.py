@@ -92,6 +92,10 @@ def _check_amp(amp: str, device: torch.device) -> None:
         raise ValueError(f"train.amp must be 'none', 'bf16' or 'fp16', got {amp!r}")
     if amp == "fp16" and device.type != "cuda":
         raise ValueError("train.amp=fp16 needs CUDA; use bf16 on CPU")
+    if amp == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported(including_emulation=False):
+        # pre-Ampere GPUs emulate bf16 slowly: fp16 with the grad scaler is their mixed precision
+        raise ValueError(f"train.amp=bf16: {torch.cuda.get_device_name(device)} has no native bfloat16; "
+                         "use --set train.amp=fp16 (with a grad scaler) or none")
 
 
 def _check_choices(cfg: ExperimentConfig) -> None:
