@@ -47,6 +47,40 @@ def test_disparity_protocol_rows_summary_and_reports(tmp_path):
     assert "| **overall** | 3 | 3.6667 |" in md and "| b | 1 | 9.0000 |" in md
 
 
+def test_an_interrupted_evaluation_reports_the_frames_it_measured(tmp_path):
+    data = [_sample(f"a/{i}", np.full((4, 5), 10.0 + i)) for i in range(4)]
+    calls = []
+
+    def stopped_by_hand(left, right):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return np.full(left.shape[:2], 10.0, np.float32)
+
+    with pytest.warns(UserWarning, match="interrupted after 2 of 4 frames"):
+        rows, summary = evaluate(stopped_by_hand, data, EvalOptions("disparity"), progress=False)
+    assert [r["epe"] for r in rows] == [0.0, 1.0] and summary["overall"]["epe"] == 0.5
+    assert summary["completed"] is False and summary["frames_in_dataset"] == 4
+    md = write_reports(tmp_path, rows, summary)["markdown"].read_text()
+    assert "**Incomplete: interrupted after 2 of 4 frames.**" in md
+    _, full = evaluate(_constant(10.0), data, EvalOptions("disparity"), progress=False)
+    assert full["completed"] is True and "Incomplete" not in write_reports(tmp_path, *evaluate(
+        _constant(10.0), data, EvalOptions("disparity"), progress=False))["markdown"].read_text()
+
+
+def test_a_frame_that_fails_is_named_in_the_error():
+    data = [_sample("scene/ok", np.full((4, 5), 10.0)), _sample("scene/odd", np.full((4, 5), 10.0))]
+    data[1]["right"] = data[1]["right"][:, :, :4]  # another size: not a rectified pair
+
+    def checked(left, right):
+        if left.shape != right.shape:
+            raise ValueError("left and right differ in size")
+        return np.full(left.shape[:2], 10.0, np.float32)
+
+    with pytest.raises(ValueError, match=r"frame 'scene/odd': left and right differ in size"):
+        evaluate(checked, data, EvalOptions("disparity"), progress=False)
+
+
 def test_disparity_protocol_adds_depth_mae_when_calibrated():
     calib = {"fx": 100.0, "baseline": 2.0}
     rows, summary = evaluate(_constant(10.0), [_sample("x", np.full((2, 2), 20.0), calib=calib)],

@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         summary.update({"dataset": args.dataset, "dataset_description": getattr(dataset, "description", None),
                         "root": None if args.root is None else str(args.root),
                         "split": args.split, "model": model_name, "weights": weights,
-                        "device": str(predictor.device), "dtype": predictor.dtype_name, "scale": predictor.scale,
+                        "device": predictor.device_name, "dtype": predictor.dtype_name, "scale": predictor.scale,
                         "title": f"{label} on {args.dataset} ({args.protocol})"})
         # one model: reports straight in --out; several: one sub-folder each plus a comparison
         paths = write_reports(out if len(targets) == 1 else out / label, rows, summary)
@@ -64,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {paths['csv']}, {paths['json']}, {paths['markdown']}")
         summaries[label] = summary
         del predictor
+        if not summary["completed"]:  # interrupted by hand: the partial reports are written, stop here
+            return 130
     if len(targets) > 1:
         table = comparison_markdown(summaries)
         (out / "comparison.md").write_text(table)

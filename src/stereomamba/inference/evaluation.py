@@ -162,20 +162,17 @@ def evaluate(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], dataset:
     frame_eval = FrameEvaluator(opts)
     count = len(dataset) if opts.limit is None else min(len(dataset), opts.limit)
     rows: list[dict[str, Any]] = []
-    for index in tqdm(range(count), desc=f"evaluate ({opts.protocol})", unit="frame", disable=not progress):
-        sample = dataset[index]
-        name = str(sample.get("name", index))
-        start = time.perf_counter()
-        pred = predictor(_hwc(sample["left"]), _hwc(sample["right"]))
-        seconds = time.perf_counter() - start
-        result = frame_eval(sample, pred)
-        row: dict[str, Any] = {"name": name, "group": str(sample.get("group") or P.group_of(name)),
-                               "seconds": seconds}
-        if isinstance(result, str):
-            row["skipped"] = result
-        else:
-            row.update(result)
-        rows.append(row)
+    interrupted = False
+    try:
+        for index in tqdm(range(count), desc=f"evaluate ({opts.protocol})", unit="frame", disable=not progress):
+            rows.append(_evaluate_frame(predictor, frame_eval, dataset[index], index))
+    except KeyboardInterrupt:
+        # a long evaluation (SCARED's 5,909 frames) stopped by hand still reports what it measured
+        if not rows:
+            raise
+        interrupted = True
+        warnings.warn(f"interrupted after {len(rows)} of {count} frames: the reports cover those only",
+                      stacklevel=2)
     kept = [r for r in rows if "skipped" not in r]
     if not kept:
         raise RuntimeError(f"no frame could be evaluated under {opts.protocol!r} "
@@ -196,8 +193,30 @@ def evaluate(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], dataset:
         "groups_without_evaluated_frames": empty_groups,
         "lpips": frame_eval.lpips_status, "invalid_predictions": INVALID_PREDICTION_POLICY,
         "seconds_per_frame": float(np.mean([r["seconds"] for r in rows])),
+        "completed": not interrupted, "frames_in_dataset": count,
     })
     return rows, summary
+
+
+def _evaluate_frame(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], frame_eval: FrameEvaluator,
+                    sample: dict[str, Any], index: int) -> dict[str, Any]:
+    """One per-image row (metrics, or the reason the frame is skipped); a bad frame's error names it."""
+    name = str(sample.get("name", index))
+    start = time.perf_counter()
+    try:
+        pred = predictor(_hwc(sample["left"]), _hwc(sample["right"]))
+        seconds = time.perf_counter() - start
+        result = frame_eval(sample, pred)
+    except ValueError as e:
+        if name in str(e):
+            raise
+        raise ValueError(f"frame {name!r}: {e}") from e
+    row: dict[str, Any] = {"name": name, "group": str(sample.get("group") or P.group_of(name)), "seconds": seconds}
+    if isinstance(result, str):
+        row["skipped"] = result
+    else:
+        row.update(result)
+    return row
 
 
 def _fmt(value: Any) -> str:
@@ -232,8 +251,11 @@ def markdown_summary(summary: dict[str, Any]) -> str:
     metrics = list(summary["metrics"])
     title = summary.get("title") or f"protocol {summary['protocol']}"
     over = _MEAN_OVER[summary["overall_mean_over"]]
+    incomplete = "" if summary.get("completed", True) else (
+        f"**Incomplete: interrupted after {summary['frames_evaluated'] + summary['frames_skipped']} of "
+        f"{summary['frames_in_dataset']} frames.** ")
     lines = [f"### {title}", "",
-             f"Overall = {over}; {summary['frames_evaluated']} frame(s) evaluated, "
+             f"{incomplete}Overall = {over}; {summary['frames_evaluated']} frame(s) evaluated, "
              f"{summary['frames_skipped']} skipped. LPIPS: {summary['lpips']}. "
              f"Invalid predictions: {summary['invalid_predictions']}.", "",
              "| group | frames | " + " | ".join(metrics) + " |", "|---|---:|" + "---:|" * len(metrics)]
