@@ -39,3 +39,38 @@ def test_wrong_types_fail():
         apply_overrides(ExperimentConfig(), ["model.max_disp"])
     with pytest.raises(ConfigError, match="expected 3 values"):
         apply_overrides(ModelConfig(), {"mean": [0.1, 0.2]})
+
+
+def test_values_that_would_break_a_builder_are_refused():
+    for override, shown in (("model.num_groups=0", "num_groups=0"), ("model.d_state=0", "d_state=0"),
+                            ("model.std=[0.2, 0, 0.2]", "std=(0.2, 0.0, 0.2)"),
+                            ("model.drop_path_rate=1.5", "drop_path_rate=1.5")):
+        with pytest.raises(ConfigError, match=shown.replace("(", r"\(").replace(")", r"\)")):
+            apply_overrides(ExperimentConfig(), [override])
+    assert apply_overrides(ModelConfig(), {"depths": [2, 0]}).depths == (2, 0)  # an empty stage is legal
+    for text in ("optim.lr=.inf", "optim.lr=nan", "optim.lr=inf"):
+        with pytest.raises(ConfigError, match="finite number"):
+            apply_overrides(ExperimentConfig(), [text])
+
+
+def test_strings_yaml_turned_into_numbers_or_booleans():
+    # a folder named 2024 is a string field's value, not an error
+    assert apply_overrides(ExperimentConfig(), ["data.root=2024"]).data.root == "2024"
+    # YAML 1.1 reads `no` as false: say so instead of "expected a string, got False"
+    with pytest.raises(ConfigError, match="quote the value"):
+        apply_overrides(ExperimentConfig(), ["train.amp=no"])
+
+
+def test_a_section_with_every_line_commented_out_is_its_defaults(tmp_path):
+    (tmp_path / "c.yaml").write_text("model:\n  # max_disp: 96\noptim:\n  lr: 0.001\n")
+    cfg = load_yaml(tmp_path / "c.yaml")
+    assert cfg.model == ModelConfig() and cfg.optim.lr == 1e-3
+
+
+def test_a_yaml_error_names_the_file_once(tmp_path):
+    from stereomamba.engine.experiment import load_experiment
+
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError) as info:
+        load_experiment(tmp_path / "list.yaml")
+    assert str(info.value).count("list.yaml") == 1 and "expected a mapping" in str(info.value)

@@ -40,11 +40,22 @@ def test_create_model_default_pretrained_loads_the_bundled_tensors():
 
 
 def test_default_without_pretrained_is_a_fresh_model_of_the_same_shape():
-    fresh = sm.create_model("default")
+    with pytest.warns(UserWarning, match=r"randomly initialised weights; create_model\('default', pretrained=True\)"):
+        fresh = sm.create_model("default")
     trained = sm.create_model("default", pretrained=True)
     assert sum(p.numel() for p in fresh.parameters()) == sum(p.numel() for p in trained.parameters())
     differs = any(not torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), trained.state_dict().values()))
     assert differs
+
+
+def test_pretrained_takes_overrides_the_weights_do_not_depend_on():
+    model = sm.create_model("default", pretrained=True, max_disp=48, pad_mode="zeros")
+    assert model.config.max_disp == 48 and model.config.pad_mode == "zeros"
+    stored = load_file(str(WEIGHTS))
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in stored.items())
+    # a field that changes a tensor's shape is caught by the strict load, naming the tensor
+    with pytest.raises(Exception, match="shape mismatch"):
+        sm.create_model("default", pretrained=True, num_groups=16)
 
 
 def test_entries_without_bundled_weights_say_so():

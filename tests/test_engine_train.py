@@ -109,6 +109,14 @@ def test_init_weights_are_loaded_strictly(full_run: Path, tmp_path: Path) -> Non
         Trainer.new(tiny_config(f"train.init_weights={source}", "model.agg_channels=4"), tmp_path / "bad")
     with pytest.raises(FileNotFoundError, match="init_weights"):
         Trainer.new(tiny_config("train.init_weights=/nonexistent/weights"), tmp_path / "bad2")
+    # a run that fails while it is built leaves no half-made folder behind, so the fixed rerun can
+    # use the same --out (an empty folder given by the user stays, emptied again)
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "bad2").exists()
+    (tmp_path / "mine").mkdir()
+    with pytest.raises(FileNotFoundError):
+        Trainer.new(tiny_config("train.init_weights=/nonexistent/weights"), tmp_path / "mine")
+    assert (tmp_path / "mine").is_dir() and not any((tmp_path / "mine").iterdir())
+    Trainer.new(tiny_config(f"train.init_weights={source}"), tmp_path / "mine")
     # same tensors under other settings: loaded, and the replaced settings are named
     with pytest.warns(UserWarning, match=r"other model settings.*max_disp 64(\.0)? -> 48"):
         Trainer.new(tiny_config(f"train.init_weights={source}", "model.max_disp=48"), tmp_path / "ft2")

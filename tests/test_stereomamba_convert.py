@@ -162,3 +162,52 @@ def test_cli_convert_gwcnet_layouts(tmp_path, reference_io, layout):
     model = stereomamba.load_model(tmp_path / "out")
     assert model.config.architecture == layout
     assert len(model.state_dict()) == len(rows)
+
+
+class Meter:
+    """A class of the user's own, which the safe unpickler must not run."""
+
+
+def test_cli_convert_reads_research_checkpoints_and_refuses_unknown_classes(tmp_path, capsys, reference_io):
+    import argparse
+
+    import numpy as np
+
+    state = _zeros_state(reference_io, "A")
+    ckpt = tmp_path / "research.pth"
+    # what research code saves beside the weights: its argparse namespace and numpy scalars
+    torch.save({"model": state, "args": argparse.Namespace(lr=1e-3, maxdisp=192), "epoch": np.int64(39),
+                "best_epe": np.float64(0.71)}, ckpt)
+    assert main(["convert", "--from-official", str(ckpt), "--layout", "paper", "-o", str(tmp_path / "a")]) == 0
+    capsys.readouterr()
+    # a class the safe unpickler does not know is named, with the opt-in
+    ckpt2 = tmp_path / "custom.pth"
+    torch.save({"model": state, "meter": Meter()}, ckpt2)
+    assert main(["convert", "--from-official", str(ckpt2), "--layout", "paper", "-o", str(tmp_path / "b")]) == 1
+    err = capsys.readouterr().err
+    assert "Unsupported global" in err and "Meter" in err and "--trust-checkpoint" in err and "\x1b[" not in err
+    with pytest.warns(UserWarning, match="weights_only=False"):
+        assert main(["convert", "--from-official", str(ckpt2), "--layout", "paper", "-o", str(tmp_path / "b"),
+                     "--trust-checkpoint"]) == 0
+
+
+def test_cli_convert_refuses_a_non_empty_output_folder(tmp_path, capsys, reference_io):
+    ckpt = tmp_path / "a.pth"
+    torch.save(_zeros_state(reference_io, "A"), ckpt)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "state.pt").write_bytes(b"old")
+    assert main(["convert", "--from-official", str(ckpt), "--layout", "paper", "-o", str(out)]) == 1
+    assert "is not empty" in capsys.readouterr().err and not (out / "config.json").exists()
+    assert main(["convert", "--from-official", str(ckpt), "--layout", "paper", "-o", str(out), "--force"]) == 0
+
+
+def test_not_a_state_dict_says_what_it_found():
+    from stereomamba.models.convert import strip_prefixes, unwrap_checkpoint
+
+    with pytest.raises(CheckpointError, match=r"'epoch' \(int\)"):
+        unwrap_checkpoint({"a.weight": torch.ones(1), "epoch": 3})
+    with pytest.raises(CheckpointError, match="found a list"):
+        unwrap_checkpoint([torch.ones(1)])
+    # DataParallel around torch.compile (and the reverse) both come off
+    assert list(strip_prefixes({"module._orig_mod.x": 1, "_orig_mod.module.y": 2})) == ["x", "y"]

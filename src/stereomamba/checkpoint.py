@@ -28,8 +28,32 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, corrupt or does not match the model."""
 
 
+SHOWN_KEYS = 10  # per kind of mismatch: a wrong model would otherwise print hundreds of keys
+
+
+def _shared_prefix_hint(missing: list[str], unexpected: list[str]) -> str:
+    """If the unexpected keys are the missing ones under one extra prefix (``model.``, ``_orig_mod.``,
+    ``backbone.``...), say which: that is a wrapper to strip, not another architecture."""
+    if not missing or not unexpected:
+        return ""
+    first = unexpected[0]
+    for key in missing:
+        if first.endswith("." + key):
+            prefix = first[: len(first) - len(key)]
+            if all(k.startswith(prefix) for k in unexpected) and {k[len(prefix):] for k in unexpected} >= set(missing):
+                return f"  hint: the checkpoint's keys carry the extra prefix {prefix!r}; strip it"
+            break
+    return ""
+
+
+def _listed(items: list[str]) -> str:
+    shown = "; ".join(items[:SHOWN_KEYS])
+    return shown + (f"; ... and {len(items) - SHOWN_KEYS} more" if len(items) > SHOWN_KEYS else "")
+
+
 def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
-    """Raise :class:`CheckpointError` listing every missing, unexpected and mis-shaped key."""
+    """Raise :class:`CheckpointError` counting every missing, unexpected and mis-shaped key (the first
+    few of each named)."""
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
@@ -39,11 +63,12 @@ def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], source
         if tuple(own[k].shape) != tuple(state[k].shape)
     )
     if missing or unexpected or mismatched:
-        lines = [f"{source} does not match the model:"]
+        lines = [f"{source} does not match the model ({len(own)} tensors in the model, {len(state)} in the file):"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
             if items:
-                lines.append(f"  {title} ({len(items)}): " + "; ".join(items))
-        raise CheckpointError("\n".join(lines))
+                lines.append(f"  {title} ({len(items)}): " + _listed(items))
+        hint = _shared_prefix_hint(missing, unexpected)
+        raise CheckpointError("\n".join(lines + ([hint] if hint else [])))
 
 
 def load_state_dict_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
@@ -78,10 +103,16 @@ def save_model(model: nn.Module, directory: str | Path, extra: dict[str, Any] | 
     cfg = getattr(model, "config", None)
     if not isinstance(cfg, ModelConfig):
         raise CheckpointError("model has no ModelConfig in .config; build it with create_model()")
+    reserved = sorted(set(extra or {}) & {"format_version", "model", "written_by"})
+    if reserved:
+        raise CheckpointError(f"save_model: extra may not replace {', '.join(reserved)} (written by save_model)")
     directory = Path(directory)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     atomic_write_bytes(directory / WEIGHTS_NAME, save(tensors))
-    meta = {"format_version": FORMAT_VERSION, "model": to_dict(cfg), **(extra or {})}
+    from . import __version__
+
+    meta = {"format_version": FORMAT_VERSION, "model": to_dict(cfg),
+            "written_by": {"stereomamba": __version__, "torch": torch.__version__}, **(extra or {})}
     atomic_write_bytes(directory / CONFIG_NAME, (json.dumps(meta, indent=2) + "\n").encode())
     return directory
 
@@ -93,9 +124,20 @@ def read_config(directory: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
         raise CheckpointError(f"{directory}: no {CONFIG_NAME}; expected a directory written by "
                               "`stereomamba convert` or training (weights.safetensors + config.json)")
     try:
-        meta = json.loads(path.read_text())
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path}: not a JSON file ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("model"), dict):
+        raise CheckpointError(f"{path}: not a stereomamba config (expected a JSON object with a 'model' mapping)")
+    version = meta.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise CheckpointError(f"{path}: no integer format_version; not written by stereomamba's save_model")
+    if version > FORMAT_VERSION:
+        raise CheckpointError(f"{path}: format_version {version} is newer than this stereomamba reads "
+                              f"({FORMAT_VERSION}): upgrade stereomamba")
+    try:
         cfg = from_dict(ModelConfig, meta["model"])
-    except (json.JSONDecodeError, KeyError, ConfigError) as e:
+    except ConfigError as e:
         raise CheckpointError(f"{path}: not a valid stereomamba config ({e})") from None
     return cfg, meta
 
@@ -113,12 +155,20 @@ def read_weights(path: str | Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path}: corrupt or not a safetensors file ({e})") from None
 
 
-def load_model(directory: str | Path, map_location: str | torch.device = "cpu") -> nn.Module:
-    """Rebuild a model saved by :func:`save_model` and load its weights strictly."""
+def load_model(directory: str | Path, map_location: str | torch.device = "cpu",
+               overrides: Mapping[str, Any] | None = None) -> nn.Module:
+    """Rebuild a model saved by :func:`save_model` and load its weights strictly.
+
+    ``overrides`` change config fields the weights do not depend on (``max_disp``, ``pad_mode``);
+    one that changes a tensor's shape fails the strict load, naming it.
+    """
+    from .config import apply_overrides
     from .registry import build_from_config
 
     directory = Path(directory)
     cfg, _ = read_config(directory)
+    if overrides:
+        cfg = apply_overrides(cfg, dict(overrides))
     model = build_from_config(cfg)
     state = read_weights(directory / WEIGHTS_NAME)
     load_state_dict_strict(model, state, source=str(directory / WEIGHTS_NAME))

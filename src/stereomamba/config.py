@@ -8,6 +8,7 @@ naming it (the authors' code silently ignored most of its config; ours never doe
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -94,6 +95,22 @@ class ModelConfig:
     sgbm_fill: str = "none"
     # match the 3-channel colour images (as OpenCV's samples do) instead of their grayscale
     sgbm_color: bool = False
+
+    def __post_init__(self) -> None:
+        # values that would otherwise fail deep inside a builder (ZeroDivisionError, empty layers)
+        positive = ("max_disp", "patch_size", "d_state", "fusion_channels", "cross_d_model", "cross_d_state",
+                    "cross_headdim", "cross_expand", "cross_d_conv", "cross_chunk_size", "num_groups",
+                    "agg_channels", "sgbm_block_size")
+        bad = [f"{name}={getattr(self, name)}" for name in positive if getattr(self, name) < 1]
+        bad += [f"std={tuple(self.std)}"] if any(v <= 0 for v in self.std) else []
+        bad += [f"dims={tuple(self.dims)}"] if any(v < 1 for v in self.dims) else []
+        bad += [f"depths={tuple(self.depths)}"] if any(v < 0 for v in self.depths) else []
+        bad += [f"{name}={getattr(self, name)}" for name in ("ssm_ratio", "mlp_ratio") if getattr(self, name) <= 0]
+        if not 0 <= self.drop_path_rate < 1:
+            bad.append(f"drop_path_rate={self.drop_path_rate}")
+        if bad:
+            raise ConfigError(f"model config: {', '.join(bad)} out of range (sizes >= 1, depths >= 0, "
+                              "std > 0, ratios > 0, 0 <= drop_path_rate < 1)")
 
 
 @dataclass
@@ -203,6 +220,8 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
     """Check/convert ``value`` to the field's annotated type, failing with the key's path."""
     origin = typing.get_origin(annotation)
     if dataclasses.is_dataclass(annotation):
+        if value is None:  # a section whose every line is commented out: its defaults
+            value = {}
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
         return from_dict(annotation, value, prefix=where + ".")
@@ -239,13 +258,22 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
         if isinstance(value, str):
             # YAML 1.1 reads "1e-3" (no dot) as a string; accept any float literal
             try:
-                return float(value)
+                number = float(value)
             except ValueError:
                 raise ConfigError(f"{where}: expected a number, got {value!r}") from None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+        else:
+            number = float(value)
+        if not math.isfinite(number):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return number
     if annotation is str:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a string, got {value!r} (YAML reads yes/no/on/off/true/false "
+                              "as booleans: quote the value)")
+        if isinstance(value, (int, float)):  # `--set data.root=2024`: YAML made a number of a name
+            return str(value)
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value

@@ -8,6 +8,7 @@ Models register themselves from :mod:`stereomamba.models` at import time.
 from __future__ import annotations
 
 import fnmatch
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,21 +90,25 @@ def build_from_config(cfg: ModelConfig) -> nn.Module:
 def create_model(name: str, pretrained: bool = False, **overrides: Any) -> nn.Module:
     """Build model ``name``; keyword ``overrides`` change fields of its :class:`ModelConfig`.
 
-    ``pretrained=True`` loads the weights bundled with the package (only entries that have them).
+    ``pretrained=True`` loads the weights bundled with the package (only entries that have them);
+    ``overrides`` may then change what the weights do not depend on (``max_disp``, ``pad_mode``),
+    and one that changes a tensor's shape fails the strict load, naming it.
     """
     entry = get_entry(name)
     if pretrained:
         if entry.pretrained_dir is None:
             raise ValueError(f"model {name!r} has no bundled weights; models with weights: "
                              + ", ".join(n for n, e in sorted(_REGISTRY.items()) if e.pretrained_dir))
-        if overrides:
-            raise ValueError("overrides cannot be combined with pretrained=True: the weights fix the config")
         from .checkpoint import WEIGHTS_NAME, load_model
 
         if not (entry.pretrained_dir / WEIGHTS_NAME).is_file():
             raise FileNotFoundError(f"the bundled weights of {name!r} are missing from {entry.pretrained_dir} "
                                     "(an incomplete install: reinstall stereomamba)")
-        return load_model(entry.pretrained_dir)
+        return load_model(entry.pretrained_dir, overrides=overrides)
+    if entry.pretrained_dir is not None:
+        # timm's convention (weights only on request), but this name is known for its weights
+        warnings.warn(f"create_model({name!r}) builds randomly initialised weights; "
+                      f"create_model({name!r}, pretrained=True) loads the bundled ones", stacklevel=2)
     cfg = model_config(name, **overrides)
     model = entry.builder(cfg)
     model.config = cfg  # type: ignore[assignment]

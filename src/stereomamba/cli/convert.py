@@ -10,6 +10,7 @@ deliberately dropped; anything else is an error naming every offending key.
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 LAYOUT_HELP = ("paper (authors' 2025 code), release (their 2026 code; earlier 2026 names accepted too), "
@@ -23,12 +24,37 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="official checkpoint: .pth/.pt/.tar (torch) or .safetensors")
     parser.add_argument("--layout", required=True, choices=sorted(LAYOUTS), help=LAYOUT_HELP)
     parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output directory (our format)")
+    parser.add_argument("--trust-checkpoint", action="store_true",
+                        help="unpickle a .pth with weights_only=False (runs code inside the file: trusted files only)")
+    parser.add_argument("--force", action="store_true", help="write into a non-empty -o directory")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="model config override, e.g. drop_path_rate=0.0 (repeatable; 'model.' prefix optional)")
 
 
-def read_official(path: Path) -> dict:
-    """The tensors of an official checkpoint file (torch pickle read with weights_only, or safetensors)."""
+def _safe_globals() -> list:  # type: ignore[type-arg]
+    """Harmless classes research checkpoints carry beside the tensors (training args, numpy scalars)."""
+    import argparse as _argparse
+
+    import numpy as np
+
+    allowed: list = [_argparse.Namespace, np.dtype, np.ndarray]  # type: ignore[type-arg]
+    allowed += [type(np.dtype(t)) for t in ("float64", "float32", "int64", "int32", "bool")]
+    try:  # numpy >= 1.25 / 2.x moved the pickled scalar constructor
+        from numpy._core.multiarray import scalar as np_scalar
+    except ImportError:  # pragma: no cover - older numpy
+        from numpy.core.multiarray import scalar as np_scalar  # type: ignore[no-redef]
+    allowed.append(np_scalar)
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # pragma: no cover - older numpy
+        from numpy.core.multiarray import _reconstruct  # type: ignore[no-redef]
+    allowed.append(_reconstruct)
+    return allowed
+
+
+def read_official(path: Path, trust: bool = False) -> dict:
+    """The contents of an official checkpoint file: a torch pickle read with ``weights_only``
+    (plus a few harmless classes) unless ``trust``, or a safetensors file."""
     import torch
 
     if not path.is_file():
@@ -41,11 +67,27 @@ def read_official(path: Path) -> dict:
             return load_file(str(path))
         except (SafetensorError, OSError, ValueError) as e:
             raise ValueError(f"{path}: not a readable safetensors file ({e})") from None
+    if trust:
+        import warnings
+
+        warnings.warn(f"{path}: unpickled with weights_only=False (--trust-checkpoint): this runs any code the "
+                      "file holds; do it only for files from a source you trust", stacklevel=2)
+        try:
+            return torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:  # pickle errors come in many types
+            raise ValueError(f"{path}: cannot be read as a torch checkpoint ({type(e).__name__}: {e})") from None
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals(_safe_globals()):
+            return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle errors come in many types; all mean "cannot read this file"
+        # torch's message explains at length (with terminal colour codes); the line naming the
+        # class that blocked the safe unpickler is what the user needs
+        text = re.sub(r"\x1b\[[0-9;]*m", "", str(e))
+        blocked = next((line.strip() for line in text.splitlines() if "Unsupported global" in line), None)
+        detail = blocked or (text.splitlines()[0] if text else "")
         raise ValueError(f"{path}: cannot be read as a torch checkpoint with weights_only=True "
-                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+                         f"({type(e).__name__}: {detail}). If the file comes from a source you trust, "
+                         "--trust-checkpoint reads it with weights_only=False") from None
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -58,13 +100,13 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
-def convert(checkpoint: Path, layout: str, overrides: dict):  # type: ignore[no-untyped-def]
+def convert(checkpoint: Path, layout: str, overrides: dict, trust: bool = False):  # type: ignore[no-untyped-def]
     """(our model with the weights loaded, registry name, dropped official keys)."""
     from stereomamba.checkpoint import load_state_dict_strict
     from stereomamba.models.convert import _converter, strip_prefixes, unwrap_checkpoint
     from stereomamba.registry import create_model
 
-    state = strip_prefixes(unwrap_checkpoint(read_official(checkpoint)))
+    state = strip_prefixes(unwrap_checkpoint(read_official(checkpoint, trust)))
     name, ours, dropped, *implied = _converter(layout)(state)
     model = create_model(name, **{**(implied[0] if implied else {}), **overrides})
     load_state_dict_strict(model, ours, source=f"{checkpoint} converted as '{layout}'")
@@ -75,7 +117,11 @@ def run(args: argparse.Namespace) -> int:
     from stereomamba.checkpoint import save_model
 
     checkpoint = Path(args.checkpoint)
-    model, name, dropped = convert(checkpoint, args.layout, parse_overrides(args.overrides))
+    out_dir = Path(args.out)
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not args.force:
+        raise FileExistsError(f"-o {out_dir} is not empty: its files would be mixed with the converted model's "
+                              "(choose an empty directory, or --force)")
+    model, name, dropped = convert(checkpoint, args.layout, parse_overrides(args.overrides), args.trust_checkpoint)
     n_params = sum(p.numel() for p in model.parameters())
     out = save_model(model, args.out, extra={
         "registry_name": name, "converted_from": {"file": checkpoint.name, "layout": args.layout},

@@ -87,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130
-    except (ValueError, KeyError, FileNotFoundError, RuntimeError) as e:
+    except (ValueError, KeyError, OSError, RuntimeError) as e:  # OSError: missing, existing, unwritable files
         # user-facing errors: one clear line, no traceback (set STEREOMAMBA_DEBUG=1 for one)
         import os
 

@@ -64,6 +64,8 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
     try:
         return resolve_experiment(read_yaml_mapping(path), overrides)
     except ConfigError as e:
+        if str(e).startswith(str(path)):  # read_yaml_mapping names the file already
+            raise
         raise ConfigError(f"{path}: {e}") from None
 
 

@@ -141,12 +141,31 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.checkpoints = self.run_dir / "checkpoints"
         self.ctx = dist_utils.setup(cfg.train.device)
+        existed = self.run_dir.exists()
+        prepared = False
         try:
             self._prepare_run_dir(resume_from)
+            prepared = True
             self._build(resume_from)
         except BaseException:
+            if prepared and resume_from is None and self.ctx.is_main:
+                # the folder was empty or absent: leave it so, or the corrected rerun meets
+                # "already exists" with nothing to resume
+                self._clear_run_dir(remove_folder=not existed)
             dist_utils.teardown(self.ctx)
             raise
+
+    def _clear_run_dir(self, remove_folder: bool) -> None:
+        import shutil
+
+        if remove_folder:
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+            return
+        for child in self.run_dir.iterdir():
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child, ignore_errors=True)
+            else:
+                child.unlink(missing_ok=True)
 
     # -- construction -------------------------------------------------------------------------------------
 

@@ -26,14 +26,17 @@ LAYOUTS: dict[str, str] = {
 }
 
 
-def strip_prefixes(state: Mapping[str, torch.Tensor], prefixes: tuple[str, ...] = ("module.",)) -> dict[str, torch.Tensor]:
-    """Remove DataParallel / wrapper prefixes (``module.``) from every key that has one."""
+def strip_prefixes(state: Mapping[str, torch.Tensor],
+                   prefixes: tuple[str, ...] = ("module.", "_orig_mod.")) -> dict[str, torch.Tensor]:
+    """Remove DataParallel (``module.``) and torch.compile (``_orig_mod.``) prefixes, in any nesting."""
     out = {}
     for k, v in state.items():
-        for p in prefixes:
-            if k.startswith(p):
-                k = k[len(p):]
-                break
+        stripped = True
+        while stripped:
+            stripped = False
+            for p in prefixes:
+                if k.startswith(p):
+                    k, stripped = k[len(p):], True
         out[k] = v
     return out
 
@@ -47,8 +50,15 @@ def unwrap_checkpoint(obj: object) -> dict[str, torch.Tensor]:
                 return dict(inner)
         if obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
             return dict(obj)  # type: ignore[arg-type]
-    raise CheckpointError("not a state dict: expected a mapping of tensor names to tensors "
-                          "(optionally under 'model' or 'state_dict')")
+        keys = list(obj)
+        tensors = [k for k in keys if isinstance(obj[k], torch.Tensor)]
+        others = [f"{k!r} ({type(obj[k]).__name__})" for k in keys if not isinstance(obj[k], torch.Tensor)]
+        found = (f"top-level keys {', '.join(map(repr, keys[:8]))}{' ...' if len(keys) > 8 else ''}; "
+                 f"{len(tensors)} tensor(s), non-tensor entries: {', '.join(others[:5]) or 'none'}") if keys else "an empty mapping"
+        raise CheckpointError("not a state dict: expected a mapping of tensor names to tensors (optionally under "
+                              f"'model', 'state_dict', 'model_state_dict' or 'net'); found {found}")
+    raise CheckpointError(f"not a state dict: expected a mapping of tensor names to tensors, found a "
+                          f"{type(obj).__name__}")
 
 
 def strict_map(

@@ -1,0 +1,71 @@
+"""Our checkpoint format: strict loading with readable reports, version checks, malformed files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import stereomamba as sm
+from stereomamba.checkpoint import (
+    FORMAT_VERSION,
+    CheckpointError,
+    check_state_dict,
+    load_model,
+    read_config,
+    save_model,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return sm.create_model("stereomamba-tiny")
+
+
+def test_save_records_versions_and_round_trips(tmp_path, tiny):
+    save_model(tiny, tmp_path / "m", extra={"note": "x"})
+    meta = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert meta["format_version"] == FORMAT_VERSION and meta["note"] == "x"
+    assert meta["written_by"] == {"stereomamba": sm.__version__, "torch": torch.__version__}
+    loaded = load_model(tmp_path / "m")
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), tiny.state_dict().values()))
+    with pytest.raises(CheckpointError, match="may not replace format_version, model"):
+        save_model(tiny, tmp_path / "n", extra={"model": "oops", "format_version": 7})
+
+
+def test_a_wrong_model_is_summarised_not_dumped(tiny):
+    other = sm.create_model("gwcnet-gc").state_dict()
+    with pytest.raises(CheckpointError) as info:
+        check_state_dict(tiny, other, "g.pth")
+    text = str(info.value)
+    n_own = len(tiny.state_dict())
+    assert f"missing ({n_own}): " in text and f"... and {n_own - 10} more" in text
+    assert len(text) < 3000  # the counts and the first keys, not every one
+
+
+def test_a_wrapper_prefix_is_pointed_out(tiny):
+    state = {"model." + k: v for k, v in tiny.state_dict().items()}
+    with pytest.raises(CheckpointError, match="extra prefix 'model.'; strip it"):
+        check_state_dict(tiny, state, "lightning.ckpt")
+
+
+@pytest.mark.parametrize("content,message", [
+    ("[1, 2]", "expected a JSON object with a 'model' mapping"),
+    ('{"model": {"max_disp": 96}}', "no integer format_version"),
+    ('{"format_version": 99, "model": {}}', "format_version 99 is newer"),
+    ('{"format_version": 1, "model": {"max_disp": "x"}}', "model.max_disp|max_disp"),
+    ("{not json", "not a JSON file"),
+])
+def test_malformed_config_json_names_the_file(tmp_path, content, message):
+    (tmp_path / "config.json").write_text(content)
+    with pytest.raises(CheckpointError, match=message) as info:
+        read_config(tmp_path)
+    assert "config.json" in str(info.value)
+
+
+def test_non_utf8_config_json(tmp_path):
+    (tmp_path / "config.json").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(CheckpointError, match="config.json: not a JSON file"):
+        read_config(tmp_path)
