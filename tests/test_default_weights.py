@@ -108,3 +108,9 @@ def test_inference_with_an_untrained_entry_warns_and_bundled_or_weightless_ones_
         warnings.simplefilter("error")
         load_model_for_inference("default")
         load_model_for_inference("sgbm")
+
+
+def test_demo_runs_the_classical_baseline_too(tmp_path, capsys):
+    # SGBM needs images wider than its disparity range, the warm-up crop included
+    assert main(["demo", "--model", "sgbm", "--out", str(tmp_path / "sgbm")]) == 0
+    assert "Bad3" in capsys.readouterr().out and (tmp_path / "sgbm" / "demo_disp.pfm").is_file()

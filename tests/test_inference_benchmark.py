@@ -78,3 +78,35 @@ def test_tf32_switch_sets_and_reports_both_flags(no_tf32):
     assert tf32_state(torch.device("cuda")) == "matmul off, cuDNN conv off"
     with pytest.raises(ValueError, match="--tf32"):
         set_tf32("maybe")
+
+
+def test_a_failing_target_keeps_the_others_figures(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    # sgbm with a 64 px range cannot match 48 px wide images; the 128 px wide size still runs,
+    # and a weights folder that does not exist is reported, not fatal
+    rc = main(["benchmark", "--model", "sgbm", "--weights", str(tmp_path / "missing"), "--size", "32x48",
+               "--size", "32x128", "--runs", "2", "--warmup", "0", "--device", "cpu", "--max-disp", "64",
+               "--json", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 1
+    rows = json.loads(out.read_text())
+    measured = [r for r in rows if "error" not in r]
+    failed = [(r["model"], r["height"], r["width"]) for r in rows if "error" in r]
+    assert [(r["model"], r["width"]) for r in measured] == [("sgbm", 128)]
+    assert failed == [("sgbm", 32, 48), ("missing", 32, 48), ("missing", 32, 128)]
+    assert "| sgbm |" in text and "Not measured: sgbm 32x48" in text
+
+
+def test_memory_baseline_does_not_depend_on_what_ran_before():
+    """The allocator keeps freed blocks for reuse: without handing them back first, a second,
+    identical model reads as using almost nothing (measured: 64 MiB, then 0)."""
+    from stereomamba.inference.benchmark import _RssPeak
+
+    def peak_mib():
+        with _RssPeak() as rss:
+            blocks = [torch.ones(2**20) for _ in range(16)]  # 16 x 4 MiB, like a model's activations
+            del blocks
+        return (rss.peak - rss.base) / 2**20
+
+    figures = [peak_mib() for _ in range(3)]
+    assert all(60 < f < 80 for f in figures), figures

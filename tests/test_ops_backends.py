@@ -26,6 +26,7 @@ def test_missing_compiler_falls_back_to_torch(no_compiler, monkeypatch):
     with pytest.warns(RuntimeWarning, match="C\\+\\+ kernel unavailable"):
         ok, reason = cpp_kernel.status()
     assert not ok and "using pure PyTorch" in reason and "\n" not in reason
+    assert "no C++ compiler" in reason and "no-such-c++" in reason  # the cause, not ninja's last words
     assert backends.choose(torch.device("cpu")) == "torch"
     u = torch.randn(1, 2, 5)
     out = ops.selective_scan(u, torch.rand(1, 2, 5), -torch.ones(2, 3), torch.randn(1, 3, 5), torch.randn(1, 3, 5))
@@ -33,6 +34,32 @@ def test_missing_compiler_falls_back_to_torch(no_compiler, monkeypatch):
     monkeypatch.setenv(backends.ENV_VAR, "cpp")
     with pytest.raises(RuntimeError, match="cpp cannot run here"):
         backends.choose(torch.device("cpu"))
+
+
+def test_a_build_killed_earlier_does_not_hang_the_next_process(tmp_path):
+    """torch leaves ``lock`` in the build folder when a build is killed; every later process would
+    wait on it forever. Ours removes it once it holds the build flock (a copy of the cached build
+    stands in for a finished compile, so nothing is compiled here)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    ok, _ = cpp_kernel.status()
+    if not ok:
+        pytest.skip("the C++ kernel is not built on this machine")
+    name = cpp_kernel._extension_name()
+    built = cpp_kernel._build_directory(name)
+    shutil.copytree(built, tmp_path / name)  # copy2 keeps the times: ninja sees it up to date
+    (tmp_path / name / "lock").write_text("")
+    env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(tmp_path)}
+    env.pop(backends.ENV_VAR, None)
+    env.pop("STEREOMAMBA_NO_CPP", None)
+    done = subprocess.run([sys.executable, "-c", "from stereomamba.ops import cpp_kernel; print(cpp_kernel.status())"],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "C++ kernel built" in done.stdout and "left by an interrupted build" in done.stderr
+    assert not (tmp_path / name / "lock").exists()
 
 
 def test_device_rules(monkeypatch):

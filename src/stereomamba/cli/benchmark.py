@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from stereomamba.inference.benchmark import markdown_table, parse_size, set_tf32, time_model
-    from stereomamba.inference.predictor import load_model_for_inference, resolve_device, resolve_dtype
+    from stereomamba.inference.predictor import resolve_device, resolve_dtype
 
     sizes = [parse_size(s) for s in (args.size or ["256x512"])]
     device, dtype = resolve_device(args.device), resolve_dtype(args.dtype)
@@ -40,6 +40,9 @@ def run(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
+        import cv2
+
+        cv2.setNumThreads(args.threads)  # SGBM runs on OpenCV's pool: compare on equal terms
     if not (args.model or args.weights or args.onnx):
         raise ValueError("name at least one --model, --weights or --onnx to benchmark")
     targets = [(name, dict(model_name=name)) for name in args.model]
@@ -48,29 +51,52 @@ def run(args: argparse.Namespace) -> int:
     results = []
     if args.onnx and dtype != torch.float32:
         raise ValueError(f"--dtype {args.dtype} cannot change an exported graph's precision (fixed at export)")
+    failed: list[dict[str, object]] = []
     for label, source in targets:
-        run_device = device
-        if "onnx" in source:
-            from stereomamba.export import OnnxStereoModel, providers_for
-
-            model = OnnxStereoModel(source["onnx"], providers=providers_for(args.device))
-            label = f"{Path(source['onnx']).name} (onnxruntime {model.providers[0]})"
-            run_device = torch.device("cpu")  # the graph takes CPU arrays whichever provider runs it
-        else:
-            model = load_model_for_inference(max_disp=args.max_disp, **source)
+        try:
+            label, model, run_device = _load_target(label, source, args, device)
+        except (ValueError, RuntimeError, OSError) as e:  # one bad target must not cost the others' figures
+            print(f"{label}: not measured ({e})", flush=True)
+            failed += [{"model": label, "height": h, "width": w, "error": str(e)} for h, w in sizes]
+            continue
         for size in sizes:
             if getattr(model, "fixed_input_size", size) != size:
                 print(f"{label}: skipped at {size[0]}x{size[1]} (exported at "
                       f"{model.fixed_input_size[0]}x{model.fixed_input_size[1]})", flush=True)
                 continue
-            result = time_model(model, label, size, run_device, dtype, args.dtype, runs=args.runs, warmup=args.warmup)
+            try:
+                result = time_model(model, label, size, run_device, dtype, args.dtype, runs=args.runs,
+                                    warmup=args.warmup)
+            except (ValueError, RuntimeError) as e:  # e.g. SGBM on images narrower than its range, out of memory
+                print(f"{label} {size[0]}x{size[1]}: not measured ({e})", flush=True)
+                failed.append({"model": label, "height": size[0], "width": size[1], "error": str(e)})
+                continue
             results.append(result)
             print(f"{label} {size[0]}x{size[1]}: median {result.median_ms:.1f} ms, {result.fps:.3g} FPS, "
                   f"peak {result.peak_memory_mb:.0f} MB", flush=True)
         del model
     print()
     print(markdown_table(results), end="")
+    if failed:
+        print("\nNot measured: " + "; ".join(f"{f['model']} {f['height']}x{f['width']} ({f['error']})"
+                                            for f in failed))
     if args.json:
+        # one entry per (model, size): the figures, or {"model", "height", "width", "error"}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
-    return 0
+        Path(args.json).write_text(json.dumps([r.as_dict() for r in results] + failed, indent=2) + "\n")
+    return 1 if failed else 0
+
+
+def _load_target(label: str, source: dict, args: argparse.Namespace, device):  # type: ignore[no-untyped-def]
+    """(label, model, device to feed) for one --model / --weights / --onnx."""
+    import torch
+
+    from stereomamba.inference.predictor import load_model_for_inference
+
+    if "onnx" not in source:
+        return label, load_model_for_inference(max_disp=args.max_disp, **source), device
+    from stereomamba.export import OnnxStereoModel, providers_for
+
+    model = OnnxStereoModel(source["onnx"], providers=providers_for(args.device))
+    label = f"{Path(source['onnx']).name} (onnxruntime {model.providers[0]})"
+    return label, model, torch.device("cpu")  # the graph takes CPU arrays whichever provider runs it

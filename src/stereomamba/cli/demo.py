@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -51,7 +52,10 @@ def run(args: argparse.Namespace) -> int:
     # keep the pair's disparities inside what the model covers
     pair = make_pair(height, width, seed=args.seed, max_disp=0.75 * max_disp)
     predictor = Predictor(model, device=args.device)
-    predictor(pair.left[:64, :128], pair.right[:64, :128])  # warm-up (first call builds kernels)
+    # warm-up (the first call builds kernels) on a crop still wider than the disparity range,
+    # which SGBM requires
+    warm_w = min(width, max(128, 32 * math.ceil((max_disp + 1) / 32)))
+    predictor(pair.left[:64, :warm_w], pair.right[:64, :warm_w])
     t0 = time.perf_counter()
     disp = predictor(pair.left, pair.right)
     t_pred = time.perf_counter() - t0

@@ -3,8 +3,10 @@
 Protocol: random normalised inputs already on the device (I/O not included), ``warmup`` untimed
 runs, then ``runs`` timed runs, each closed by a device synchronisation; we report the median,
 the spread (min, max, inter-quartile range) and FPS = 1 / median. Peak memory is
-``torch.cuda.max_memory_allocated`` on GPU, and on CPU the peak resident-set size sampled during
-the runs minus the resident size before them (so it excludes the weights already loaded).
+``torch.cuda.max_memory_allocated`` on GPU, and on CPU the peak resident-set size during the
+timed runs minus the resident size before them, read after the warm-up and after freed memory
+has been handed back to the OS: the working memory of a forward, excluding the weights and
+one-time buffers, and independent of what ran before.
 """
 
 from __future__ import annotations
@@ -95,10 +97,46 @@ def _rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+def _release_free_memory() -> None:
+    """Hand memory freed by earlier models back to the OS, so the next model's resident-size
+    baseline is not padded by what the allocator kept (a later model would look smaller)."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: nothing to trim with
+        pass
+
+
+def _reset_high_water_mark() -> bool:
+    """Reset the kernel's peak-RSS counter (VmHWM) of this process; False where not allowed."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _high_water_mark_bytes() -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            line = next((x for x in f if x.startswith("VmHWM:")), None)
+    except OSError:
+        return None
+    return None if line is None else int(line.split()[1]) * 1024
+
+
 class _RssPeak:
-    """Samples this process's resident memory in a thread (every 2 ms) to catch the peak."""
+    """Peak resident memory during the runs: the kernel's high-water mark where it can be reset
+    (it sees peaks of any length), else a thread sampling every 2 ms; both after freed memory has
+    been returned, so the figure does not depend on what ran before."""
 
     def __init__(self) -> None:
+        _release_free_memory()
+        self.exact = _reset_high_water_mark()
         self.base = _rss_bytes()
         self.peak = self.base
         self._stop = threading.Event()
@@ -117,6 +155,9 @@ class _RssPeak:
         self._stop.set()
         self._thread.join()
         self.peak = max(self.peak, _rss_bytes())
+        mark = _high_water_mark_bytes() if self.exact else None
+        if mark is not None:
+            self.peak = max(self.peak, mark)
 
 
 # data-and-protocols.md's speed protocol: at least this many warm-up and timed runs
@@ -145,20 +186,27 @@ def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch
         torch.cuda.reset_peak_memory_stats(device)
         before = torch.cuda.memory_allocated(device)
     bar = tqdm(total=warmup + runs, desc=f"{name} {h}x{w}", unit="run", disable=not progress, leave=False)
-    with _RssPeak() as rss, torch.inference_mode(), autocast:
-        for i in range(warmup + runs):
-            _sync(device)
-            start = time.perf_counter()
+    with torch.inference_mode(), autocast:
+        for _ in range(warmup):
             model(left, right)
-            _sync(device)
-            if i >= warmup:
-                times.append(time.perf_counter() - start)
             bar.update(1)
+        _sync(device)
+        # CPU memory counts from here: one-time buffers of the warm-up are in the baseline, the
+        # blocks it freed are handed back first (see _RssPeak)
+        with _RssPeak() as rss:
+            for _ in range(runs):
+                _sync(device)
+                start = time.perf_counter()
+                model(left, right)
+                _sync(device)
+                times.append(time.perf_counter() - start)
+                bar.update(1)
     bar.close()
     if device.type == "cuda":
         peak, kind = torch.cuda.max_memory_allocated(device) - before, "cuda max allocated"
     else:
-        peak, kind = rss.peak - rss.base, "RSS peak - RSS before"
+        peak = rss.peak - rss.base
+        kind = "RSS peak (VmHWM) - RSS before" if rss.exact else "RSS peak (sampled) - RSS before"
     ms = np.array(times) * 1000.0
     q1, q3 = np.percentile(ms, [25, 75])
     return BenchResult(

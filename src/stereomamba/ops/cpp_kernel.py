@@ -10,10 +10,13 @@ the build fails, :func:`status` says why in one line, and the pure-PyTorch backe
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
 import platform
+import shutil
+import sys
 import warnings
 from pathlib import Path
 from types import ModuleType
@@ -27,25 +30,88 @@ _SOURCES = [Path(__file__).with_name("csrc") / name
 _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 
 
+def _extension_name() -> str:
+    source = "".join(path.read_text() for path in _SOURCES)
+    # the name changes with the source and flags, so an edited kernel is never served stale
+    tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + torch.__version__).encode())
+    return f"stereomamba_scan_{tag.hexdigest()[:10]}"
+
+
+def _build_directory(name: str) -> Path:
+    try:  # torch's own rule (extensions root, python / accelerator sub-folder), private but stable
+        from torch.utils.cpp_extension import _get_build_directory
+
+        return Path(_get_build_directory(name, verbose=False))
+    except ImportError:  # pragma: no cover - a torch that renamed it
+        from torch.utils.cpp_extension import get_default_build_root
+
+        return Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / name
+
+
+@contextlib.contextmanager
+def _exclusive_build(build_dir: Path):  # type: ignore[no-untyped-def]
+    """Hold an flock while building. torch's own ``lock`` file outlives a killed build and then
+    makes every later process wait forever; an flock dies with its process, so a ``lock`` file
+    found while we hold the flock was left by a build that is no longer running."""
+    import fcntl
+
+    build_dir.mkdir(parents=True, exist_ok=True)
+    with open(build_dir.parent / f".{build_dir.name}.flock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            sys.stderr.write("stereomamba: waiting for another process that is compiling the C++ kernels...\n")
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        stale = build_dir / "lock"
+        if stale.exists():
+            warnings.warn(f"removing {stale}, left by an interrupted build of the C++ kernels", RuntimeWarning,
+                          stacklevel=4)
+            stale.unlink(missing_ok=True)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _failure_reason(exc: Exception) -> str:
+    """The line of a build failure that says why (a compiler error, a missing tool), not ninja's
+    closing "build stopped"."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    for needle in ("not found", "error:", "Error:", "No such file"):
+        hit = next((line for line in lines if needle in line), None)
+        if hit:
+            return hit
+    return lines[-1] if lines else ""
+
+
 @functools.lru_cache(maxsize=1)
 def _build() -> tuple[ModuleType | None, str]:
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        message = (f"C++ kernel unavailable (no C++ compiler: {compiler!r} is not on PATH; set CXX or install "
+                   "g++); using pure PyTorch on CPU")
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+        return None, message
     try:
         from torch.utils.cpp_extension import load
 
-        source = "".join(path.read_text() for path in _SOURCES)
-        # the name changes with the source and flags, so an edited kernel is never served stale
-        tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + torch.__version__).encode())
-        module = load(
-            name=f"stereomamba_scan_{tag.hexdigest()[:10]}",
-            sources=[str(path) for path in _SOURCES],
-            extra_cflags=_CFLAGS,
-            extra_ldflags=["-fopenmp"],
-            with_cuda=False,
-            verbose=False,
-        )
-    except Exception as exc:  # no compiler, no ninja, read-only cache, ...: fall back, say why
-        reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
-        message = f"C++ kernel unavailable ({type(exc).__name__}: {reason[:200]}); using pure PyTorch on CPU"
+        name = _extension_name()
+        build_dir = _build_directory(name)
+        with _exclusive_build(build_dir):
+            if not (build_dir / f"{name}.so").is_file():
+                sys.stderr.write("stereomamba: compiling the C++ CPU kernels (first use on this machine; "
+                                 "a few minutes)...\n")
+            module = load(
+                name=name,
+                sources=[str(path) for path in _SOURCES],
+                extra_cflags=_CFLAGS,
+                extra_ldflags=["-fopenmp"],
+                with_cuda=False,
+                verbose=False,
+            )
+    except Exception as exc:  # no ninja, a compiler error, read-only cache, ...: fall back, say why
+        message = (f"C++ kernel unavailable ({type(exc).__name__}: {_failure_reason(exc)[:200]}); "
+                   "using pure PyTorch on CPU")
         warnings.warn(message, RuntimeWarning, stacklevel=3)
         return None, message
     return module, f"C++ kernel built ({module.__name__})"
