@@ -32,7 +32,14 @@ def test_wrong_arguments_exit_nonzero_with_one_line():
     assert r.stderr.strip().count("\n") == 0 and "--no-such-flag" in r.stderr
 
 
-def test_doctor_reports_backend(capsys):
+def test_doctor_reports_backend(capsys, monkeypatch):
+    monkeypatch.delenv("STEREOMAMBA_SCAN_BACKEND", raising=False)
     assert main(["doctor"]) == 0
     out = capsys.readouterr().out
     assert "torch" in out and "scan_backend" in out
+    if not __import__("torch").cuda.is_available():
+        assert "logical cores" in out  # the CPU model, not platform.processor()'s empty string
+    # a backend setting that cannot work fails doctor, so a CI step notices
+    monkeypatch.setenv("STEREOMAMBA_SCAN_BACKEND", "nonsense")
+    assert main(["doctor"]) == 1
+    assert "is not one of" in capsys.readouterr().out

@@ -141,3 +141,18 @@ def test_predict_with_onnx_scales_the_disparity_range_and_refuses_flags_it_canno
     if "CUDAExecutionProvider" not in onnxruntime.get_available_providers():
         assert main(["predict", *pair, "--out", str(tmp_path / "x"), "--device", "cuda"]) == 1
         assert "no CUDAExecutionProvider" in capsys.readouterr().err
+
+
+def test_export_refuses_what_would_fail_after_tracing(tmp_path, capsys, monkeypatch):
+    import sys
+
+    for opset in ("13", "99"):
+        assert main(["export", "--model", "stereomamba-tiny", "--size", "64x96", "-o", str(tmp_path / "x.onnx"),
+                     "--opset", opset]) == 1
+        assert "--opset must be between 14" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if not installed
+    assert main(["export", "--model", "stereomamba-tiny", "--size", "64x96", "-o", str(tmp_path / "x.onnx")]) == 1
+    assert "--no-verify" in capsys.readouterr().err and not (tmp_path / "x.onnx").exists()
+    monkeypatch.setitem(sys.modules, "onnx", None)
+    with pytest.raises(RuntimeError, match=r"pip install 'stereomamba\[onnx\]'"):
+        export_onnx(sm.create_model("stereomamba-tiny"), tmp_path / "y.onnx", 64, 96)

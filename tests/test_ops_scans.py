@@ -141,6 +141,25 @@ def test_selective_scan_rejects_bad_shapes(change, message):
         ops.selective_scan(**inp)
 
 
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(x=torch.zeros(1, 0, 4, 2, dtype=torch.int64), dt=torch.zeros(1, 0, 4), B=torch.zeros(1, 0, 1, 3),
+              C=torch.zeros(1, 0, 1, 3)), "float"),  # an empty sequence is still checked
+        (dict(D=torch.zeros(4, device="meta")), "D is on meta"),
+        (dict(chunk_size=True), "chunk_size must be a positive int"),
+        (dict(chunk_size=0), "chunk_size must be a positive int"),
+        (dict(dt=torch.zeros(1, 6, 3)), "dt must have shape"),
+    ],
+)
+def test_ssd_rejects_bad_inputs(change, message):
+    inp = dict(x=torch.zeros(1, 6, 4, 2), dt=torch.zeros(1, 6, 4), A=-torch.ones(4), B=torch.zeros(1, 6, 1, 3),
+               C=torch.zeros(1, 6, 1, 3), chunk_size=4)
+    inp.update(change)
+    with pytest.raises(ValueError, match=message):
+        ops.ssd(**inp)
+
+
 def test_forced_unusable_backend_is_an_error(monkeypatch):
     monkeypatch.setenv(backends.ENV_VAR, "mamba_ssm")
     inp = _selective_inputs(1, 2, 4, 2, 1)

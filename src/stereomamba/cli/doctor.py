@@ -16,6 +16,7 @@ def report() -> dict[str, object]:
     import torch
 
     import stereomamba
+    from stereomamba.inference.benchmark import device_name
 
     info: dict[str, object] = {
         "stereomamba": stereomamba.__version__,
@@ -24,7 +25,7 @@ def report() -> dict[str, object]:
         "torch": torch.__version__,
         "numpy": numpy.__version__,
         "cuda_available": torch.cuda.is_available(),
-        "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else platform.processor() or "cpu",
+        "device": device_name(torch.device("cuda" if torch.cuda.is_available() else "cpu")),
         "torch_threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "(unset)"),
@@ -54,4 +55,5 @@ def run(args: argparse.Namespace) -> int:
         width = max(map(len, info))
         for k, v in info.items():
             print(f"{k:<{width}}  {v}")
-    return 0
+    # a setting that cannot work is a failure a script (CI) should see, not only a line to read
+    return 1 if any(str(v).startswith("error:") for k, v in info.items() if k.startswith("scan_backend")) else 0

@@ -13,7 +13,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", default="onnx", choices=["onnx"], help="export format (default onnx)")
     parser.add_argument("--size", required=True, help="input size HxW fixed in the graph, e.g. 256x512")
     parser.add_argument("-o", "--output", required=True, help="output .onnx file (a .onnx.json sidecar is written too)")
-    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    parser.add_argument("--opset", type=int, default=17, help="ONNX opset, 14 up to the newest torch writes (default 17)")
     parser.add_argument("--max-disp", type=int, default=None, help="rebuild with another disparity range")
     parser.add_argument("--no-verify", action="store_true",
                         help="skip the onnxruntime-vs-PyTorch check on a random input")
@@ -35,12 +35,22 @@ def verify(model, path, height: int, width: int) -> float:  # type: ignore[no-un
 
 def run(args: argparse.Namespace) -> int:
     from stereomamba.export import export_onnx
+    from stereomamba.export.onnx import check_opset, require_onnx
     from stereomamba.inference.benchmark import parse_size
     from stereomamba.inference.predictor import load_model_for_inference
 
     height, width = parse_size(args.size)
     if not args.output.endswith(".onnx"):
         raise ValueError(f"-o must name a .onnx file, got {args.output!r}")
+    # everything that can be known to fail is checked before minutes of tracing
+    check_opset(args.opset)
+    require_onnx()
+    if not args.no_verify:
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            raise RuntimeError("the check against PyTorch needs onnxruntime: pip install 'stereomamba[onnx]', "
+                               "or export unchecked with --no-verify") from None
     model = load_model_for_inference(args.model, args.weights, max_disp=args.max_disp)
     t0 = time.perf_counter()
     path = export_onnx(model, args.output, height, width, opset=args.opset)

@@ -21,6 +21,31 @@ import torch.nn as nn
 from ..config import ModelConfig, from_dict, to_dict
 
 DEFAULT_OPSET = 17
+# the graph uses tril (opset 14) and einsum (12); older opsets fail only after minutes of tracing
+MIN_OPSET = 14
+
+
+def max_opset() -> int:
+    """The newest opset the installed torch's TorchScript exporter writes."""
+    try:
+        from torch.onnx import _constants
+
+        return int(_constants.ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET)
+    except (ImportError, AttributeError):  # pragma: no cover - a torch that moved it
+        return 20
+
+
+def check_opset(opset: int) -> None:
+    if not MIN_OPSET <= opset <= max_opset():
+        raise ValueError(f"--opset must be between {MIN_OPSET} (the graph needs tril) and {max_opset()} (the newest "
+                         f"this torch exports), got {opset}")
+
+
+def require_onnx() -> None:
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        raise RuntimeError("ONNX export needs the onnx package: pip install 'stereomamba[onnx]'") from None
 
 
 @contextmanager
@@ -57,6 +82,8 @@ def export_onnx(model: nn.Module, path: str | Path, height: int, width: int, bat
         raise ValueError("sgbm is OpenCV code, not a network: it cannot be exported to ONNX")
     if height < 1 or width < 1:
         raise ValueError(f"export size must be positive, got {height}x{width}")
+    check_opset(opset)
+    require_onnx()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval().float().cpu()

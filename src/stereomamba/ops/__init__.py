@@ -149,11 +149,13 @@ def _validate_ssd(x, dt, A, B, C, chunk_size, D, dt_bias) -> None:
     _check("A", A, (heads,), dev)
     _check("B", B, (b, length, groups, n), dev)
     _check("C", C, (b, length, groups, n), dev)
-    if D is not None and tuple(D.shape) not in ((heads,), (heads, p)):
-        raise ValueError(f"D must have shape ({heads},) or ({heads}, {p}), got {tuple(D.shape)}")
+    if D is not None:
+        if tuple(D.shape) not in ((heads,), (heads, p)):
+            raise ValueError(f"D must have shape ({heads},) or ({heads}, {p}), got {tuple(D.shape)}")
+        _check("D", D, tuple(D.shape), dev)
     if dt_bias is not None:
         _check("dt_bias", dt_bias, (heads,), dev)
-    if not isinstance(chunk_size, int) or chunk_size < 1:
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
 
 
@@ -178,6 +180,8 @@ def ssd(
     """
     _validate_ssd(x, dt, A, B, C, chunk_size, D, dt_bias)
     backend = backends.choose(x.device, x.dtype)
+    optional = [t for t in (D, dt_bias) if t is not None]
+    dtype = _compute_dtype(x, dt, A, B, C, *optional)  # refuses integer inputs, also for L = 0
     if x.shape[1] == 0:  # before any backend, as in selective_scan
         return x.new_zeros(x.shape)
     if backend == "mamba_ssm":
@@ -189,8 +193,6 @@ def ssd(
             x, dt, A.float(), B.to(x.dtype), C.to(x.dtype), chunk_size, D=_float_or_none(D), dt_bias=_float_or_none(dt_bias),
             dt_softplus=dt_softplus,
         )
-    optional = [t for t in (D, dt_bias) if t is not None]
-    dtype = _compute_dtype(x, dt, A, B, C, *optional)
     xf, dtf = x.to(dtype), dt.to(dtype)
     if dt_bias is not None:
         dtf = dtf + dt_bias.to(dtype)
