@@ -156,3 +156,23 @@ def test_export_refuses_what_would_fail_after_tracing(tmp_path, capsys, monkeypa
     monkeypatch.setitem(sys.modules, "onnx", None)
     with pytest.raises(RuntimeError, match=r"pip install 'stereomamba\[onnx\]'"):
         export_onnx(sm.create_model("stereomamba-tiny"), tmp_path / "y.onnx", 64, 96)
+
+
+def test_evaluate_runs_an_onnx_file_like_its_pytorch_model(tmp_path, tiny_onnx):
+    import json
+
+    from stereomamba.data import build_dataset
+    from stereomamba.inference.evaluation import EvalOptions, evaluate
+    from stereomamba.inference.predictor import Predictor
+
+    model, path = tiny_onnx
+    options = ["--dataset-option", "height=64", "--dataset-option", "width=96", "--dataset-option", "length=2",
+               "--dataset-option", "max_disp=20"]
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--onnx", str(path), "--device", "cpu", "--dataset", "synthetic", *options,
+                 "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["onnx"] == str(path) and summary["device"] == "onnxruntime CPUExecutionProvider"
+    dataset = build_dataset("synthetic", None, height=64, width=96, length=2, max_disp=20)
+    _, reference = evaluate(Predictor(model, device="cpu"), dataset, EvalOptions("disparity"), progress=False)
+    assert summary["overall"]["epe"] == pytest.approx(reference["overall"]["epe"], abs=1e-3)

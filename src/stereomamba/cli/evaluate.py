@@ -37,9 +37,10 @@ def run(args: argparse.Namespace) -> int:
     from stereomamba.data import build_dataset
     from stereomamba.inference.evaluation import EvalOptions, comparison_markdown, evaluate, write_reports
 
-    targets = [(name, name, None) for name in args.model] + [(Path(w).name, None, w) for w in args.weights]
+    targets = [(name, name, None, None) for name in args.model] + [(Path(w).name, None, w, None) for w in args.weights]
+    targets += [(Path(f).name, None, None, f) for f in args.onnx]
     if not targets:
-        raise ValueError("give at least one --model NAME or --weights DIR")
+        raise ValueError("give at least one --model NAME, --weights DIR or --onnx FILE")
     labels = [t[0] for t in targets]
     if len(set(labels)) != len(labels):
         raise ValueError(f"models to compare must have distinct names, got {labels}")
@@ -50,12 +51,12 @@ def run(args: argparse.Namespace) -> int:
     dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
     out = Path(args.out)
     summaries = {}
-    for label, model_name, weights in targets:
-        predictor = build_predictor(args, model_name, weights)
+    for label, model_name, weights, onnx in targets:
+        predictor = build_predictor(args, model_name, weights, onnx)
         rows, summary = evaluate(predictor, dataset, opts)
         summary.update({"dataset": args.dataset, "dataset_description": getattr(dataset, "description", None),
                         "root": None if args.root is None else str(args.root),
-                        "split": args.split, "model": model_name, "weights": weights,
+                        "split": args.split, "model": model_name, "weights": weights, "onnx": onnx,
                         "device": predictor.device_name, "dtype": predictor.dtype_name, "scale": predictor.scale,
                         "title": f"{label} on {args.dataset} ({args.protocol})"})
         # one model: reports straight in --out; several: one sub-folder each plus a comparison

@@ -16,6 +16,8 @@ def add_model_arguments(parser: argparse.ArgumentParser, multiple: bool = False)
                             help="registered model name (repeatable: models are compared side by side)")
         parser.add_argument("--weights", action="append", default=[],
                             help="model directory in our format (repeatable)")
+        parser.add_argument("--onnx", action="append", default=[],
+                            help="a file written by `stereomamba export`, run on onnxruntime (repeatable)")
     else:
         which = parser.add_mutually_exclusive_group(required=True)
         which.add_argument("--model", help="registered model name (see `stereomamba models`), e.g. sgbm")
@@ -33,13 +35,16 @@ def add_model_arguments(parser: argparse.ArgumentParser, multiple: bool = False)
 
 
 def build_predictor(args: argparse.Namespace, model_name: str | None = None,
-                    weights: str | None = None):  # type: ignore[no-untyped-def]
-    """The Predictor for ``model_name``/``weights`` (default: ``args.model``/``args.weights``)."""
+                    weights: str | None = None, onnx: str | None = None):  # type: ignore[no-untyped-def]
+    """The Predictor for ``model_name``/``weights``/``onnx`` (default: ``args.model``/``args.weights``/
+    ``args.onnx``)."""
     from stereomamba.config import parse_override
     from stereomamba.inference.predictor import Predictor, load_model_for_inference
 
-    if model_name is None and weights is None and getattr(args, "onnx", None):
-        return _onnx_predictor(args)
+    if onnx is None and model_name is None and weights is None and isinstance(getattr(args, "onnx", None), str):
+        onnx = args.onnx
+    if onnx is not None:
+        return _onnx_predictor(args, onnx)
     if model_name is None and weights is None:
         model_name, weights = args.model, args.weights
     overrides = dict(parse_override(item) for item in args.model_set)
@@ -47,7 +52,7 @@ def build_predictor(args: argparse.Namespace, model_name: str | None = None,
     return Predictor(model, device=args.device, dtype=args.dtype, scale=args.scale)
 
 
-def _onnx_predictor(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def _onnx_predictor(args: argparse.Namespace, path: str):  # type: ignore[no-untyped-def]
     """An exported graph fixes size, disparity range and precision: the flags that would change
     them are refused rather than ignored; --device picks onnxruntime's provider."""
     from stereomamba.export import OnnxStereoModel, providers_for
@@ -59,7 +64,7 @@ def _onnx_predictor(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     if refused:
         raise ValueError(f"{', '.join(refused)} cannot change an exported graph (its size, disparity range and "
                          "precision were fixed at export): export again with the settings you want")
-    model = OnnxStereoModel(args.onnx, providers=providers_for(args.device))
+    model = OnnxStereoModel(path, providers=providers_for(args.device))
     # the graph takes and returns CPU arrays whichever provider runs it
     return Predictor(model, device="cpu", dtype="float32", scale=args.scale)
 
