@@ -182,3 +182,129 @@ def test_write_ply_round_trip(tmp_path):
     np.testing.assert_array_equal(back, pts.reshape(-1, 3)[1:])
     np.testing.assert_array_equal(bcols, np.rint(cols.reshape(-1, 3)[1:] * 255).astype(np.uint8))
     assert (tmp_path / "a.ply").read_bytes().startswith(b"ply\nformat binary_little_endian 1.0\nelement vertex 19\n")
+
+
+def _rectified(tmp_path):
+    rect = stereo_rectify(StereoCalibration(1, 1, 0, 0, 1, matrices=_rig()), size=(1280, 1024))
+    return rect.calib
+
+
+def test_stereo_calib_json_round_trips_with_its_image_size(tmp_path):
+    from stereomamba.geometry.calibration import save_opencv_json
+    from stereomamba.inference.calibration import load_depth_calibration
+
+    calib = _rectified(tmp_path)
+    save_opencv_json(tmp_path / "stereo_calib.json", calib)
+    back = StereoCalibration.load(tmp_path / "stereo_calib.json")
+    assert (back.width, back.height) == (1280, 1024)
+    assert back.fx == pytest.approx(calib.fx) and back.baseline == pytest.approx(calib.baseline)
+    # so predict refuses frames of another size (the depths would be off by the resize factor)
+    depth_calib = load_depth_calibration(tmp_path / "stereo_calib.json")
+    with pytest.raises(ValueError, match="640x512 but the calibration"):
+        depth_calib.check_image(640, 512, "frame")
+    # a Middlebury calibration saved as JSON loads back to the same numbers (P1/P2 built from them)
+    (tmp_path / "calib.txt").write_text(ADIRONDACK)
+    mb = StereoCalibration.load(tmp_path / "calib.txt")
+    save_opencv_json(tmp_path / "mb.json", mb)
+    again = StereoCalibration.load(tmp_path / "mb.json")
+    for key in ("fx", "cx", "cy", "baseline", "doffs", "width", "height"):
+        assert getattr(again, key) == pytest.approx(getattr(mb, key)), key
+
+
+def test_one_projection_alone_or_swapped_views_are_refused(tmp_path):
+    import json
+
+    from stereomamba.geometry.calibration import matrices_to_opencv_json
+
+    calib = _rectified(tmp_path)
+    mats = {k: v for k, v in calib.matrices.items() if k != "P2"}
+    (tmp_path / "no_p2.json").write_text(json.dumps(matrices_to_opencv_json(mats)))
+    with pytest.raises(CalibrationError, match="has P1 but no P2"):
+        StereoCalibration.load(tmp_path / "no_p2.json")
+    swapped = dict(calib.matrices, P1=calib.matrices["P2"], P2=calib.matrices["P1"])
+    (tmp_path / "swapped.json").write_text(json.dumps(matrices_to_opencv_json(swapped)))
+    with pytest.raises(CalibrationError, match="right camera lies left of the left one"):
+        StereoCalibration.load(tmp_path / "swapped.json")
+
+
+@pytest.mark.parametrize("key,rows,cols,message", [
+    ("P1", 3, 3, "P1 must be 3×4"), ("Q", 3, 4, "Q must be 4×4"), ("T", 4, 1, "T must have 3 values"),
+    ("D1", 1, 3, "D1 must have 4, 5, 8, 12 or 14"),
+])
+def test_wrong_shaped_matrices_are_named(tmp_path, key, rows, cols, message):
+    import json
+
+    from stereomamba.geometry.calibration import matrices_to_opencv_json
+
+    mats = dict(_rectified(tmp_path).matrices)
+    mats[key] = np.ones((rows, cols))
+    (tmp_path / "c.json").write_text(json.dumps(matrices_to_opencv_json(mats)))
+    with pytest.raises(CalibrationError, match=f"c.json: {message}"):
+        StereoCalibration.load(tmp_path / "c.json")
+
+
+def test_a_matrix_that_is_not_a_rotation_is_refused(tmp_path):
+    import json
+
+    from stereomamba.geometry.calibration import matrices_to_opencv_json
+
+    rig = _rig()
+    rig["R"] = rig["R"].copy()
+    rig["R"][0, 0] = 5.0
+    (tmp_path / "raw.json").write_text(json.dumps(matrices_to_opencv_json(rig)))
+    with pytest.raises(CalibrationError, match="R is not a rotation matrix"):
+        StereoCalibration.load(tmp_path / "raw.json")
+
+
+def test_text_formats_with_a_byte_order_mark_and_inconsistent_values(tmp_path):
+    (tmp_path / "calib.txt").write_bytes("\ufeff".encode() + ADIRONDACK.encode())  # Windows Notepad's UTF-8
+    assert StereoCalibration.load(tmp_path / "calib.txt").fx == 4161.221
+    (tmp_path / "twice.txt").write_text(ADIRONDACK + "baseline=1.0\n")
+    with pytest.raises(CalibrationError, match="'baseline' is given twice"):
+        StereoCalibration.load(tmp_path / "twice.txt")
+    (tmp_path / "focal.txt").write_text(ADIRONDACK.replace("cam1=[4161.221", "cam1=[3000"))
+    with pytest.raises(CalibrationError, match="differ in fx"):
+        StereoCalibration.load(tmp_path / "focal.txt")
+    (tmp_path / "ndisp.txt").write_text(ADIRONDACK.replace("ndisp=290", "ndisp=abc"))
+    with pytest.raises(CalibrationError, match="malformed number"):
+        StereoCalibration.load(tmp_path / "ndisp.txt")
+
+
+def test_yaml_errors_say_where(tmp_path):
+    (tmp_path / "c.yaml").write_text("%YAML:1.0\n---\nK1: !!opencv-matrix\n  rows: 3\n   cols: [3\n")
+    with pytest.raises(CalibrationError, match=r"c.yaml: not valid OpenCV YAML \(.* at line \d+\)"):
+        StereoCalibration.load(tmp_path / "c.yaml")
+
+
+def test_stereomis_ini_needs_its_distortion_terms(tmp_path):
+    rig = _rig()
+    lines = []
+    for section, K in (("StereoLeft", rig["K1"]), ("StereoRight", rig["K2"])):
+        lines += [f"[{section}]", f"fc_x = {K[0, 0]}", f"fc_y = {K[1, 1]}", f"cc_x = {K[0, 2]}", f"cc_y = {K[1, 2]}"]
+    lines += [f"R_{i} = {v}" for i, v in enumerate(rig["R"].ravel())]
+    lines += [f"T_{i} = {v}" for i, v in enumerate(rig["T"].ravel())]
+    (tmp_path / "StereoCalibration.ini").write_text("\n".join(lines) + "\n")
+    with pytest.raises(CalibrationError, match=r"\[StereoLeft\] has no 'kc_0'"):
+        StereoCalibration.load(tmp_path / "StereoCalibration.ini")
+
+
+def test_q_honours_fy():
+    calib = StereoCalibration(fx=500.0, fy=400.0, cx=10.0, cy=20.0, baseline=5.0)
+    points, valid = disparity_to_points(np.full((40, 30), 10.0), calib)
+    z = 500.0 * 5.0 / 10.0
+    assert valid.all()
+    np.testing.assert_allclose(points[30, 5], [(5 - 10) * z / 500, (30 - 20) * z / 400, z], rtol=1e-6)
+
+
+def test_write_ply_colour_types_and_shapes(tmp_path):
+    pts = np.array([[0, 0, 1], [1, 0, 2]], dtype=np.float32)
+    write_ply(tmp_path / "a.ply", pts, np.array([[65535, 0, 257], [0, 65535, 0]], dtype=np.uint16))
+    np.testing.assert_array_equal(read_ply(tmp_path / "a.ply")[1], [[255, 0, 1], [0, 255, 0]])
+    with pytest.raises(ValueError, match="ambiguous"):
+        write_ply(tmp_path / "b.ply", pts, np.array([[128, 64, 32], [1, 2, 3]], dtype=np.int64))
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        write_ply(tmp_path / "b.ply", pts, np.array([[128.0, 64, 32], [1, 2, 3]]))
+    with pytest.raises(ValueError, match="N×3 or H×W×3"):
+        write_ply(tmp_path / "b.ply", np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="RGB of the points' shape"):
+        write_ply(tmp_path / "b.ply", pts, np.zeros((2, 4), dtype=np.uint8))

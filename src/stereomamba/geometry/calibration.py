@@ -66,8 +66,9 @@ class StereoCalibration:
         """The 4×4 reprojection matrix (from the file, or built from the pinhole parameters)."""
         if "Q" in self.matrices:
             return self.matrices["Q"]
-        # [x y d 1] -> [X Y Z W]: Z = fx B / (d + doffs)
-        return np.array([[1, 0, 0, -self.cx], [0, 1, 0, -self.cy], [0, 0, 0, self.fx],
+        # [x y d 1] -> [X Y Z W]: Z = fx B / (d + doffs), X = (x - cx) Z / fx, Y = (y - cy) Z / fy
+        aspect = self.fx / self.fy
+        return np.array([[1, 0, 0, -self.cx], [0, aspect, 0, -self.cy * aspect], [0, 0, 0, self.fx],
                          [0, 0, 1.0 / self.baseline, self.doffs / self.baseline]], dtype=np.float64)
 
     def scaled(self, factor: float) -> StereoCalibration:
@@ -86,9 +87,14 @@ class StereoCalibration:
         if fx <= 0:
             raise CalibrationError(f"{source}: P1[0,0] (fx) must be positive, got {fx}")
         # P[0,3] = -fx * Tx for a camera at +Tx (KITTI's left P is not at the origin either)
-        baseline = abs((P1[0, 3] - P2[0, 3]) / P2[0, 0])
+        baseline = (P1[0, 3] - P2[0, 3]) / P2[0, 0]
         if baseline == 0:
             raise CalibrationError(f"{source}: P2 has no horizontal baseline (P2[0,3] = 0)")
+        if baseline < 0:
+            # every disparity of such a pair is negative: depth and point clouds would come out empty
+            raise CalibrationError(f"{source}: the right camera lies left of the left one (P2[0,3] = {P2[0, 3]:g} > "
+                                   f"P1[0,3] = {P1[0, 3]:g}): the views are swapped, or T is given the other way "
+                                   "round; swap left and right (or negate T) before using it")
         mats = {"P1": P1, "P2": P2, **{k: np.asarray(v, np.float64) for k, v in matrices.items()}}
         if Q is not None:
             mats["Q"] = np.asarray(Q, np.float64).reshape(4, 4)
@@ -151,7 +157,9 @@ def _matrix_from_json(node: Any, key: str, path: Path) -> np.ndarray:
     except (TypeError, ValueError) as e:
         raise CalibrationError(f"{path}: matrix '{key}' is malformed ({e})") from None
     if rows < 1 or cols < 1 or data.ndim != 1 or data.size != rows * cols:
-        raise CalibrationError(f"{path}: matrix '{key}' declares {rows}×{cols} but has {data.size} values")
+        shape = f"{data.size} values" if data.ndim == 1 else f"data nested as {'×'.join(map(str, data.shape))}"
+        raise CalibrationError(f"{path}: matrix '{key}' declares {rows}×{cols} but has {shape} (expected a flat list "
+                               f"of {rows * cols})")
     return data.reshape(rows, cols)
 
 
@@ -162,20 +170,56 @@ def matrices_to_opencv_json(matrices: dict[str, np.ndarray]) -> dict[str, Any]:
 
 
 def save_opencv_json(path: str | Path, calib: StereoCalibration) -> None:
-    """Write ``stereo_calib.json`` in the OpenCV-JSON layout (all known matrices)."""
-    Path(path).write_text(json.dumps(matrices_to_opencv_json(calib.matrices), indent=2))
+    """Write ``stereo_calib.json`` in the OpenCV-JSON layout: the known matrices (P1/P2 built from
+    the pinhole numbers where a rectified calibration has none, e.g. Middlebury's) and the image
+    size as plain ``width``/``height``, so that it loads back to the same calibration."""
+    mats = {k: v for k, v in calib.matrices.items() if k in MATRIX_KEYS}
+    raw = all(k in mats for k in ("K1", "D1", "K2", "D2", "R", "T"))
+    if not raw and not ("P1" in mats and "P2" in mats):
+        P1 = np.array([[calib.fx, 0, calib.cx, 0], [0, calib.fy, calib.cy, 0], [0, 0, 1, 0]], dtype=np.float64)
+        P2 = P1.copy()
+        P2[0, 2] += calib.doffs
+        P2[0, 3] = -calib.fx * calib.baseline
+        mats.update(P1=P1, P2=P2)
+    data: dict[str, Any] = matrices_to_opencv_json(mats)
+    if calib.width is not None and calib.height is not None:
+        data.update(width=int(calib.width), height=int(calib.height))
+    Path(path).write_text(json.dumps(data, indent=2))
 
 
 def load_opencv_json(path: str | Path) -> StereoCalibration:
     p = Path(path)
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(p.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CalibrationError(f"{p}: not valid JSON ({e})") from None
     if not isinstance(data, dict):
         raise CalibrationError(f"{p}: expected a JSON object of OpenCV matrices")
     mats = {k: _matrix_from_json(data[k], k, p) for k in MATRIX_KEYS if k in data}
-    return _from_matrices(mats, p)
+    return _with_image_size(_from_matrices(mats, p), data, p)
+
+
+def _with_image_size(calib: StereoCalibration, data: dict[str, Any], path: Path) -> StereoCalibration:
+    """``width``/``height`` (what we write) or an ``image_size`` / ``imageSize`` [W, H] entry."""
+    size: Any = None
+    if "width" in data or "height" in data:
+        size = [data.get("width"), data.get("height")]
+    else:
+        for key in ("image_size", "imageSize"):
+            if key in data:
+                node = data[key]
+                size = _matrix_from_json(node, key, path).ravel().tolist() if isinstance(node, dict) else node
+                break
+    if size is None:
+        return calib
+    try:
+        width, height = (float(v) for v in size)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{path}: the image size must be two numbers (width, height), got {size!r}") from None
+    if not (width.is_integer() and height.is_integer() and width > 0 and height > 0):
+        raise CalibrationError(f"{path}: the image size must be whole positive pixels, got {width:g}x{height:g}")
+    calib.width, calib.height = int(width), int(height)
+    return calib
 
 
 def load_opencv_yaml(path: str | Path) -> StereoCalibration:
@@ -191,7 +235,11 @@ def load_opencv_yaml(path: str | Path) -> StereoCalibration:
         try:
             mats = _read_filestorage(p)
         except (cv2.error, SystemError) as e:  # OpenCV raises both on malformed files
-            raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({str(e).strip().splitlines()[-1]})") from None
+            cause = e.__cause__ or e.__context__ or e  # SystemError wraps the cv2.error that says why
+            lines = str(cause).strip().splitlines()
+            reason = lines[-1] if lines and "returned a result with an exception set" not in lines[-1] else (
+                "truncated, or not OpenCV XML")
+            raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({reason})") from None
     else:
         mats = _read_opencv_yaml(raw, p)
     return _from_matrices(mats, p)
@@ -213,12 +261,17 @@ _ALIASES = {"K1": ("K1", "M1"), "K2": ("K2", "M2")}  # SCARED releases name the 
 
 def _read_opencv_yaml(raw: bytes, p: Path) -> dict[str, np.ndarray]:
     try:
-        text = raw.decode("utf-8")
-        # OpenCV writes a "%YAML:1.0" / "%YAML 1.2" directive that PyYAML does not accept
-        lines = [line for line in text.splitlines() if not line.startswith("%YAML")]
+        text = raw.decode("utf-8-sig")
+        # OpenCV writes a "%YAML:1.0" / "%YAML 1.2" directive that PyYAML does not accept; the
+        # line is blanked rather than removed so that error line numbers stay the file's
+        lines = ["" if line.startswith("%YAML") else line for line in text.splitlines()]
         data = yaml.load("\n".join(lines), Loader=_OpenCVYamlLoader)  # a SafeLoader subclass
     except (UnicodeDecodeError, yaml.YAMLError, RecursionError) as e:
-        raise CalibrationError(f"{p}: not valid OpenCV YAML ({type(e).__name__})") from None
+        detail = type(e).__name__
+        mark = getattr(e, "problem_mark", None)
+        if getattr(e, "problem", None):
+            detail = f"{e.problem}" + (f" at line {mark.line + 1}" if mark is not None else "")  # type: ignore[attr-defined]
+        raise CalibrationError(f"{p}: not valid OpenCV YAML ({detail})") from None
     if not isinstance(data, dict):
         raise CalibrationError(f"{p}: expected a mapping of OpenCV matrices")
     mats = {}
@@ -250,12 +303,41 @@ def _read_filestorage(p: Path) -> dict[str, np.ndarray]:
         fs.release()
 
 
+_SHAPES = {"K1": (3, 3), "K2": (3, 3), "R": (3, 3), "R1": (3, 3), "R2": (3, 3), "P1": (3, 4), "P2": (3, 4),
+           "Q": (4, 4)}
+_DISTORTION_TERMS = (4, 5, 8, 12, 14)  # what OpenCV's camera models take
+
+
+def _check_matrix_shapes(mats: dict[str, np.ndarray], path: Path) -> None:
+    for key, shape in _SHAPES.items():
+        if key in mats and mats[key].shape != shape:
+            raise CalibrationError(f"{path}: {key} must be {shape[0]}×{shape[1]}, got "
+                                   f"{'×'.join(map(str, mats[key].shape))}")
+    if "T" in mats and mats["T"].size != 3:
+        raise CalibrationError(f"{path}: T must have 3 values, got {mats['T'].size}")
+    for key in ("D1", "D2"):
+        if key in mats and mats[key].size not in _DISTORTION_TERMS:
+            raise CalibrationError(f"{path}: {key} must have 4, 5, 8, 12 or 14 distortion terms, got {mats[key].size}")
+    for key in ("R", "R1", "R2"):
+        if key in mats:
+            check_rotation(mats[key], f"{path}: {key}")
+
+
+def check_rotation(R: np.ndarray, where: str) -> None:
+    """Raise unless ``R`` is a proper rotation (orthonormal, determinant +1)."""
+    R = np.asarray(R, dtype=np.float64)
+    if not np.isfinite(R).all() or np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or abs(np.linalg.det(R) - 1) > 1e-5:
+        raise CalibrationError(f"{where} is not a rotation matrix (RᵀR must be I and det R = 1)")
+
+
 def _from_matrices(mats: dict[str, np.ndarray], path: Path) -> StereoCalibration:
-    for k in ("K1", "K2", "R"):
-        if k in mats and mats[k].shape != (3, 3):
-            raise CalibrationError(f"{path}: {k} must be 3×3, got {mats[k].shape}")
+    _check_matrix_shapes(mats, path)
     if "T" in mats:
         mats["T"] = mats["T"].reshape(3, 1)
+    if ("P1" in mats) != ("P2" in mats):
+        # one projection alone would be read as an unrectified rig with a rectified fx: wrong depth
+        present, absent = ("P1", "P2") if "P1" in mats else ("P2", "P1")
+        raise CalibrationError(f"{path}: has {present} but no {absent}; a rectified calibration needs both")
     if "P1" in mats and "P2" in mats:
         return StereoCalibration.from_rectified(mats.pop("P1"), mats.pop("P2"), mats.pop("Q", None),
                                                 source=str(path), **mats)
@@ -278,40 +360,39 @@ def load_middlebury_calib(path: str | Path) -> StereoCalibration:
     """``cam0=[f 0 cx; 0 f cy; 0 0 1]``, ``cam1=...``, ``doffs``, ``baseline`` (mm), ``width``, ``height``."""
     p = Path(path)
     try:
-        lines = p.read_text().splitlines()
+        lines = p.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise CalibrationError(f"{p}: not a text calibration file ({e})") from None
     values: dict[str, str] = {}
     for line in lines:
         if "=" in line:
             key, value = line.split("=", 1)
+            if key.strip() in values:
+                raise CalibrationError(f"{p}: '{key.strip()}' is given twice")
             values[key.strip()] = value.strip()
     missing = [k for k in ("cam0", "cam1", "baseline") if k not in values]
     if missing:
         raise CalibrationError(f"{p}: not a Middlebury/ETH3D calib.txt (missing {', '.join(missing)})")
     cam0, cam1 = _text_matrix(values["cam0"], "cam0", p), _text_matrix(values["cam1"], "cam1", p)
+    # a rectified pair shares the focal lengths and the principal point's row
+    for label, a, b in (("fx", cam0[0, 0], cam1[0, 0]), ("fy", cam0[1, 1], cam1[1, 1]), ("cy", cam0[1, 2], cam1[1, 2])):
+        if abs(a - b) > 1e-6 * max(abs(a), 1.0):
+            raise CalibrationError(f"{p}: cam0 and cam1 differ in {label} ({a:g} vs {b:g}); a calib.txt describes a "
+                                   "rectified pair, whose cameras share it")
     try:
         baseline = float(values["baseline"])
         doffs = float(values.get("doffs", cam1[0, 2] - cam0[0, 2]))
         width = int(values["width"]) if "width" in values else None
         height = int(values["height"]) if "height" in values else None
+        extra = {k: float(values[k]) for k in ("ndisp", "vmin", "vmax") if k in values}
     except ValueError as e:
         raise CalibrationError(f"{p}: malformed number ({e})") from None
     mats = {"K1": cam0, "K2": cam1}
-    extra = {k: float(values[k]) for k in ("ndisp", "vmin", "vmax") if k in values and _is_number(values[k])}
     for k, v in extra.items():
         mats[k] = np.array([[v]])
     return StereoCalibration(fx=float(cam0[0, 0]), fy=float(cam0[1, 1]), cx=float(cam0[0, 2]), cy=float(cam0[1, 2]),
                              baseline=baseline, doffs=doffs, width=width, height=height, units="mm",
                              source=str(p), matrices=mats)
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def _text_matrix(text: str, key: str, path: Path) -> np.ndarray:
@@ -342,7 +423,7 @@ def load_kitti_calib(path: str | Path, left: str = "P_rect_02", right: str = "P_
     ``P_rect_03``; 2012 ``calib``: ``P2``, ``P3``, found automatically). Baseline in metres."""
     p = Path(path)
     try:
-        lines = p.read_text().splitlines()
+        lines = p.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise CalibrationError(f"{p}: not a text calibration file ({e})") from None
     rows: dict[str, list[float]] = {}
@@ -373,7 +454,7 @@ def load_stereomis_ini(path: str | Path) -> StereoCalibration:
     # no interpolation: a '%' in a value is a character, not a reference to another key
     parser = configparser.ConfigParser(interpolation=None)
     try:
-        parser.read_string(p.read_text())
+        parser.read_string(p.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, configparser.Error) as e:
         raise CalibrationError(f"{p}: not a readable .ini file ({e})") from None
     for section in ("StereoLeft", "StereoRight"):
@@ -394,18 +475,23 @@ def load_stereomis_ini(path: str | Path) -> StereoCalibration:
     def camera(section: str) -> tuple[np.ndarray, np.ndarray]:
         K = np.array([[get(section, "fc_x"), 0, get(section, "cc_x")], [0, get(section, "fc_y"), get(section, "cc_y")],
                       [0, 0, 1]], dtype=np.float64)
-        # OpenCV's stereoRectify takes the first five terms (k1 k2 p1 p2 k3)
-        D = np.array([get(section, f"kc_{i}") if f"kc_{i}" in parser[section] else 0.0 for i in range(5)])
+        # OpenCV's stereoRectify takes the first five terms (k1 k2 p1 p2 k3); a missing one is an
+        # error, not a zero: endoscope lenses distort strongly
+        D = np.array([get(section, f"kc_{i}") for i in range(5)])
         return K, D.reshape(1, 5)
 
     K1, D1 = camera("StereoLeft")
     K2, D2 = camera("StereoRight")
     R = np.array([get("StereoRight", f"R_{i}") for i in range(9)]).reshape(3, 3)
+    check_rotation(R, f"{p}: [StereoRight] R_0..R_8")
     T = np.array([get("StereoRight", f"T_{i}") for i in range(3)]).reshape(3, 1)
     width = height = None
     for section in ("StereoRight", "StereoLeft"):
         if "res_x" in parser[section] and "res_y" in parser[section]:
-            width, height = int(get(section, "res_x")), int(get(section, "res_y"))
+            res = get(section, "res_x"), get(section, "res_y")
+            if not all(v.is_integer() and v > 0 for v in res):
+                raise CalibrationError(f"{p}: [{section}] res_x, res_y must be whole pixels, got {res[0]:g}, {res[1]:g}")
+            width, height = int(res[0]), int(res[1])
             break
     return StereoCalibration(fx=float(K1[0, 0]), fy=float(K1[1, 1]), cx=float(K1[0, 2]), cy=float(K1[1, 2]),
                              baseline=float(np.linalg.norm(T)), width=width, height=height, source=str(p),

@@ -15,6 +15,10 @@ def disparity_to_depth(disp: np.ndarray, fx: float, baseline: float, doffs: floa
                        dtype: type = np.float32) -> np.ndarray:
     """``depth = fx * baseline / (disp + doffs)``; 0 where the disparity is invalid (<= 0, non-finite).
 
+    A disparity <= 0 is this package's "no match" code everywhere, so it has no depth even where
+    ``disp + doffs`` would be positive (a pair rectified without zero-disparity alignment, whose
+    true disparities can be negative, must first be shifted by its doffs).
+
     Units: those of ``baseline`` (mm for SCARED and Middlebury). The metrics ask for ``np.float64`` so
     that a depth MAE is not rounded; outputs written to disk stay float32.
     """
@@ -66,19 +70,21 @@ def disparity_to_points(disp: np.ndarray, calib: StereoCalibration | None = None
 def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> int:
     """Write a binary little-endian PLY of the finite points (N×3 or H×W×3); returns the count.
 
-    ``colors`` (same leading shape, 3 channels) may be uint8 or float in [0, 1].
+    ``colors`` (same leading shape, 3 channels) may be uint8, uint16 or float in [0, 1].
     """
-    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    raw_points = np.asarray(points)
+    if raw_points.ndim < 2 or raw_points.shape[-1] != 3:
+        raise ValueError(f"write_ply({path}): points must be N×3 or H×W×3, got shape {raw_points.shape}")
+    pts = raw_points.astype(np.float32).reshape(-1, 3)
     keep = np.isfinite(pts).all(axis=1)
     pts = pts[keep]
     cols = None
     if colors is not None:
-        c = np.asarray(colors).reshape(-1, 3)
-        if c.shape[0] != keep.shape[0]:
-            raise ValueError(f"write_ply({path}): {c.shape[0]} colours for {keep.shape[0]} points")
-        if c.dtype != np.uint8:
-            c = np.clip(np.rint(c.astype(np.float64) * 255), 0, 255).astype(np.uint8)
-        cols = c[keep]
+        c = np.asarray(colors)
+        if c.shape[:-1] != raw_points.shape[:-1] or c.shape[-1] != 3:
+            raise ValueError(f"write_ply({path}): colours must be RGB of the points' shape {raw_points.shape}, "
+                             f"got {c.shape}")
+        cols = _colours_uint8(c.reshape(-1, 3), path)[keep]
     props = "property float x\nproperty float y\nproperty float z\n"
     dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if cols is not None:
@@ -92,6 +98,22 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_bytes(header.encode("ascii") + rec.tobytes())
     return int(pts.shape[0])
+
+
+def _colours_uint8(c: np.ndarray, path: str | Path) -> np.ndarray:
+    """8-bit colours from uint8, uint16 (/257) or float in [0, 1]; anything else is ambiguous."""
+    if c.dtype == np.uint8:
+        return c
+    if c.dtype == np.uint16:
+        return np.rint(c / 257.0).astype(np.uint8)
+    if not np.issubdtype(c.dtype, np.floating):
+        raise ValueError(f"write_ply({path}): colours of dtype {c.dtype} are ambiguous; give uint8, uint16 or "
+                         "float in [0, 1]")
+    finite = c[np.isfinite(c)]
+    if finite.size and (finite.min() < -1e-6 or finite.max() > 1 + 1e-6):
+        raise ValueError(f"write_ply({path}): float colours must be in [0, 1], got {finite.min():.4g}.."
+                         f"{finite.max():.4g} (divide 8-bit values by 255)")
+    return np.clip(np.rint(np.nan_to_num(c.astype(np.float64)) * 255), 0, 255).astype(np.uint8)
 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
