@@ -61,3 +61,61 @@ def test_concat_and_synthetic(tmp_path):
     mix = concat_datasets([build_dataset("folder", tmp_path),
                            build_dataset("synthetic", height=12, width=16, length=3, max_disp=8)])
     assert len(mix) == 4 and mix[3]["name"].startswith("synthetic")
+
+
+def test_users_folders_hidden_files_case_order_and_missing_ground_truth(tmp_path):
+    disp = np.full((12, 16), 3.0, np.float32)
+    for stem in ("10", "2", "1"):
+        _write_pair(tmp_path, stem, disp)
+    (tmp_path / "left" / "._2.png").write_bytes(b"macOS resource fork")  # AppleDouble files are not images
+    (tmp_path / "right" / "._2.png").write_bytes(b"macOS resource fork")
+    (tmp_path / "disparity" / "10.pfm").rename(tmp_path / "disparity" / "10.PFM")  # upper-case suffix
+    ds = build_dataset("folder", tmp_path)
+    assert [e.name for e in ds.entries] == ["1", "2", "10"]  # natural order
+    assert ds[2]["disparity"][0, 0] == 3.0
+    # a frame without its ground truth is found when the dataset is built
+    (tmp_path / "disparity" / "2.pfm").unlink()
+    with pytest.raises(LayoutError, match=r"no disparity .* for 1 of 3 left image\(s\), e.g. 2.png"):
+        build_dataset("folder", tmp_path)
+    # two images of one name would silently stand in for each other
+    io.write_pfm(tmp_path / "disparity" / "2.pfm", disp)
+    io.write_image(tmp_path / "left" / "1.jpg", np.zeros((12, 16, 3)))
+    with pytest.raises(LayoutError, match="1.jpg and 1.png share the name"):
+        build_dataset("folder", tmp_path)
+
+
+def test_a_calibration_of_other_sized_images_is_refused(tmp_path):
+    _write_pair(tmp_path, "a")
+    (tmp_path / "calib.txt").write_text("cam0=[500 0 8; 0 500 6; 0 0 1]\ncam1=[500 0 8; 0 500 6; 0 0 1]\n"
+                                        "baseline=100\nwidth=1000\nheight=800\n")
+    with pytest.raises(ValueError, match="the image is 16x12 but its calibration .* describes 1000x800"):
+        build_dataset("folder", tmp_path)[0]
+
+
+def test_auto_asks_for_the_split_instead_of_merging_train_and_val(tmp_path):
+    for split in ("train", "val"):
+        _write_pair(tmp_path / split, "a")
+    with pytest.raises(LayoutError, match="holds split folders train, val .* pass --split train"):
+        build_dataset("auto", tmp_path)
+    assert len(build_dataset("auto", tmp_path, split="val")) == 1
+    # explicit left/ right/ win over a marker folder beside them
+    _write_pair(tmp_path / "mine", "a")
+    (tmp_path / "mine" / "test_data").mkdir()
+    assert build_dataset("auto", tmp_path / "mine").entries[0].name == "a"
+
+
+def test_training_reads_png_ground_truth_through_dataset_options(tmp_path):
+    from stereomamba.config import apply_overrides
+    from stereomamba.engine import resolve_experiment
+    from stereomamba.engine.data import build_datasets
+
+    for split in ("train", "val"):
+        _write_pair(tmp_path / split, "a", h=64, w=96)
+        io.write_disparity_png(tmp_path / split / "disparity" / "a.png", np.full((64, 96), 2.5), 256)
+    cfg = resolve_experiment({"data": {"dataset": "folder", "root": str(tmp_path)}},
+                             ["data.dataset_options.disparity_scale=256"])
+    assert cfg.data.dataset_options == {"disparity_scale": 256}
+    train, val = build_datasets(cfg)
+    assert float(train[0]["disparity"][5, 5]) == 2.5 and len(val) == 1
+    with pytest.raises(Exception, match="unknown config key"):
+        apply_overrides(cfg, ["data.dataset_optionz.x=1"])

@@ -168,3 +168,43 @@ def test_write_disparity_by_suffix(tmp_path):
         np.testing.assert_array_equal(io.read_disparity(tmp_path / name), disp)
     with pytest.raises(ValueError, match="scale"):
         io.write_disparity(tmp_path / "a.png", disp)
+
+
+def test_a_jpeg_header_claiming_gigapixels_is_refused_before_decoding(tmp_path):
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.full((64, 64, 3), 90, np.uint8))
+    raw = bytearray(buf.tobytes())
+    sof = raw.find(b"\xff\xc0")
+    raw[sof + 5:sof + 9] = (30000).to_bytes(2, "big") + (30000).to_bytes(2, "big")  # height, width
+    (tmp_path / "big.jpg").write_bytes(bytes(raw))
+    with pytest.raises(io.DataFormatError, match="implausible JPEG size 30000x30000"):
+        io.read_image(tmp_path / "big.jpg")
+    (tmp_path / "ok.jpg").write_bytes(buf.tobytes())
+    assert io.read_image(tmp_path / "ok.jpg").shape == (64, 64, 3)
+
+
+def test_integer_disparities_without_a_trustworthy_scale_are_refused(tmp_path):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "d.tif"), np.full((4, 5), 2560, np.uint16))  # LZW, as OpenCV writes it
+    with pytest.raises(io.DataFormatError, match="TIFF disparity must be floating point"):
+        io.read_disparity(tmp_path / "d.tif")
+    # OpenCV's LZW TIFFs read even without tifffile's optional codecs, channels in RGB order
+    rgb = np.zeros((4, 5, 3), np.uint16)
+    rgb[..., 0] = 65535
+    cv2.imwrite(str(tmp_path / "red.tif"), rgb[..., ::-1])
+    img = io.read_image(tmp_path / "red.tif")
+    assert img[0, 0].tolist() == [1.0, 0.0, 0.0]
+    cv2.imwrite(str(tmp_path / "d8.png"), np.full((4, 5), 10, np.uint8))
+    with pytest.raises(io.DataFormatError, match="8-bit PNG cannot hold disparities x256"):
+        io.read_disparity(tmp_path / "d8.png", 256)
+    assert io.read_disparity(tmp_path / "d8.png", "middlebury-2003")[0, 0] == 2.5  # 8-bit at x4 is fine
+
+
+def test_pgm_maxval_sets_white(tmp_path):
+    header = b"P5\n# a 12-bit sensor\n3 2\n4095\n"
+    pixels = np.array([[0, 2048, 4095], [4095, 1024, 0]], dtype=">u2").tobytes()
+    (tmp_path / "a.pgm").write_bytes(header + pixels)
+    img = io.read_image(tmp_path / "a.pgm")
+    np.testing.assert_allclose(img[..., 0], [[0, 2048 / 4095, 1], [1, 1024 / 4095, 0]], rtol=1e-6)

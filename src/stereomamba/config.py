@@ -133,6 +133,8 @@ class DataConfig:
     # the validation pairs stay the same whatever train.seed is, so runs stay comparable
     synthetic_val_seed: int = 1000003
     val_max_pairs: int = 0  # > 0 validates on only the first N pairs (long real-data val sets)
+    # layout options for build_dataset, both splits (e.g. {disparity_scale: 256} for PNG ground truth)
+    dataset_options: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -235,6 +237,12 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
             except ConfigError as e:
                 errors.append(str(e))
         raise ConfigError(f"{where}: {value!r} fits none of {annotation}")
+    if origin is dict:
+        if value is None:
+            return {}
+        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+            raise ConfigError(f"{where}: expected a mapping of names to values, got {value!r}")
+        return dict(value)
     if origin is tuple:
         args = typing.get_args(annotation)
         if not isinstance(value, (list, tuple)):
@@ -329,11 +337,16 @@ def apply_overrides(cfg: T, overrides: list[str] | dict[str, Any]) -> T:
     for key, value in items:
         node = data
         parts = key.split(".")
+        free_form = False  # inside a dict-typed field (data.dataset_options): any key may be set
+        cls: Any = type(cfg)
         for i, part in enumerate(parts[:-1]):
             if part not in node or not isinstance(node[part], dict):
                 raise ConfigError(f"unknown config key: {'.'.join(parts[: i + 1])} (in override {key})")
             node = node[part]
-        if parts[-1] not in node:
+            hint = typing.get_type_hints(cls).get(part) if dataclasses.is_dataclass(cls) else None
+            free_form = free_form or typing.get_origin(hint) is dict
+            cls = hint
+        if parts[-1] not in node and not free_form:
             raise ConfigError(
                 f"unknown config key: {key} (valid here: {', '.join(sorted(node))})"
             )

@@ -54,6 +54,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--root", default=None)
     p.add_argument("--split", default=None)
     p.add_argument("--samples", type=int, default=1, help="how many samples to read and describe")
+    p.add_argument("--dataset-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="layout option, e.g. disparity_scale=256 (repeatable)")
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -132,9 +134,11 @@ def _synthetic(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
+    from ..config import parse_override
     from ..data import build_dataset
 
-    ds = build_dataset(args.dataset, args.root, split=args.split)
+    options = dict(parse_override(item) for item in args.dataset_option)
+    ds = build_dataset(args.dataset, args.root, split=args.split, **options)
     print(f"{args.dataset}: {len(ds)} pairs")
     for i in range(min(args.samples, len(ds))):
         s = ds[i]

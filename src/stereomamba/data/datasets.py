@@ -7,6 +7,7 @@ folder it is given and, when it does not match, says what it expected where.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,7 @@ def load_entry(entry: PairEntry) -> dict[str, Any]:
     window = _crop_window(entry, left.shape[:2])
     left, right = _cropped(left, window), _cropped(right, window)
     h, w = left.shape[:2]
+    _check_calibration_size(entry, w, h)
     sample: dict[str, Any] = {"left": _to_chw(left), "right": _to_chw(right), "name": entry.name}
     if entry.disparity is not None:
         disp = _cropped(io.read_disparity(entry.disparity, entry.disparity_kind, entry.disparity_factor), window)
@@ -89,6 +91,15 @@ def load_entry(entry: PairEntry) -> dict[str, Any]:
         sample["calib"] = entry.calib
     sample.update(entry.extra)
     return sample
+
+
+def _check_calibration_size(entry: PairEntry, width: int, height: int) -> None:
+    """A calibration of other-sized images would scale every depth by the size ratio."""
+    calib = entry.calib or {}
+    size = calib.get("width"), calib.get("height")
+    if None not in size and (int(size[0]), int(size[1])) != (width, height):
+        raise io.DataFormatError(f"{entry.left}: the image is {width}x{height} but its calibration "
+                                 f"{calib.get('source') or ''} describes {size[0]}x{size[1]} images")
 
 
 def _crop_window(entry: PairEntry, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
@@ -138,15 +149,34 @@ def require_dir(path: Path, what: str) -> Path:
     return path
 
 
+def natural_key(name: str) -> list[Any]:
+    """Sort key that orders numbered names as a person would: 2 before 10."""
+    return [(0, int(part), "") if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", name) if part]
+
+
 def images_in(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    """The images of ``folder`` in natural order, hidden files (``.DS_Store``, macOS ``._x.png``)
+    left out. Two images of one stem (``a.png``, ``a.jpg``) are an error: pairs and ground truth
+    are matched by stem, and one of them would be read in place of the other."""
+    found = [p for p in folder.iterdir()
+             if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and p.is_file()]
+    by_stem: dict[str, Path] = {}
+    for path in found:
+        if path.stem in by_stem:
+            first, second = sorted((by_stem[path.stem].name, path.name))
+            raise LayoutError(f"{folder}: {first} and {second} share the name {path.stem!r}; pairs are matched "
+                              "by name without extension, so keep one of them")
+        by_stem[path.stem] = path
+    return sorted(found, key=lambda p: natural_key(p.name))
 
 
 def find_with_stem(folder: Path, stem: str, suffixes: Sequence[str]) -> Path | None:
+    """``folder/stem<suffix>`` for the first suffix that exists, in any letter case (``.PFM``)."""
     for suffix in suffixes:
-        candidate = folder / f"{stem}{suffix}"
-        if candidate.is_file():
-            return candidate
+        for variant in dict.fromkeys((suffix, suffix.lower(), suffix.upper())):
+            candidate = folder / f"{stem}{variant}"
+            if candidate.is_file():
+                return candidate
     return None
 
 
@@ -167,11 +197,14 @@ def folder_layout(root: Path, split: str | None = None, disparity_scale: float |
     disp_dir = base / "disparity"
     calib = _folder_calib(base)
     entries = []
+    without_gt: list[str] = []
     for left in images_in(left_dir):
         right = find_with_stem(right_dir, left.stem, (left.suffix, *IMAGE_SUFFIXES))
         if right is None:
             raise LayoutError(f"{left}: no right image named {left.stem}.* in {right_dir}")
         disp = find_with_stem(disp_dir, left.stem, (*FLOAT_DISPARITY_SUFFIXES, ".png")) if disp_dir.is_dir() else None
+        if disp_dir.is_dir() and disp is None:
+            without_gt.append(left.name)
         kind: str | float = "auto"
         if disp is not None and disp.suffix.lower() == ".png":
             if disparity_scale is None:
@@ -181,6 +214,11 @@ def folder_layout(root: Path, split: str | None = None, disparity_scale: float |
         entries.append(PairEntry(left.stem, left, right, disp, kind, calib=calib))
     if not entries:
         raise LayoutError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {left_dir}")
+    if without_gt:
+        # found at build time, not after an evaluation or a training epoch has run into it
+        raise LayoutError(f"{disp_dir}: no disparity <name>.{{pfm,npy,tif,png}} for {len(without_gt)} of "
+                          f"{len(entries)} left image(s), e.g. {', '.join(without_gt[:5])}; give every frame its "
+                          "ground truth, or move the disparity/ folder away to use the pairs without it")
     return entries
 
 

@@ -63,8 +63,45 @@ def _check_complete(raw: bytes, path: PathLike) -> None:
         width, height = int.from_bytes(raw[16:20], "big"), int.from_bytes(raw[20:24], "big")
         if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
             raise DataFormatError(f"{path}: implausible PNG size {width}x{height}")
-    if raw.startswith(b"\xff\xd8") and b"\xff\xd9" not in raw.rstrip(b"\x00")[-4:]:
-        raise DataFormatError(f"{path}: truncated JPEG (no end-of-image marker)")
+    if raw.startswith(b"\xff\xd8"):
+        if b"\xff\xd9" not in raw.rstrip(b"\x00")[-4:]:
+            raise DataFormatError(f"{path}: truncated JPEG (no end-of-image marker)")
+        size = _jpeg_size(raw)
+        if size is None:
+            raise DataFormatError(f"{path}: corrupt JPEG (no frame header)")
+        width, height = size
+        # a header can claim 30000x30000 in a few kB: the decoder would allocate gigabytes of grey
+        if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE) or width * height > MAX_JPEG_PIXELS_PER_BYTE * len(raw):
+            raise DataFormatError(f"{path}: implausible JPEG size {width}x{height} for a {len(raw)}-byte file")
+
+
+# even a flat grey JPEG needs about a bit per 8x8 block; 5,000 pixels per byte is far beyond any real file
+MAX_JPEG_PIXELS_PER_BYTE = 5000
+_JPEG_FRAME_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(raw: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's start-of-frame segment, walking the marker segments."""
+    i = 2
+    while i + 4 <= len(raw):
+        if raw[i] != 0xFF:
+            return None
+        marker = raw[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # segments without a length
+            i += 2
+            continue
+        length = int.from_bytes(raw[i + 2:i + 4], "big")
+        if marker in _JPEG_FRAME_MARKERS:
+            if i + 9 > len(raw):
+                return None
+            return int.from_bytes(raw[i + 7:i + 9], "big"), int.from_bytes(raw[i + 5:i + 7], "big")
+        if marker == 0xDA or length < 2:  # image data before any frame header: corrupt
+            return None
+        i += 2 + length
+    return None
 
 
 def _decode(path: PathLike, flags: int) -> np.ndarray:
@@ -97,10 +134,28 @@ def read_image(path: PathLike) -> np.ndarray:
         img = _decode(path, cv2.IMREAD_UNCHANGED)
         if img.ndim == 3:
             img = img[..., 2::-1] if img.shape[2] >= 3 else img  # BGR(A) -> RGB
+        maxval = _netpbm_maxval(path)
+        if maxval is not None and maxval not in (255, 65535):
+            # a 12-bit PGM (maxval 4095) is white at 4095, not at the 65535 of its uint16 samples
+            return _to_rgb_float(img, path, scale=float(maxval))
     return _to_rgb_float(img, path)
 
 
-def _to_rgb_float(img: np.ndarray, path: PathLike) -> np.ndarray:
+def _netpbm_maxval(path: PathLike) -> int | None:
+    """The maxval of a binary PGM/PPM (P5/P6) header, None for other files."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if head[:2] not in (b"P5", b"P6"):
+        return None
+    text = re.sub(rb"#[^\n]*", b" ", head[2:])  # comments may sit anywhere in the header
+    fields = text.split()
+    try:
+        return int(fields[2]) if len(fields) >= 3 else None
+    except ValueError:
+        raise DataFormatError(f"{path}: malformed PGM/PPM header") from None
+
+
+def _to_rgb_float(img: np.ndarray, path: PathLike, scale: float | None = None) -> np.ndarray:
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
     elif img.ndim == 3 and img.shape[2] == 1:
@@ -109,7 +164,9 @@ def _to_rgb_float(img: np.ndarray, path: PathLike) -> np.ndarray:
         img = img[..., :3]
     else:
         raise DataFormatError(f"{path}: expected a grayscale or RGB image, got shape {img.shape}")
-    if img.dtype == np.uint8:
+    if scale is not None and img.dtype in (np.uint8, np.uint16):
+        out = np.minimum(img.astype(np.float32) / np.float32(scale), 1.0)
+    elif img.dtype == np.uint8:
         out = img.astype(np.float32) / 255.0
     elif img.dtype == np.uint16:
         out = img.astype(np.float32) / 65535.0
@@ -205,11 +262,19 @@ def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> 
 def _read_tiff_array(path: PathLike) -> np.ndarray:
     import tifffile
 
-    _read_bytes(path)  # existence check with our message
+    raw = _read_bytes(path)  # existence check with our message
     try:
         arr = tifffile.imread(str(path))
     except Exception as e:  # tifffile raises many types for corrupt input
-        raise DataFormatError(f"{path}: not a readable TIFF ({type(e).__name__}: {e})") from None
+        if "imagecodecs" not in str(e):
+            raise DataFormatError(f"{path}: not a readable TIFF ({type(e).__name__}: {e})") from None
+        # a compression tifffile decodes only with the optional imagecodecs (LZW, as OpenCV and
+        # many cameras write): OpenCV's libtiff reads it
+        arr = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        if arr is None:
+            raise DataFormatError(f"{path}: not a readable TIFF ({type(e).__name__}: {e})") from None
+        if arr.ndim == 3 and arr.shape[2] in (3, 4):
+            arr = arr[..., [2, 1, 0, *range(3, arr.shape[2])]]  # OpenCV's BGR(A) -> the file's RGB(A)
     arr = np.asarray(arr)
     if arr.ndim not in (2, 3) or arr.size == 0:
         raise DataFormatError(f"{path}: expected a 2-D or H×W×C TIFF, got shape {arr.shape}")
@@ -291,6 +356,10 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
             raise DataFormatError(f"{path}: .npy disparity must be floating point, got {disp.dtype}")
     elif kind == "tiff":
         disp = _single_channel(_read_tiff_array(path), path)
+        if not np.issubdtype(disp.dtype, np.floating):
+            # its scale is not recorded: reading 2560 (KITTI-style x256) as 2560 px would be silent
+            raise DataFormatError(f"{path}: TIFF disparity must be floating point (pixels), got {disp.dtype}; "
+                                  "store float32, or a PNG with a declared scale")
     else:
         scale = _png_scale(kind, path)
         raw = _single_channel(_decode(path, cv2.IMREAD_UNCHANGED), path)
@@ -298,6 +367,10 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
             raise DataFormatError(f"{path}: integer disparity PNG must be 8- or 16-bit, got {raw.dtype}")
         if isinstance(kind, str) and kind in ("kitti", "scared") and raw.dtype != np.uint16:
             raise DataFormatError(f"{path}: {kind} disparity must be a 16-bit PNG, got {raw.dtype}")
+        if raw.dtype == np.uint8 and scale > 16:
+            # 8 bits at scale 256 would cap disparities at 1 px: the scale belongs to a 16-bit file
+            raise DataFormatError(f"{path}: an 8-bit PNG cannot hold disparities x{scale:g} (the largest would be "
+                                  f"{255 / scale:.2f} px); is the scale meant for a 16-bit file?")
         disp = raw.astype(np.float32) / np.float32(scale)
     disp = _clean(disp)
     return disp / np.float32(factor) if factor != 1.0 else disp

@@ -433,7 +433,7 @@ def ris2017_layout(root: Path, split: str | None = None, crop: bool = True, **_:
 
 
 def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[str] | None = None,
-                     **_: Any) -> list[PairEntry]:
+                     **options: Any) -> list[PairEntry]:
     """Prepared StereoMIS (``stereomamba data stereomis-prepare``): ``<sequence>/{left,right}/%06d.png``
     with ``<sequence>/stereo_calib.json``."""
     base = root / split if split else root
@@ -446,7 +446,7 @@ def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[s
                           "(run 'stereomamba data stereomis-prepare RAW OUT' first)")
     entries = []
     for seq in seqs:
-        for e in folder_layout(seq):
+        for e in folder_layout(seq, **options):
             e.name = f"{seq.name}/{e.name}"
             e.extra = {"sequence": seq.name}
             entries.append(e)
@@ -455,6 +455,9 @@ def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[s
 
 # ---------------------------------------------------------------------------------------------
 # auto: the layout recognised from the root's content
+
+
+SPLIT_NAMES = ("train", "training", "val", "validation", "test", "testing")
 
 
 def _has_dirs(base: Path, *names: str) -> bool:
@@ -469,7 +472,7 @@ def detect_layout(root: Path, split: str | None = None) -> str:
     """The name of the layout that ``root`` (``root/split`` for the layouts that take the split as
     a sub-folder) follows, recognised from marker folders and file names, without reading images.
 
-    Checked in this order: SceneFlow (``*/frames_cleanpass|frames_finalpass``), KITTI 2015
+    Checked in this order: the plain folder layout (``left/ right/`` in the root itself), SceneFlow (``*/frames_cleanpass|frames_finalpass``), KITTI 2015
     (``[training|testing/]image_2``), KITTI 2012 (``[training|testing/]colored_0``), SCARED
     (``test_data|training_data``), RIS2017 (``instrument_dataset_*``), the plain folder layout
     (``left/ right/``), prepared StereoMIS (``<sequence>/left/, right/``) and
@@ -478,6 +481,9 @@ def detect_layout(root: Path, split: str | None = None) -> str:
     root = Path(root)
     if not root.is_dir():
         raise LayoutError(f"dataset root {root} is not a folder")
+    if _has_dirs(root / split if split else root, "left", "right"):
+        # explicit left/ right/ folders win over marker folders that may sit beside them
+        return "folder"
     if any(_has_dirs(root / sub, "frames_cleanpass") or _has_dirs(root / sub, "frames_finalpass")
            for sub in SCENEFLOW_SUBSETS) or (_has_dirs(root, "disparity") and (
                _has_dirs(root, "frames_cleanpass") or _has_dirs(root, "frames_finalpass"))):
@@ -497,6 +503,11 @@ def detect_layout(root: Path, split: str | None = None) -> str:
     if _has_dirs(base, "left", "right"):
         return "folder"
     subdirs = _subdirs(base)
+    split_like = [d.name for d in subdirs if d.name.lower() in SPLIT_NAMES and _has_dirs(d, "left", "right")]
+    if split_like and not split:
+        # train/ and val/ are splits of one folder dataset, not sequences to merge
+        raise LayoutError(f"{base} holds split folders {', '.join(split_like)} (each with left/, right/): pass "
+                          f"--split {split_like[0]} (or data.train_split / val_split) to read one of them")
     if any(_has_dirs(d, "left", "right") for d in subdirs):
         return "stereomis"
     if middlebury_convention(base) or any(middlebury_convention(d) for d in subdirs):

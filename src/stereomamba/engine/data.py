@@ -90,6 +90,9 @@ class TrainView(Dataset):
     def __getitem__(self, key: tuple[int, int] | int) -> dict[str, Any]:
         index, epoch = key if isinstance(key, tuple) else (key, 0)
         sample = self.dataset[index]
+        if "disparity" not in sample:
+            raise ValueError(f"training sample {sample.get('name', index)!r} has no ground-truth disparity "
+                             "(training needs it for every pair)")
         key = (self.seed, epoch, index)
         if self.crop:
             sample = random_crop(sample, self.crop_size, np.random.default_rng(key), pad=False)  # type: ignore[arg-type]
@@ -132,5 +135,5 @@ def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
 
     if not d.root:
         raise ValueError(f"data.root is empty; dataset {d.dataset!r} needs the folder that holds it")
-    return (build_dataset(d.dataset, d.root, split=d.train_split),
-            build_dataset(d.dataset, d.root, split=d.val_split))
+    return (build_dataset(d.dataset, d.root, split=d.train_split, **d.dataset_options),
+            build_dataset(d.dataset, d.root, split=d.val_split, **d.dataset_options))

@@ -13,7 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+from ..data.datasets import IMAGE_SUFFIXES
+
 VIDEO_LAYOUTS = ("stacked", "side-by-side")
 
 
@@ -50,19 +51,12 @@ def single_pair(left: str | Path, right: str | Path) -> PairSource:
 
 
 def _images_in(folder: Path) -> dict[str, Path]:
-    """{stem: image} of a folder; two images with one stem (a.png, a.jpg) are an error, because
-    pairs are matched by stem and one of them would be dropped without a word."""
+    """{stem: image} of a folder (see :func:`stereomamba.data.datasets.images_in`)."""
+    from ..data.datasets import images_in
+
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: not a directory")
-    images: dict[str, Path] = {}
-    for p in sorted(folder.iterdir()):
-        if p.suffix.lower() not in IMAGE_SUFFIXES:
-            continue
-        if p.stem in images:
-            raise ValueError(f"{folder}: {images[p.stem].name} and {p.name} share the name {p.stem!r}; pairs are "
-                             "matched by name without extension, so keep one of them")
-        images[p.stem] = p
-    return images
+    return {p.stem: p for p in images_in(folder)}
 
 
 def folder_pairs(left_dir: str | Path, right_dir: str | Path) -> PairSource:
@@ -74,7 +68,7 @@ def folder_pairs(left_dir: str | Path, right_dir: str | Path) -> PairSource:
     if only_left or only_right:
         raise ValueError(f"left and right folders do not match: only in {left_dir}: {only_left[:5]}, "
                          f"only in {right_dir}: {only_right[:5]}")
-    stems = sorted(lefts)
+    stems = list(lefts)  # natural order: frame 2 before frame 10 (a --save-video is in order)
     return PairSource([(lefts[s], rights[s]) for s in stems], stems)
 
 
