@@ -100,6 +100,16 @@ def test_resume_refuses_a_changed_recipe_and_new_runs_never_overwrite(full_run: 
         Trainer.new(tiny_config(), full_run)
 
 
+def test_pointer_files_stand_for_their_checkpoint(full_run: Path) -> None:
+    from stereomamba.engine.state import read_pointer
+    from stereomamba.inference.predictor import load_model_for_inference
+
+    best = read_pointer(full_run / "checkpoints", "best")
+    model = load_model_for_inference(weights=full_run / "checkpoints" / "best")
+    expected = weights(best)
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in expected.items())
+
+
 def test_init_weights_are_loaded_strictly(full_run: Path, tmp_path: Path) -> None:
     source = full_run / "checkpoints" / "step_000004"
     run = Trainer.new(tiny_config(f"train.init_weights={source}"), tmp_path / "ft")

@@ -15,7 +15,12 @@ from pathlib import Path
 def configure(parser: argparse.ArgumentParser) -> None:
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
 
-    p = actions.add_parser("scared-prepare", help="rectify raw SCARED keyframes and project their GT to disparity")
+    def action(name: str, help_text: str, example: str) -> argparse.ArgumentParser:
+        return actions.add_parser(name, help=help_text, description=help_text, epilog=f"example: {example}",
+                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+
+    p = action("scared-prepare", "rectify raw SCARED keyframes and project their GT to disparity",
+               "stereomamba data scared-prepare /data/scared_raw /data/scared --original-depth")
     p.add_argument("raw", type=Path, help="root of dataset_N/keyframe_M/ folders (or one of them)")
     p.add_argument("out", type=Path, help="output root (test_data/, training_data/ are created)")
     p.add_argument("--alpha", type=float, default=0.0, help="stereoRectify free scaling (0: valid pixels only)")
@@ -27,32 +32,36 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="also write GT depth in the raw left camera (data/depth_original/*.tiff), which "
                         "the scared-challenge protocol needs (about 2-5 MB per frame)")
 
-    p = actions.add_parser("stereomis-prepare", help="split, rectify and subsample StereoMIS videos")
+    p = action("stereomis-prepare", "split, rectify and subsample StereoMIS videos",
+               "stereomamba data stereomis-prepare /data/StereoMIS /data/stereomis --every 10")
     p.add_argument("raw", type=Path, help="folder of sequences, each with a stacked video and StereoCalibration.ini")
-    p.add_argument("out", type=Path)
+    p.add_argument("out", type=Path, help="output root: <sequence>/{left,right}/%%06d.png + stereo_calib.json")
     p.add_argument("--every", type=int, default=10, help="keep every k-th frame (paper: 10)")
-    p.add_argument("--alpha", type=float, default=0.0)
-    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--alpha", type=float, default=0.0, help="stereoRectify free scaling (0: valid pixels only)")
+    p.add_argument("--max-frames", type=int, default=None, help="at most this many kept frames per sequence")
 
-    p = actions.add_parser("sceneflow-lists", help="write the paper's SceneFlow split lists from the folders")
+    p = action("sceneflow-lists", "write the paper's SceneFlow split lists from the folders",
+               "stereomamba data sceneflow-lists /data/sceneflow --out lists/")
     p.add_argument("root", type=Path, help="folder holding FlyingThings3D/, Monkaa/, Driving/")
     p.add_argument("--out", type=Path, default=None, help="where to write (default: the package's data/splits/)")
     p.add_argument("--pass", dest="render_pass", choices=("cleanpass", "finalpass"), default="cleanpass")
 
-    p = actions.add_parser("synthetic", help="write procedural pairs in the folder layout (PNG + PFM)")
-    p.add_argument("out", type=Path)
-    p.add_argument("--count", type=int, default=16)
+    p = action("synthetic", "write procedural pairs in the folder layout (PNG + PFM)",
+               "stereomamba data synthetic pairs/ --count 100 --size 256x512 --max-disp 96")
+    p.add_argument("out", type=Path, help="output folder: left/, right/, disparity/*.pfm, occlusion/")
+    p.add_argument("--count", type=int, default=16, help="how many pairs")
     p.add_argument("--size", default="256x512", help="HxW")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-disp", type=float, default=96.0)
-    p.add_argument("--min-disp", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0, help="pair i depends only on (seed, i)")
+    p.add_argument("--max-disp", type=float, default=96.0, help="largest disparity in px")
+    p.add_argument("--min-disp", type=float, default=1.0, help="smallest disparity in px")
     p.add_argument("--distribution", default="mixed", help="mixed, uniform, inverse-depth or near")
     p.add_argument("--clean", action="store_true", help="no photometric trouble (views agree exactly)")
 
-    p = actions.add_parser("inspect", help="load a dataset by layout name and summarise it")
-    p.add_argument("--dataset", required=True)
-    p.add_argument("--root", default=None)
-    p.add_argument("--split", default=None)
+    p = action("inspect", "load a dataset by layout name and summarise it",
+               "stereomamba data inspect --dataset auto --root my_pairs/ --samples 3")
+    p.add_argument("--dataset", required=True, help="layout name (auto, folder, kitti, scared, ...)")
+    p.add_argument("--root", default=None, help="dataset root folder (not needed for synthetic)")
+    p.add_argument("--split", default=None, help="split of the dataset (layout specific)")
     p.add_argument("--samples", type=int, default=1, help="how many samples to read and describe")
     p.add_argument("--dataset-option", action="append", default=[], metavar="KEY=VALUE",
                    help="layout option, e.g. disparity_scale=256 (repeatable)")

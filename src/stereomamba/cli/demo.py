@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -52,13 +51,15 @@ def run(args: argparse.Namespace) -> int:
     # keep the pair's disparities inside what the model covers
     pair = make_pair(height, width, seed=args.seed, max_disp=0.75 * max_disp)
     predictor = Predictor(model, device=args.device)
-    # warm-up (the first call builds kernels) on a crop still wider than the disparity range,
-    # which SGBM requires
-    warm_w = min(width, max(128, 32 * math.ceil((max_disp + 1) / 32)))
-    predictor(pair.left[:64, :warm_w], pair.right[:64, :warm_w])
-    t0 = time.perf_counter()
-    disp = predictor(pair.left, pair.right)
-    t_pred = time.perf_counter() - t0
+    # one untimed call at full size (the first builds kernels and grows the allocator's pools),
+    # then the median of three timed ones: a single cold call reads several times slower
+    predictor(pair.left, pair.right)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        disp = predictor(pair.left, pair.right)
+        times.append(time.perf_counter() - t0)
+    t_pred = float(np.median(times))
 
     everywhere = disparity_metrics(disp, pair.disparity, max_disp=max_disp)
     visible = disparity_metrics(disp, pair.disparity, max_disp=max_disp, mask=~pair.occluded)
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     cv2.imwrite(str(written["error"]), _error_map(disp, pair.disparity, valid))
     summary = {
         "model": args.model, "architecture": model.config.architecture, "size": [height, width], "seed": args.seed,
-        "device": str(predictor.device), "predict_seconds": round(t_pred, 3),
+        "device": str(predictor.device), "predict_seconds": round(t_pred, 3), "predict_timing": "median of 3 after 1 warm-up",
         "all_pixels": {k: round(v, 4) for k, v in everywhere.items()},
         "non_occluded": {k: round(v, 4) for k, v in visible.items()},
         "files": {k: str(v) for k, v in written.items()},
@@ -87,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"model {args.model} ({model.config.architecture}) on a {height}x{width} procedural pair (seed {args.seed})")
     print(f"EPE {everywhere['epe']:.3f} px, Bad3 {everywhere['bad3']:.2f} % (all pixels); "
           f"EPE {visible['epe']:.3f} px, Bad3 {visible['bad3']:.2f} % (non-occluded)")
-    print(f"prediction {t_pred * 1000:.0f} ms on {predictor.device}; total {time.perf_counter() - t_start:.1f} s")
+    print(f"prediction {t_pred * 1000:.0f} ms on {predictor.device} (median of 3 after a warm-up); "
+          f"total {time.perf_counter() - t_start:.1f} s")
     print(f"wrote {len(written) + 1} files to {out}/ (disparity PFM + 16-bit PNG, colour map 0-{max_disp:g} px, "
           "error map 0-8 px, point cloud PLY, demo_metrics.json)")
     return 0

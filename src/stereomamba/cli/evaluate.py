@@ -58,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
                         "root": None if args.root is None else str(args.root),
                         "split": args.split, "model": model_name, "weights": weights, "onnx": onnx,
                         "device": predictor.device_name, "dtype": predictor.dtype_name, "scale": predictor.scale,
+                        # the range the model searched (network pixels; options.max_disp is the GT cap)
+                        "model_max_disp": predictor.config.max_disp,
                         "title": f"{label} on {args.dataset} ({args.protocol})"})
         # one model: reports straight in --out; several: one sub-folder each plus a comparison
         paths = write_reports(out if len(targets) == 1 else out / label, rows, summary)

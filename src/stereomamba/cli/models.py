@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -19,7 +20,9 @@ def run(args: argparse.Namespace) -> int:
     rows = [("name", "parameters", "input", "max_disp", "weights", "description")]
     for name in names:
         entry = get_entry(name)
-        n_params = sum(p.numel() for p in create_model(name).parameters())
+        with warnings.catch_warnings():  # counting parameters: "randomly initialised" is beside the point
+            warnings.simplefilter("ignore", UserWarning)
+            n_params = sum(p.numel() for p in create_model(name).parameters())
         rows.append((name, f"{n_params:,}", f"any HxW (padded to x{entry.size_multiple})",
                      str(entry.default_config.max_disp), "bundled" if entry.pretrained_dir else "-",
                      entry.description))

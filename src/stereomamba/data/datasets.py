@@ -99,7 +99,7 @@ def _check_calibration_size(entry: PairEntry, width: int, height: int) -> None:
     size = calib.get("width"), calib.get("height")
     if None not in size and (int(size[0]), int(size[1])) != (width, height):
         raise io.DataFormatError(f"{entry.left}: the image is {width}x{height} but its calibration "
-                                 f"{calib.get('source') or ''} describes {size[0]}x{size[1]} images")
+                                 f"{calib.get('source') or ''} describes {size[0]}x{size[1]} images (width x height)")
 
 
 def _crop_window(entry: PairEntry, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:

@@ -111,7 +111,9 @@ def _check_choices(cfg: ExperimentConfig) -> None:
 
 def load_init_weights(model: nn.Module, directory: str) -> None:
     """Strictly load weights from a folder in our format (a checkpoint, or `stereomamba convert` output)."""
-    folder = Path(directory)
+    from ..checkpoint import resolve_model_dir
+
+    folder = resolve_model_dir(directory)  # also a run's checkpoints/best or latest
     if not folder.is_dir():
         raise FileNotFoundError(f"train.init_weights: {folder} is not a folder; expected our format "
                                 "(weights.safetensors + config.json, e.g. from `stereomamba convert`)")
@@ -234,6 +236,9 @@ class Trainer:
         model = build_model(cfg)
         if cfg.train.init_weights and resume_from is None:
             load_init_weights(model, cfg.train.init_weights)
+        if cfg.train.sync_bn and not ctx.distributed:
+            warnings.warn("train.sync_bn has no effect in a single process (one process's BatchNorm already sees "
+                          "the whole batch); it applies under torchrun", stacklevel=2)
         if cfg.train.sync_bn and ctx.distributed:
             if ctx.device.type != "cuda":
                 raise ValueError("train.sync_bn needs CUDA (PyTorch's SyncBatchNorm has no CPU kernel); on CPU "

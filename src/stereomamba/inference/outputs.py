@@ -56,7 +56,7 @@ class DepthCalibration:
         would be wrong by that ratio, and so would every depth."""
         if self.size is not None and tuple(self.size) != (width, height):
             raise ValueError(f"{name}: the image is {width}x{height} but the calibration {self.source} describes "
-                             f"{self.size[0]}x{self.size[1]} images (resize the calibration or the images)")
+                             f"{self.size[0]}x{self.size[1]} images (width x height; resize the calibration or the images)")
 
 
 def colorize_disparity(disp: np.ndarray, vmax: float, vmin: float = 0.0, colormap: str = "turbo") -> np.ndarray:

@@ -51,7 +51,13 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
     ``max_disp`` rebuilds the model with another disparity range (the cost volume's depth); the
     weights do not depend on it. ``overrides`` are further :class:`ModelConfig` fields.
     """
-    from ..checkpoint import WEIGHTS_NAME, load_state_dict_strict, read_config, read_weights
+    from ..checkpoint import (
+        WEIGHTS_NAME,
+        load_state_dict_strict,
+        read_config,
+        read_weights,
+        resolve_model_dir,
+    )
     from ..config import apply_overrides
     from ..registry import build_from_config, create_model, get_entry
 
@@ -63,7 +69,7 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
             raise ValueError(f"--max-disp must be positive, got {max_disp}")
         changes["max_disp"] = int(max_disp)
     if weights is not None:
-        directory = Path(weights)
+        directory = resolve_model_dir(weights)  # also a run's checkpoints/best or latest
         if not directory.is_dir():
             raise FileNotFoundError(f"--weights {directory}: not a directory (expected weights.safetensors + config.json)")
         cfg, _ = read_config(directory)
@@ -156,7 +162,7 @@ class Predictor:
                                  + (" (divide 8-bit values by 255)" if hi > 1.5 else ""))
         if left.shape != right.shape:
             raise ValueError(f"left image is {left.shape[1]}x{left.shape[0]} but right is "
-                             f"{right.shape[1]}x{right.shape[0]}: a stereo pair must be rectified to one size")
+                             f"{right.shape[1]}x{right.shape[0]} (width x height): a stereo pair must be rectified to one size")
 
     def _resize(self, img: np.ndarray, width: int, height: int) -> np.ndarray:
         shrink = width < img.shape[1]

@@ -84,6 +84,18 @@ def _failure_reason(exc: Exception) -> str:
     return lines[-1] if lines else ""
 
 
+def _put_pip_ninja_on_path() -> None:
+    """torch looks for ``ninja`` on PATH; the pip package installs it beside the interpreter, which
+    is not on PATH when a virtual environment's python is run without activating it."""
+    if shutil.which("ninja") is not None:
+        return
+    try:
+        import ninja
+    except ImportError:
+        return
+    os.environ["PATH"] = str(ninja.BIN_DIR) + os.pathsep + os.environ.get("PATH", "")
+
+
 @functools.lru_cache(maxsize=1)
 def _build() -> tuple[ModuleType | None, str]:
     compiler = os.environ.get("CXX", "c++")
@@ -92,6 +104,7 @@ def _build() -> tuple[ModuleType | None, str]:
                    "g++); using pure PyTorch on CPU")
         warnings.warn(message, RuntimeWarning, stacklevel=3)
         return None, message
+    _put_pip_ninja_on_path()
     try:
         from torch.utils.cpp_extension import load
 
