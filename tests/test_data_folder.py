@@ -88,7 +88,7 @@ def test_a_calibration_of_other_sized_images_is_refused(tmp_path):
     _write_pair(tmp_path, "a")
     (tmp_path / "calib.txt").write_text("cam0=[500 0 8; 0 500 6; 0 0 1]\ncam1=[500 0 8; 0 500 6; 0 0 1]\n"
                                         "baseline=100\nwidth=1000\nheight=800\n")
-    with pytest.raises(ValueError, match="the image is 16x12 but its calibration .* describes 1000x800"):
+    with pytest.raises(ValueError, match="the image is 16x12 but the calibration .* describes 1000x800"):
         build_dataset("folder", tmp_path)[0]
 
 

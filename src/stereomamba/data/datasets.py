@@ -94,12 +94,11 @@ def load_entry(entry: PairEntry) -> dict[str, Any]:
 
 
 def _check_calibration_size(entry: PairEntry, width: int, height: int) -> None:
-    """A calibration of other-sized images would scale every depth by the size ratio."""
+    from ..geometry.calibration import check_image_size
+
     calib = entry.calib or {}
-    size = calib.get("width"), calib.get("height")
-    if None not in size and (int(size[0]), int(size[1])) != (width, height):
-        raise io.DataFormatError(f"{entry.left}: the image is {width}x{height} but its calibration "
-                                 f"{calib.get('source') or ''} describes {size[0]}x{size[1]} images (width x height)")
+    size = (calib["width"], calib["height"]) if "width" in calib and "height" in calib else None
+    check_image_size(size, width, height, str(entry.left), calib.get("source") or "")
 
 
 def _crop_window(entry: PairEntry, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:

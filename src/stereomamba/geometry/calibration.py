@@ -132,6 +132,14 @@ class StereoCalibration:
         return self
 
 
+def check_image_size(size: tuple[int, int] | None, width: int, height: int, where: str, source: str = "") -> None:
+    """Refuse images of another size than a calibration's ``size`` (W, H; None: unknown): focal
+    length and principal point would be off by the ratio, and so would every depth."""
+    if size is not None and (int(size[0]), int(size[1])) != (width, height):
+        raise CalibrationError(f"{where}: the image is {width}x{height} but the calibration {source} describes "
+                               f"{size[0]}x{size[1]} images (width x height; resize the calibration or the images)")
+
+
 def calibration_field(calib: Any, key: str, default: Any = None) -> Any:
     """A field of a calibration given as a :class:`StereoCalibration` or as its ``to_dict()``
     (what a dataset sample carries after collation)."""

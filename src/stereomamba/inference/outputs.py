@@ -54,9 +54,9 @@ class DepthCalibration:
     def check_image(self, width: int, height: int, name: str) -> None:
         """Refuse images of another size than the calibration's: focal length and principal point
         would be wrong by that ratio, and so would every depth."""
-        if self.size is not None and tuple(self.size) != (width, height):
-            raise ValueError(f"{name}: the image is {width}x{height} but the calibration {self.source} describes "
-                             f"{self.size[0]}x{self.size[1]} images (width x height; resize the calibration or the images)")
+        from ..geometry.calibration import check_image_size
+
+        check_image_size(self.size, width, height, name, self.source)
 
 
 def colorize_disparity(disp: np.ndarray, vmax: float, vmin: float = 0.0, colormap: str = "turbo") -> np.ndarray:
