@@ -62,6 +62,31 @@ def test_a_build_killed_earlier_does_not_hang_the_next_process(tmp_path):
     assert not (tmp_path / name / "lock").exists()
 
 
+def test_a_failed_build_is_remembered_not_recompiled_by_every_process(no_compiler, monkeypatch, tmp_path):
+    import shutil
+    import sys
+
+    import torch.utils.cpp_extension as cpp_extension
+
+    monkeypatch.setenv("CXX", sys.executable)  # "a compiler exists"; load() itself is replaced below
+    if shutil.which("ninja") is None:
+        pytest.skip("ninja is not installed")
+    calls = []
+
+    def failing_load(**kwargs):
+        calls.append(kwargs["name"])
+        raise RuntimeError("Error building extension\nsrc.cpp:1: error: 'foo' was not declared\nninja: build stopped")
+
+    monkeypatch.setattr(cpp_extension, "load", failing_load)
+    with pytest.warns(RuntimeWarning, match="error: 'foo' was not declared"):
+        ok, _ = cpp_kernel.status()
+    assert not ok and len(calls) == 1
+    cpp_kernel._build.cache_clear()  # as a new process would start
+    with pytest.warns(RuntimeWarning, match=r"an earlier build failed: .*'foo'.*delete .*\.failed to retry"):
+        ok, _ = cpp_kernel.status()
+    assert not ok and len(calls) == 1  # not compiled again
+
+
 def test_device_rules(monkeypatch):
     monkeypatch.delenv(backends.ENV_VAR, raising=False)
     # a device no compiled backend handles always gets pure PyTorch

@@ -105,11 +105,25 @@ def _build() -> tuple[ModuleType | None, str]:
         warnings.warn(message, RuntimeWarning, stacklevel=3)
         return None, message
     _put_pip_ninja_on_path()
+    if shutil.which("ninja") is None:  # a missing tool is not a failed build: nothing to remember
+        message = ("C++ kernel unavailable (ninja, which torch builds extensions with, is not installed: pip install "
+                   "ninja); using pure PyTorch on CPU")
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+        return None, message
+    name = _extension_name()
+    failed_marker: Path | None = None
     try:
         from torch.utils.cpp_extension import load
 
-        name = _extension_name()
         build_dir = _build_directory(name)
+        failed_marker = build_dir.parent / f".{name}.failed"
+        if failed_marker.is_file():
+            # a compile error repeats: every new process would pay minutes for the same failure
+            reason = failed_marker.read_text().strip()
+            message = (f"C++ kernel unavailable (an earlier build failed: {reason}; delete {failed_marker} to "
+                       "retry); using pure PyTorch on CPU")
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
+            return None, message
         with _exclusive_build(build_dir):
             if not (build_dir / f"{name}.so").is_file():
                 sys.stderr.write("stereomamba: compiling the C++ CPU kernels (first use on this machine; "
@@ -123,8 +137,11 @@ def _build() -> tuple[ModuleType | None, str]:
                 verbose=False,
             )
     except Exception as exc:  # no ninja, a compiler error, read-only cache, ...: fall back, say why
-        message = (f"C++ kernel unavailable ({type(exc).__name__}: {_failure_reason(exc)[:200]}); "
-                   "using pure PyTorch on CPU")
+        reason = f"{type(exc).__name__}: {_failure_reason(exc)[:200]}"
+        if failed_marker is not None:
+            with contextlib.suppress(OSError):  # a read-only cache cannot remember; it retries next time
+                failed_marker.write_text(reason + "\n")
+        message = f"C++ kernel unavailable ({reason}); using pure PyTorch on CPU"
         warnings.warn(message, RuntimeWarning, stacklevel=3)
         return None, message
     return module, f"C++ kernel built ({module.__name__})"
