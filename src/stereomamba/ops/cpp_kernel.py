@@ -96,20 +96,21 @@ def _put_pip_ninja_on_path() -> None:
     os.environ["PATH"] = str(ninja.BIN_DIR) + os.pathsep + os.environ.get("PATH", "")
 
 
+def _unavailable(reason: str) -> tuple[None, str]:
+    """The fallback to pure PyTorch, said once as a warning (to the caller of :func:`status`)."""
+    message = f"C++ kernel unavailable ({reason}); using pure PyTorch on CPU"
+    warnings.warn(message, RuntimeWarning, stacklevel=4)
+    return None, message
+
+
 @functools.lru_cache(maxsize=1)
 def _build() -> tuple[ModuleType | None, str]:
     compiler = os.environ.get("CXX", "c++")
     if shutil.which(compiler) is None:
-        message = (f"C++ kernel unavailable (no C++ compiler: {compiler!r} is not on PATH; set CXX or install "
-                   "g++); using pure PyTorch on CPU")
-        warnings.warn(message, RuntimeWarning, stacklevel=3)
-        return None, message
+        return _unavailable(f"no C++ compiler: {compiler!r} is not on PATH; set CXX or install g++")
     _put_pip_ninja_on_path()
     if shutil.which("ninja") is None:  # a missing tool is not a failed build: nothing to remember
-        message = ("C++ kernel unavailable (ninja, which torch builds extensions with, is not installed: pip install "
-                   "ninja); using pure PyTorch on CPU")
-        warnings.warn(message, RuntimeWarning, stacklevel=3)
-        return None, message
+        return _unavailable("ninja, which torch builds extensions with, is not installed: pip install ninja")
     name = _extension_name()
     failed_marker: Path | None = None
     try:
@@ -120,10 +121,7 @@ def _build() -> tuple[ModuleType | None, str]:
         if failed_marker.is_file():
             # a compile error repeats: every new process would pay minutes for the same failure
             reason = failed_marker.read_text().strip()
-            message = (f"C++ kernel unavailable (an earlier build failed: {reason}; delete {failed_marker} to "
-                       "retry); using pure PyTorch on CPU")
-            warnings.warn(message, RuntimeWarning, stacklevel=3)
-            return None, message
+            return _unavailable(f"an earlier build failed: {reason}; delete {failed_marker} to retry")
         with _exclusive_build(build_dir):
             if not (build_dir / f"{name}.so").is_file():
                 sys.stderr.write("stereomamba: compiling the C++ CPU kernels (first use on this machine; "
@@ -141,9 +139,7 @@ def _build() -> tuple[ModuleType | None, str]:
         if failed_marker is not None:
             with contextlib.suppress(OSError):  # a read-only cache cannot remember; it retries next time
                 failed_marker.write_text(reason + "\n")
-        message = f"C++ kernel unavailable ({reason}); using pure PyTorch on CPU"
-        warnings.warn(message, RuntimeWarning, stacklevel=3)
-        return None, message
+        return _unavailable(reason)
     return module, f"C++ kernel built ({module.__name__})"
 
 
