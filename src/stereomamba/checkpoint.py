@@ -117,17 +117,6 @@ def save_model(model: nn.Module, directory: str | Path, extra: dict[str, Any] | 
     return directory
 
 
-def resolve_model_dir(path: str | Path) -> Path:
-    """A model folder, or a training run's pointer file (``checkpoints/best``, ``latest``: a text
-    file naming a sibling checkpoint folder) resolved to the folder it names."""
-    path = Path(path)
-    if path.is_file() and path.stat().st_size < 256:
-        target = path.parent / path.read_text().strip()
-        if target.is_dir() and (target / WEIGHTS_NAME).is_file():
-            return target
-    return path
-
-
 def read_config(directory: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     directory = Path(directory)
     path = directory / CONFIG_NAME

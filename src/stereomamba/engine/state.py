@@ -58,6 +58,17 @@ def write_pointer(checkpoints: Path, name: str, target: str) -> None:
     atomic_write_bytes(checkpoints / name, (target + "\n").encode())
 
 
+def resolve_model_dir(path: str | Path) -> Path:
+    """A model folder as given, or a run's pointer file (``checkpoints/best``, ``latest``) resolved
+    by :func:`read_pointer` to the checkpoint folder it names."""
+    path = Path(path)
+    if path.is_file() and path.name in ("best", "latest"):
+        target = read_pointer(path.parent, path.name)
+        if target is not None:
+            return target
+    return path
+
+
 def read_pointer(checkpoints: Path, name: str) -> Path | None:
     path = checkpoints / name
     if not path.is_file():

@@ -111,7 +111,7 @@ def _check_choices(cfg: ExperimentConfig) -> None:
 
 def load_init_weights(model: nn.Module, directory: str) -> None:
     """Strictly load weights from a folder in our format (a checkpoint, or `stereomamba convert` output)."""
-    from ..checkpoint import resolve_model_dir
+    from .state import resolve_model_dir
 
     folder = resolve_model_dir(directory)  # also a run's checkpoints/best or latest
     if not folder.is_dir():

@@ -51,14 +51,9 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
     ``max_disp`` rebuilds the model with another disparity range (the cost volume's depth); the
     weights do not depend on it. ``overrides`` are further :class:`ModelConfig` fields.
     """
-    from ..checkpoint import (
-        WEIGHTS_NAME,
-        load_state_dict_strict,
-        read_config,
-        read_weights,
-        resolve_model_dir,
-    )
+    from ..checkpoint import WEIGHTS_NAME, load_state_dict_strict, read_config, read_weights
     from ..config import apply_overrides
+    from ..engine.state import resolve_model_dir
     from ..registry import build_from_config, create_model, get_entry
 
     if (model_name is None) == (weights is None):
