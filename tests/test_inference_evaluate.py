@@ -253,3 +253,14 @@ def test_evaluate_cli_compares_models_side_by_side(tmp_path, capsys):
     assert main(["evaluate", "--model", "sgbm", "--model", "sgbm", *common]) == 1
     assert "distinct names" in capsys.readouterr().err
     assert main(["evaluate", *common]) == 1
+
+
+def test_a_frame_without_usable_ground_truth_is_skipped_not_a_nan_row():
+    from stereomamba.metrics.protocols import disparity_frame
+
+    negative = np.full((4, 5), -8.0)
+    assert disparity_frame(np.zeros((4, 5)), negative) is None
+    data = [_sample("a", np.full((4, 5), 10.0)), _sample("b", np.full((4, 5), 500.0))]  # b: beyond 0 < gt < 192
+    rows, summary = evaluate(_constant(11.0), data, EvalOptions("disparity"), progress=False)
+    assert summary["frames_evaluated"] == 1 and summary["overall"]["epe"] == 1.0
+    assert summary["skipped"] == [{"name": "b", "reason": "no ground-truth pixel with 0 < gt < 192"}]

@@ -131,10 +131,9 @@ class FrameEvaluator:
                                  "scared-paper protocol needs each keyframe's stereo_calib.json")
             out = P.scared_paper_frame(pred, gt, calib[0], calib[1], self.opts.max_disp, self.opts.min_gt_fraction)
             return out if out is not None else f"under {self.opts.min_gt_fraction:.0%} of pixels have GT"
-        usable = (gt > 0) & (gt < self.opts.max_disp) & (True if valid is None else valid)
-        if not usable.any():  # all invalid, negative or beyond the range: nothing to score, not a NaN row
-            return f"no ground-truth pixel with 0 < gt < {self.opts.max_disp:g}"
         out = P.disparity_frame(pred, gt, mask=valid, max_disp=self.opts.max_disp)
+        if out is None:
+            return f"no ground-truth pixel with 0 < gt < {self.opts.max_disp:g}"
         if calib is not None:
             has_gt = gt > 0 if valid is None else valid & (gt > 0)
             filled = fill_invalid_predictions(np.asarray(pred, dtype=np.float64))

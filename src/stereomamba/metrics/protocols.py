@@ -35,9 +35,11 @@ PROTOCOLS = ("disparity", "scared-paper", "scared-challenge", "photometric", "ph
 
 
 def disparity_frame(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None,
-                    max_disp: float = 192.0) -> dict[str, float]:
-    """EPE / Bad-1,2,3,5 / D1 on ``0 < gt < max_disp`` (and ``mask``)."""
-    return disparity_metrics(pred, gt, max_disp=max_disp, mask=mask)
+                    max_disp: float = 192.0) -> dict[str, float] | None:
+    """EPE / Bad-1,2,3,5 / D1 on ``0 < gt < max_disp`` (and ``mask``), or None when no pixel is
+    there to score (all invalid, negative or beyond the range): a frame to skip, not a NaN row."""
+    out = disparity_metrics(pred, gt, max_disp=max_disp, mask=mask)
+    return out if out["valid_pixels"] > 0 else None
 
 
 def scared_paper_frame(pred: np.ndarray, gt: np.ndarray, fx: float, baseline: float,
