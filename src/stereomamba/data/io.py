@@ -104,8 +104,9 @@ def _jpeg_size(raw: bytes) -> tuple[int, int] | None:
     return None
 
 
-def _decode(path: PathLike, flags: int) -> np.ndarray:
-    raw = _read_bytes(path)
+def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
+    """Decode ``path`` (its bytes ``raw`` when the caller has read them already)."""
+    raw = _read_bytes(path) if raw is None else raw
     if not raw:
         raise DataFormatError(f"{path}: empty file")
     _check_complete(raw, path)
@@ -131,20 +132,20 @@ def read_image(path: PathLike) -> np.ndarray:
     if Path(path).suffix.lower() in (".tif", ".tiff"):
         img = _read_tiff_array(path)
     else:
-        img = _decode(path, cv2.IMREAD_UNCHANGED)
+        raw = _read_bytes(path)
+        img = _decode(path, cv2.IMREAD_UNCHANGED, raw)
         if img.ndim == 3:
             img = img[..., 2::-1] if img.shape[2] >= 3 else img  # BGR(A) -> RGB
-        maxval = _netpbm_maxval(path)
+        maxval = _netpbm_maxval(raw, path)
         if maxval is not None and maxval not in (255, 65535):
             # a 12-bit PGM (maxval 4095) is white at 4095, not at the 65535 of its uint16 samples
             return _to_rgb_float(img, path, scale=float(maxval))
     return _to_rgb_float(img, path)
 
 
-def _netpbm_maxval(path: PathLike) -> int | None:
+def _netpbm_maxval(raw: bytes, path: PathLike) -> int | None:
     """The maxval of a binary PGM/PPM (P5/P6) header, None for other files."""
-    with open(path, "rb") as f:
-        head = f.read(512)
+    head = raw[:512]
     if head[:2] not in (b"P5", b"P6"):
         return None
     text = re.sub(rb"#[^\n]*", b" ", head[2:])  # comments may sit anywhere in the header
