@@ -105,8 +105,28 @@ def test_predict_and_benchmark_run_the_onnx_file(tmp_path, tiny_onnx, capsys):
                  "--out", str(out), "--save-numpy"]) == 0
     disp = np.load(next(out.glob("*_disp.npy")))
     assert disp.shape == (50, 80) and np.isfinite(disp).all()
+    capsys.readouterr()
     assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--runs", "2", "--warmup", "0"]) == 0
-    assert "onnxruntime" in capsys.readouterr().out
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| tiny.onnx"))
+    # the PyTorch model's parameter count, recorded at export (the graph has no torch parameters)
+    assert f"| {sum(p.numel() for p in model.parameters()):,} |" in row
+
+
+def test_onnx_sidecar_without_a_parameter_count_is_reported_unknown(tmp_path, tiny_onnx):
+    import json
+    import shutil
+
+    from stereomamba.inference.benchmark import markdown_table, time_model
+
+    _, path = tiny_onnx
+    old = tmp_path / "old.onnx"
+    shutil.copy(path, old)
+    meta = json.loads(path.with_suffix(".onnx.json").read_text())
+    del meta["parameters"]  # sidecars written before the count was recorded
+    (tmp_path / "old.onnx.json").write_text(json.dumps(meta))
+    result = time_model(OnnxStereoModel(old), "old", (64, 96), torch.device("cpu"), torch.float32, "fp32",
+                        runs=1, warmup=0, progress=False)
+    assert result.parameters is None and "| old | n/a |" in markdown_table([result])
 
 
 def test_predict_with_onnx_scales_the_disparity_range_and_refuses_flags_it_cannot_honour(tmp_path, tiny_onnx, capsys):

@@ -105,6 +105,7 @@ def export_onnx(model: nn.Module, path: str | Path, height: int, width: int, bat
 
         onnx.checker.check_model(str(path))
     meta = {"model": to_dict(cfg), "height": height, "width": width, "opset": opset,
+            "parameters": sum(p.numel() for p in model.parameters()),
             "inputs": "left, right: normalised float32 Bx3xHxW", "output": "disparity: float32 BxHxW"}
     _sidecar(path).write_text(json.dumps(meta, indent=2) + "\n")
     return path
@@ -152,6 +153,10 @@ class OnnxStereoModel(nn.Module):
         meta: dict[str, Any] = json.loads(side.read_text())
         self.config = from_dict(ModelConfig, meta["model"])
         self.height, self.width = int(meta["height"]), int(meta["width"])
+        # the PyTorch model's count, recorded at export (constant folding changes the graph's
+        # initializers, so they cannot be counted instead); None for sidecars written before
+        count = meta.get("parameters")
+        self.num_parameters: int | None = int(count) if count is not None else None
         try:
             self.session = ort.InferenceSession(str(self.path), providers=providers or ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for corrupt files

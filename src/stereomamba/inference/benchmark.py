@@ -32,7 +32,7 @@ class BenchResult:
     device: str
     dtype: str
     threads: int
-    parameters: int
+    parameters: int | None  # None: not known (an ONNX file exported without the count)
     warmup: int
     runs: int
     median_ms: float
@@ -169,6 +169,13 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def count_parameters(model: nn.Module) -> int | None:
+    """The network's parameter count; an ONNX model reports the count recorded at export."""
+    if hasattr(model, "num_parameters"):  # OnnxStereoModel holds no torch parameters
+        return model.num_parameters  # type: ignore[no-any-return]
+    return sum(p.numel() for p in model.parameters())
+
+
 def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch.device, dtype: torch.dtype,
                dtype_name: str, runs: int = 30, warmup: int = 10, progress: bool = True) -> BenchResult:
     """Benchmark one model at one size (see the module docstring for the protocol)."""
@@ -211,7 +218,7 @@ def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch
     q1, q3 = np.percentile(ms, [25, 75])
     return BenchResult(
         model=name, height=h, width=w, device=device_name(device), dtype=dtype_name,
-        threads=torch.get_num_threads(), parameters=sum(p.numel() for p in model.parameters()),
+        threads=torch.get_num_threads(), parameters=count_parameters(model),
         warmup=warmup, runs=runs, median_ms=float(np.median(ms)), min_ms=float(ms.min()), max_ms=float(ms.max()),
         iqr_ms=float(q3 - q1), fps=float(1000.0 / np.median(ms)), peak_memory_mb=peak / 2**20, memory_kind=kind,
         tf32=tf32_state(device))
@@ -229,7 +236,8 @@ def markdown_table(results: list[BenchResult]) -> str:
              "| peak memory MB |",
              "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
-        lines.append(f"| {r.model} | {r.parameters:,} | {r.height}x{r.width} | {r.warmup} + {r.runs} | "
+        params = "n/a" if r.parameters is None else f"{r.parameters:,}"
+        lines.append(f"| {r.model} | {params} | {r.height}x{r.width} | {r.warmup} + {r.runs} | "
                      f"{r.median_ms:.1f} | {r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | {r.fps:.3g} | "
                      f"{r.peak_memory_mb:.0f} |")
     short = [f"{r.model} {r.height}x{r.width}" for r in results if r.warmup < PROTOCOL_WARMUP or r.runs < PROTOCOL_RUNS]
