@@ -208,7 +208,7 @@ def test_evaluate_cli_on_a_folder_dataset_with_calibration(tmp_path, capsys):
     assert summary["dataset_description"].startswith("folder (recognised by 'auto') at ")
     with (out / "per_image.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert [r["name"] for r in rows] == ["00", "01"]
+    assert [r["name"] for r in rows] == ["00", "01"] and {r["protocol"] for r in rows} == {"disparity"}
     # independent check: the same predictions scored by hand
     predictor = Predictor(load_model_for_inference("sgbm", max_disp=32), device="cpu")
     from stereomamba.data.io import read_image
@@ -264,3 +264,25 @@ def test_a_frame_without_usable_ground_truth_is_skipped_not_a_nan_row():
     rows, summary = evaluate(_constant(11.0), data, EvalOptions("disparity"), progress=False)
     assert summary["frames_evaluated"] == 1 and summary["overall"]["epe"] == 1.0
     assert summary["skipped"] == [{"name": "b", "reason": "no ground-truth pixel with 0 < gt < 192"}]
+
+
+def test_depth_mae_leaves_out_infinite_ground_truth():
+    # Middlebury 2014 / ETH3D mark "no GT" with inf: depth there is unknown, not 0
+    gt = np.array([[10.0, 10.0], [np.inf, 10.0]])
+    sample = _sample("x", gt, calib={"fx": 100.0, "baseline": 5.0})
+    sample["valid"] = torch.ones(2, 2, dtype=torch.bool)  # a loader that passed the inf through
+    for s in (sample, {k: v for k, v in sample.items() if k != "valid"}):
+        rows, _ = evaluate(_constant(10.0), [s], EvalOptions("disparity"), progress=False)
+        assert rows[0]["valid_pixels"] == 3 and rows[0]["depth_mae"] == 0.0
+
+
+def test_a_photometric_frame_with_nothing_to_score_is_skipped_with_its_reason():
+    left, right = make_shifted_pair(16, 32, 2)
+    data = [_sample("good", np.zeros((16, 32)), left, right), _sample("lost", np.zeros((16, 32)), left, right)]
+    # the second frame's every source lies outside the image: no pixel left to compare
+    answers = iter([2.0, 1e6])
+    rows, summary = evaluate(lambda l, r: np.full(l.shape[:2], next(answers), np.float32), data,
+                             EvalOptions("photometric"), progress=False)
+    assert summary["frames_evaluated"] == 1 and summary["frames_skipped"] == 1
+    assert summary["skipped"][0]["name"] == "lost" and "outside the image" in summary["skipped"][0]["reason"]
+    assert summary["overall"]["ssim"] == pytest.approx(1.0, abs=1e-6)

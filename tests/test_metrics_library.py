@@ -249,10 +249,10 @@ def test_masked_lpips_averages_only_the_valid_pixels(stand_in_lpips):
     # the standard photometric protocol: left columns whose source leaves the image are excluded
     # (they are also filled with the target), so LPIPS covers only reconstructed pixels
     g = np.random.default_rng(0)
-    right = g.random((8, 12, 3))
+    right = g.random((12, 24, 3))  # SSIM needs rows and columns 5 px from the border
     left = np.zeros_like(right)
     left[:, 3:] = right[:, :-3]  # left(x) = right(x - 3)
-    out = photometric_frame(left, right, np.full((8, 12), 3.0), lpips_fn=distance)
-    assert out["valid_fraction"] == pytest.approx(9 / 12) and out["lpips"] == pytest.approx(0.0, abs=1e-12)
-    wrong = photometric_frame(left, right, np.full((8, 12), 1.0), lpips_fn=distance)
+    out = photometric_frame(left, right, np.full((12, 24), 3.0), lpips_fn=distance)
+    assert out["valid_fraction"] == pytest.approx(21 / 24) and out["lpips"] == pytest.approx(0.0, abs=1e-12)
+    wrong = photometric_frame(left, right, np.full((12, 24), 1.0), lpips_fn=distance)
     assert wrong["lpips"] > 0.1

@@ -26,6 +26,7 @@ from ..metrics import protocols as P
 from ..metrics.depth import depth_from_disparity, depth_mae
 from ..metrics.disparity import INVALID_PREDICTION_POLICY, fill_invalid_predictions
 from ..metrics.lpips_metric import LpipsDistance, load_lpips, lpips_unavailable_reason
+from ..metrics.photometric import SSIM_WINDOW
 
 DISPARITY_METRICS = ["epe", "bad1", "bad2", "bad3", "bad5", "d1"]
 PHOTOMETRIC_METRICS = ["ssim", "psnr"]
@@ -117,7 +118,10 @@ class FrameEvaluator:
         """Metrics, or the reason the frame is skipped."""
         protocol = self.opts.protocol
         if protocol == "photometric":
-            return P.photometric_frame(_hwc(sample["left"]), _hwc(sample["right"]), pred, self.lpips_fn)
+            scored = P.photometric_frame(_hwc(sample["left"]), _hwc(sample["right"]), pred, self.lpips_fn)
+            return scored if scored is not None else (
+                "no pixel to score: every source of right(x - d) lies outside the image, or no valid "
+                f"pixel lies {(SSIM_WINDOW - 1) // 2} px or more from the border (SSIM's window)")
         if protocol == "photometric-paper":
             return P.photometric_paper_frame(_hwc(sample["left"]), _hwc(sample["right"]), pred,
                                              quantize=self.opts.quantize_even, lpips_fn=self.lpips_fn)
@@ -135,7 +139,9 @@ class FrameEvaluator:
         if out is None:
             return f"no ground-truth pixel with 0 < gt < {self.opts.max_disp:g}"
         if calib is not None:
-            has_gt = gt > 0 if valid is None else valid & (gt > 0)
+            has_gt = np.isfinite(gt) & (gt > 0)  # inf marks "no GT" in Middlebury/ETH3D PFMs
+            if valid is not None:
+                has_gt &= valid
             filled = fill_invalid_predictions(np.asarray(pred, dtype=np.float64))
             out["depth_mae"] = depth_mae(depth_from_disparity(filled, *calib),
                                          depth_from_disparity(np.where(has_gt, gt, 0.0), *calib), has_gt)
@@ -233,13 +239,15 @@ def write_reports(out_dir: Path, rows: list[dict[str, Any]], summary: dict[str, 
     metrics = list(summary["metrics"])
     columns = ["name", "group", *metrics, *[k for k in ("valid_pixels", "gt_fraction", "outside_fraction",
                                                         "valid_fraction")
-                                            if any(k in r for r in rows)], "seconds", "skipped"]
+                                            if any(k in r for r in rows)], "seconds", "skipped", "protocol"]
     paths = {"csv": out_dir / "per_image.csv", "json": out_dir / "summary.json", "markdown": out_dir / "summary.md"}
     with paths["csv"].open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         for r in rows:
-            writer.writerow({k: r.get(k, "") for k in columns})
+            # every row names its protocol: photometric and photometric-paper share column names
+            # whose numbers are not comparable
+            writer.writerow({k: r.get(k, "") for k in columns} | {"protocol": summary["protocol"]})
     paths["json"].write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n")
     paths["markdown"].write_text(markdown_summary(summary))
     return paths

@@ -89,12 +89,14 @@ def scared_challenge_frame(pred: np.ndarray, depth_gt: np.ndarray, calib: Stereo
 
 
 def photometric_frame(left: np.ndarray, right: np.ndarray, pred: np.ndarray,
-                      lpips_fn: LpipsDistance | None = None) -> dict[str, float]:
+                      lpips_fn: LpipsDistance | None = None) -> dict[str, float] | None:
     """Standard: left_hat = right(x - d), masked SSIM (windowed) and PSNR on [0, 1] images.
 
     Pixels whose source leaves the image are excluded from every mean (LPIPS: the mean of its
     per-pixel map over the valid pixels); before the windowed SSIM and LPIPS they are also copied
     from the target, so that they do not leak into the windows of their valid neighbours.
+    None when no pixel is left to score (every source outside the image, or none beyond SSIM's
+    border): the frame is then skipped by name, never averaged as a silent NaN.
     """
     disp = fill_invalid_predictions(as_float_map(pred, "prediction"))
     left_hat, inside = reconstruct_left(right, disp)
@@ -102,6 +104,8 @@ def photometric_frame(left: np.ndarray, right: np.ndarray, pred: np.ndarray,
     filled = np.where(inside[..., None], left_hat, left)
     out = {"ssim": ssim(filled, left, mask=inside), "psnr": psnr(left_hat, left, mask=inside),
            "valid_fraction": float(inside.mean())}
+    if math.isnan(out["ssim"]) or math.isnan(out["psnr"]):
+        return None
     if lpips_fn is not None:
         out["lpips"] = lpips_fn(to_signed(filled), to_signed(left), mask=inside)
     return out
