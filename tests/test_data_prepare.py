@@ -305,3 +305,129 @@ def test_raw_frame_mapping_and_depth_gt_refuse_bad_input(tmp_path):
     tifffile.imwrite(tmp_path / "points.tiff", np.zeros((H, W, 3), np.float32), photometric="minisblack")
     with pytest.raises(io.DataFormatError, match="points.tiff: expected an H×W float depth map"):
         load_entry(PairEntry("x", left, right, depth_original=tmp_path / "points.tiff"))
+
+
+# ---------------------------------------------------------------------------------------------
+# converters never mix runs, never drop frames silently, and name the bad input
+
+
+def _rewrite_archive(kf, edit):
+    """Replace data/scene_points.tar.gz by ``edit(members)``, members a list of (name, bytes)."""
+    path = kf / "data" / "scene_points.tar.gz"
+    with tarfile.open(path) as tar:
+        members = [(m.name, tar.extractfile(m).read()) for m in tar.getmembers()]
+    with tarfile.open(path, "w:gz") as tar:
+        for name, data in edit(members):
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, pyio.BytesIO(data))
+
+
+def _kf_out(out):
+    return out / "test_data" / "dataset_8" / "keyframe_2"
+
+
+def test_a_second_conversion_into_the_same_output_needs_force_and_leaves_no_stale_frame(tmp_path):
+    _scared_keyframe(tmp_path / "raw", with_video=True)
+    scared_prepare(tmp_path / "raw", tmp_path / "out")
+    assert sorted(p.name for p in (_kf_out(tmp_path / "out") / "data" / "disparity").iterdir()) == [
+        "000000.png", "000001.png"]
+    with pytest.raises(FileExistsError, match=r"keyframe_2: already holds dataset 8 keyframe 2 .* --force"):
+        scared_prepare(tmp_path / "raw", tmp_path / "out", max_frames=1)
+    scared_prepare(tmp_path / "raw", tmp_path / "out", max_frames=1, force=True)
+    # the replaced keyframe holds this run's frame only, matching its coverage.csv
+    assert [p.name for p in (_kf_out(tmp_path / "out") / "data" / "disparity").iterdir()] == ["000000.png"]
+    assert len((_kf_out(tmp_path / "out") / "coverage.csv").read_text().splitlines()) == 2
+    assert len(build_dataset("scared", tmp_path / "out", split="test", datasets=[8])) == 1
+    with pytest.raises(ValueError, match="--max-frames must be >= 1"):
+        scared_prepare(tmp_path / "raw", tmp_path / "other", max_frames=0)
+    # StereoMIS, likewise
+    _stereomis_sequence(tmp_path / "mis")
+    stereomis_prepare(tmp_path / "mis", tmp_path / "mis_out", every=2)
+    with pytest.raises(FileExistsError, match="P2_3: already holds sequence P2_3"):
+        stereomis_prepare(tmp_path / "mis", tmp_path / "mis_out", every=3)
+    stereomis_prepare(tmp_path / "mis", tmp_path / "mis_out", every=3, force=True)
+    assert sorted(p.name for p in (tmp_path / "mis_out" / "P2_3" / "left").iterdir()) == ["000000.png", "000003.png"]
+
+
+def test_frames_the_inputs_do_not_provide_are_reported(tmp_path):
+    kf = _scared_keyframe(tmp_path / "raw", with_video=True)
+    # the archive lacks frame 0's map but has one for frame 5, past the video's two frames
+    _rewrite_archive(kf, lambda ms: [ms[1], ("scene_points000005.tiff", ms[0][1])])
+    with pytest.warns(UserWarning) as caught:
+        summary = scared_prepare(tmp_path / "raw", tmp_path / "out")
+    text = " | ".join(str(w.message) for w in caught)
+    assert "no point map for 1 video frame(s) (0)" in text
+    assert "ends after 2 frame(s)" in text and "1 point map(s) beyond (5)" in text
+    assert summary["dataset_8/keyframe_2"]["frames"] == 1
+    assert summary["dataset_8/keyframe_2"]["frames_without_points"] == 1
+    # a video without its archive: only the keyframe is converted, and the user is told
+    (kf / "data" / "scene_points.tar.gz").unlink()
+    with pytest.warns(UserWarning, match=r"rgb.mp4 is there but .*scene_points.tar.gz is not"):
+        summary = scared_prepare(tmp_path / "raw", tmp_path / "out2")
+    assert summary["dataset_8/keyframe_2"]["frames"] == 1
+
+
+def test_archive_members_are_matched_by_frame_and_bad_ones_named(tmp_path):
+    kf = _scared_keyframe(tmp_path / "raw", with_video=True)
+    junk = [("._scene_points000001.tiff", b"\x00\x05\x16\x07 AppleDouble"), ("readme.txt", b"hello")]
+    _rewrite_archive(kf, lambda ms: ms + junk)  # macOS resource forks and other files are ignored
+    summary = scared_prepare(tmp_path / "raw", tmp_path / "out")
+    assert summary["dataset_8/keyframe_2"]["frames"] == 2
+    _rewrite_archive(kf, lambda ms: [m for m in ms if not m[0].startswith(("._", "readme"))]
+                     + [("copy/scene_points000001.tiff", ms[1][1])])
+    with pytest.raises(io.DataFormatError, match=r"scene_points000001.tiff and copy/scene_points000001.tiff "
+                                                 "both claim frame 1"):
+        scared_prepare(tmp_path / "raw", tmp_path / "dup")
+    _rewrite_archive(kf, lambda ms: [ms[0], (ms[1][0], ms[1][1][: len(ms[1][1]) // 3])])
+    with pytest.raises(io.DataFormatError, match=r"scene_points.tar.gz\[scene_points000001.tiff\]: cannot read"):
+        scared_prepare(tmp_path / "raw", tmp_path / "cut")
+    # the keyframe that failed part-way is removed: nothing half-converted is left to load
+    assert not _kf_out(tmp_path / "cut").exists()
+
+
+def test_gt_beyond_the_png_range_is_written_unknown_and_counted(tmp_path):
+    kf = _scared_keyframe(tmp_path / "raw", with_video=False)
+    points = tifffile.imread(kf / "left_depth_map.tiff")
+    points[60:63, 80:83] *= 0.02  # a blob of points a millimetre from the lens: disparity > 512 px
+    tifffile.imwrite(kf / "left_depth_map.tiff", points, photometric="minisblack")
+    with pytest.warns(UserWarning, match=r"GT pixel\(s\) had disparity > 511.99 px"):
+        summary = scared_prepare(tmp_path / "raw", tmp_path / "out")
+    assert summary["dataset_8/keyframe_2"]["pixels_beyond_png_range"] > 0
+    disp = io.read_disparity(_kf_out(tmp_path / "out") / "data" / "disparity" / "000000.png", "scared")
+    assert disp.max() < 512 and (disp > 0).mean() > 0.8
+
+
+def test_stereomis_side_by_side_and_a_wrong_cut(tmp_path):
+    _stereomis_sequence(tmp_path / "raw")
+    seq = tmp_path / "raw" / "P2_3"
+    frames = []
+    cap = cv2.VideoCapture(str(seq / "video.avi"))
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    writer = cv2.VideoWriter(str(seq / "video.avi"), cv2.VideoWriter_fourcc(*"FFV1"), 5, (2 * W, H))
+    for frame in frames:
+        writer.write(np.concatenate([frame[:H], frame[H:]], 1))  # left beside right
+    writer.release()
+    assert stereomis_prepare(tmp_path / "raw", tmp_path / "sbs", every=2, layout="side-by-side") == {"P2_3": 3}
+    left = io.read_image(tmp_path / "sbs" / "P2_3" / "left" / "000002.png")
+    calib = StereoCalibration.load(tmp_path / "sbs" / "P2_3" / "stereo_calib.json")
+    truth = _analytic_disparity(calib, SPHERES[1])
+    right = io.read_image(tmp_path / "sbs" / "P2_3" / "right" / "000002.png")
+    mask = (truth < np.arange(W)[None, :] - 2) & (left.sum(-1) > 0)
+    mask[:3], mask[-3:] = False, False
+    assert np.median(_warp_error(left, right, truth, mask)) < 0.02
+    # cut the wrong way, the view size contradicts the ini; without res_x/res_y in the ini the
+    # principal points do
+    with pytest.raises(ValueError, match=r"calibration is for 160×128 but each video view is 320×64"):
+        stereomis_prepare(tmp_path / "raw", tmp_path / "wrong", every=2)
+    text = (seq / "StereoCalibration.ini").read_text()
+    (seq / "StereoCalibration.ini").write_text("\n".join(line for line in text.splitlines()
+                                                         if not line.startswith(("res_x", "res_y"))))
+    with pytest.raises(ValueError, match=r"K1's principal point \(81.3, 63.1\) is far from the centre of the 320×64 view"):
+        stereomis_prepare(tmp_path / "raw", tmp_path / "wrong", every=2)
+    assert not (tmp_path / "wrong" / "P2_3").exists()

@@ -11,6 +11,8 @@ import argparse
 import json
 from pathlib import Path
 
+from ..data.video import VIDEO_LAYOUTS
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
@@ -31,6 +33,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--original-depth", action="store_true",
                    help="also write GT depth in the raw left camera (data/depth_original/*.tiff), which "
                         "the scared-challenge protocol needs (about 2-5 MB per frame)")
+    p.add_argument("--force", action="store_true",
+                   help="replace keyframe folders an earlier run left in OUT (they are deleted first)")
 
     p = action("stereomis-prepare", "split, rectify and subsample StereoMIS videos",
                "stereomamba data stereomis-prepare /data/StereoMIS /data/stereomis --every 10")
@@ -39,6 +43,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=10, help="keep every k-th frame (paper: 10)")
     p.add_argument("--alpha", type=float, default=0.0, help="stereoRectify free scaling (0: valid pixels only)")
     p.add_argument("--max-frames", type=int, default=None, help="at most this many kept frames per sequence")
+    p.add_argument("--layout", choices=VIDEO_LAYOUTS, default="stacked",
+                   help="how each video frame holds the two views (StereoMIS: left on top of right)")
+    p.add_argument("--force", action="store_true",
+                   help="replace sequence folders an earlier run left in OUT (they are deleted first)")
 
     p = action("sceneflow-lists", "write the paper's SceneFlow split lists from the folders",
                "stereomamba data sceneflow-lists /data/sceneflow --out lists/")
@@ -87,9 +95,11 @@ def _scared(args: argparse.Namespace) -> int:
 
     summary = scared_prepare(args.raw, args.out, alpha=args.alpha, method=args.method,
                              use_video=not args.keyframe_only, max_frames=args.max_frames,
-                             original_depth=args.original_depth)
+                             original_depth=args.original_depth, force=args.force)
     for name, info in summary.items():
-        print(f"{name}: {int(info['frames'])} frames, mean GT coverage {100 * info['mean_coverage']:.1f} %")
+        gaps = f", {int(info['frames_without_points'])} video frames without a point map" \
+            if info["frames_without_points"] else ""
+        print(f"{name}: {int(info['frames'])} frames, mean GT coverage {100 * info['mean_coverage']:.1f} %{gaps}")
     return 0
 
 
@@ -97,7 +107,8 @@ def _stereomis(args: argparse.Namespace) -> int:
     from ..data.prepare import stereomis_prepare
 
     for name, count in stereomis_prepare(args.raw, args.out, every=args.every, alpha=args.alpha,
-                                         max_frames=args.max_frames).items():
+                                         max_frames=args.max_frames, layout=args.layout,
+                                         force=args.force).items():
         print(f"{name}: {count} pairs")
     return 0
 

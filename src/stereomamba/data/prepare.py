@@ -18,27 +18,33 @@ with P1 and P2: ``d = x_left - x_right``. ``method="splat"`` is the community to
 every point by R1, project with P1 and P2, write ``x_left - x_right`` at the rounded left pixel,
 keeping the nearest point when several land on one pixel (exact only up to the rounding).
 
-StereoMIS (``stereomis_prepare``): per sequence folder a stacked video (left on top) and
-``StereoCalibration.ini``; writes every k-th frame rectified to ``<sequence>/{left,right}/%06d.png``
-(named by source frame index) and ``<sequence>/stereo_calib.json``.
+StereoMIS (``stereomis_prepare``): per sequence folder a stacked video (left on top; or
+``layout="side-by-side"``) and ``StereoCalibration.ini``; writes every k-th frame rectified to
+``<sequence>/{left,right}/%06d.png`` (named by source frame index) and ``<sequence>/stereo_calib.json``.
+
+Both converters refuse an output folder (keyframe or sequence) left by an earlier run unless
+``force``, remove a folder whose conversion failed part-way, and warn about every input that
+gave fewer frames than it should: video frames without a point map, point maps past the end
+of the video, a video shorter than its header says.
 """
 
 from __future__ import annotations
 
 import re
+import shutil
 import tarfile
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from ..geometry.calibration import StereoCalibration, load_opencv_yaml, load_stereomis_ini, save_opencv_json
 from ..geometry.rectify import Rectification, stereo_rectify
 from . import io
+from .video import VIDEO_LAYOUTS, bgr_to_rgb01, split_stereo_frame, video_frames, video_length
 
 SCARED_TEST_DATASETS = (8, 9)
 DISPARITY_SCALE = 128.0
@@ -138,56 +144,53 @@ def find_scared_keyframes(raw: Path) -> list[KeyframeSource]:
     return found
 
 
-def _bgr_to_rgb01(frame: np.ndarray) -> np.ndarray:
-    return frame[..., ::-1].astype(np.float32) / 255.0
+class PointMapArchive:
+    """A SCARED ``scene_points.tar.gz``: one TIFF point map per video frame, numbered by frame.
 
+    Members are indexed by the last number in their name; macOS ``._*`` resource forks and
+    non-TIFF members are ignored; two maps claiming one frame are an error naming both.
+    """
 
-def split_stacked(frame: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
-    """Left (top half) and right (bottom half) of a stacked stereo frame."""
-    if frame.shape[0] % 2:
-        raise ValueError(f"{source}: stacked frame height {frame.shape[0]} is odd; expected left over right")
-    half = frame.shape[0] // 2
-    return frame[:half], frame[half:]
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            self._tar = tarfile.open(path, "r:*")
+            members = [m for m in self._tar.getmembers() if m.isfile()]
+        except (tarfile.TarError, OSError, EOFError) as e:
+            raise io.DataFormatError(f"{path}: cannot read the point-map archive ({e})") from None
+        self.members: dict[int, tarfile.TarInfo] = {}
+        for member in members:
+            name = Path(member.name).name
+            numbers = re.findall(r"\d+", Path(name).stem)
+            if name.startswith("._") or not name.lower().endswith((".tif", ".tiff")) or not numbers:
+                continue
+            index = int(numbers[-1])
+            if index in self.members:
+                raise io.DataFormatError(f"{path}: {self.members[index].name} and {member.name} both claim "
+                                         f"frame {index}")
+            self.members[index] = member
+        if not self.members:
+            raise io.DataFormatError(f"{path}: holds no numbered .tiff point maps")
 
+    @property
+    def indices(self) -> list[int]:
+        return sorted(self.members)
 
-def video_frames(path: Path) -> Iterator[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise io.DataFormatError(f"{path}: OpenCV cannot open this video")
-    try:
-        while True:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            yield frame
-    finally:
-        cap.release()
+    def read(self, index: int) -> np.ndarray:
+        import tifffile
 
+        member = self.members[index]
+        where = f"{self.path}[{member.name}]"
+        try:
+            handle = self._tar.extractfile(member)
+            if handle is None:
+                raise io.DataFormatError(f"{where}: not a regular file")
+            return np.asarray(tifffile.imread(handle))
+        except (tarfile.TarError, OSError, EOFError, ValueError) as e:
+            raise io.DataFormatError(f"{where}: cannot read this point map ({e})") from None
 
-def video_length(path: Path) -> int:
-    cap = cv2.VideoCapture(str(path))
-    try:
-        return int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
-    finally:
-        cap.release()
-
-
-def _point_maps(archive: Path) -> Iterator[tuple[int, np.ndarray]]:
-    """(frame index, point map) from a SCARED scene_points tar.gz, in frame order."""
-    import tifffile
-
-    try:
-        with tarfile.open(archive, "r:*") as tar:
-            members = [m for m in tar.getmembers() if m.isfile() and m.name.lower().endswith((".tif", ".tiff"))]
-            numbered = sorted((int(re.findall(r"\d+", Path(m.name).stem)[-1]), m) for m in members
-                              if re.findall(r"\d+", Path(m.name).stem))
-            for index, member in numbered:
-                handle = tar.extractfile(member)
-                if handle is None:
-                    continue
-                yield index, np.asarray(tifffile.imread(handle))
-    except (tarfile.TarError, OSError, ValueError) as e:
-        raise io.DataFormatError(f"{archive}: cannot read the point maps ({e})") from None
+    def close(self) -> None:
+        self._tar.close()
 
 
 def _check_points(points: np.ndarray, shape: tuple[int, int], source: str) -> np.ndarray:
@@ -205,80 +208,177 @@ def keyframe_output_dir(out: Path, dataset: int, keyframe: int) -> Path:
     return out / "training_data" / f"dataset{dataset}" / f"keyframe_{keyframe}"
 
 
+@dataclass
+class FrameGaps:
+    """What a keyframe's video and point-map archive did not provide (reported, never silent)."""
+
+    without_points: list[int] = field(default_factory=list)  # video frames with no point map
+    maps_after_video: list[int] = field(default_factory=list)  # point maps past the video's last frame
+    header_frames: int = 0  # the frame count the video's header claims
+    frames_read: int = 0  # the frames the decoder delivered
+
+    def messages(self, video: Path, archive: Path) -> list[str]:
+        out = []
+        if self.without_points:
+            out.append(f"{archive}: no point map for {len(self.without_points)} video frame(s) "
+                       f"({_first(self.without_points)}); they are not converted")
+        if self.maps_after_video:
+            out.append(f"{video}: ends after {self.frames_read} frame(s), but {archive} has "
+                       f"{len(self.maps_after_video)} point map(s) beyond ({_first(self.maps_after_video)})")
+        if self.header_frames > self.frames_read:
+            out.append(f"{video}: its header claims {self.header_frames} frames but only {self.frames_read} "
+                       "could be decoded (a truncated file?)")
+        return out
+
+
+def _first(indices: list[int], count: int = 5) -> str:
+    shown = ", ".join(str(i) for i in indices[:count])
+    return shown + (", ..." if len(indices) > count else "")
+
+
+def claim_output(dest: Path, force: bool, what: str) -> None:
+    """Make ``dest`` ready for a fresh conversion: an earlier run's files would mix with this
+    run's (stale frames beside a new stereo_calib.json), so a non-empty ``dest`` is refused
+    unless ``force``, which deletes it first."""
+    if dest.is_dir() and any(dest.iterdir()):
+        if not force:
+            raise FileExistsError(f"{dest}: already holds {what} from an earlier run; pass --force to "
+                                  "replace it (it is deleted first), or choose another OUT")
+        shutil.rmtree(dest)
+    elif dest.exists() and not dest.is_dir():
+        raise FileExistsError(f"{dest}: exists and is not a folder")
+
+
+def _check_max_frames(max_frames: int | None) -> None:
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {max_frames}")
+
+
+PNG_DISPARITY_LIMIT = 65535 / DISPARITY_SCALE  # the largest disparity a ×128 uint16 PNG holds
+
+
 def prepare_scared_keyframe(src: KeyframeSource, out: Path, alpha: float = 0.0, method: str = "gather",
                             use_video: bool = True, max_frames: int | None = None,
-                            original_depth: bool = False) -> dict[str, float]:
-    """Process one keyframe; returns {frames, mean_coverage}.
+                            original_depth: bool = False, force: bool = False) -> dict[str, float]:
+    """Process one keyframe; returns {frames, mean_coverage, frames_without_points, ...}.
 
     ``original_depth`` also writes each frame's ground-truth depth in the raw left camera frame
     (the point map's z in mm, 0 unknown; float32 TIFF, lossless) to ``data/depth_original/``:
-    the ground truth of the ``scared-challenge`` protocol.
+    the ground truth of the ``scared-challenge`` protocol. A keyframe that fails part-way is
+    removed again, so no half-converted keyframe is left for a dataset to read.
     """
+    if method not in ("gather", "splat"):
+        raise ValueError(f"unknown disparity method {method!r}; expected 'gather' or 'splat'")
+    dest = keyframe_output_dir(out, src.dataset, src.keyframe)
+    claim_output(dest, force, f"dataset {src.dataset} keyframe {src.keyframe}")
+    try:
+        return _convert_keyframe(src, dest, alpha, method, use_video, max_frames, original_depth)
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        raise
+
+
+def _convert_keyframe(src: KeyframeSource, dest: Path, alpha: float, method: str, use_video: bool,
+                      max_frames: int | None, original_depth: bool) -> dict[str, float]:
     folder = src.folder
     raw_calib = load_opencv_yaml(folder / "endoscope_calibration.yaml")
     left_img = io.read_image(folder / "Left_Image.png")
     h, w = left_img.shape[:2]
     rect = stereo_rectify(raw_calib, size=(w, h), alpha=alpha)
-    dest = keyframe_output_dir(out, src.dataset, src.keyframe)
     data = dest / "data"
     dest.mkdir(parents=True, exist_ok=True)
     save_opencv_json(dest / "stereo_calib.json", rect.calib)
     convert = disparity_by_gather if method == "gather" else disparity_by_splat
-    if method not in ("gather", "splat"):
-        raise ValueError(f"unknown disparity method {method!r}; expected 'gather' or 'splat'")
 
-    video, archive = folder / "data" / "rgb.mp4", folder / "data" / "scene_points.tar.gz"
-    if use_video and video.is_file() and archive.is_file():
-        frames = _video_frames_with_points(video, archive, (h, w))
-        total = video_length(video)
+    video, archive_path = folder / "data" / "rgb.mp4", folder / "data" / "scene_points.tar.gz"
+    gaps, archive = FrameGaps(), None
+    if use_video and video.is_file() != archive_path.is_file():
+        present, absent = (video, archive_path) if video.is_file() else (archive_path, video)
+        warnings.warn(f"{present} is there but {absent} is not: only the keyframe's own frame is converted "
+                      "(pass --keyframe-only to say that is meant)", stacklevel=3)
+    if use_video and video.is_file() and archive_path.is_file():
+        archive = PointMapArchive(archive_path)
+        gaps.header_frames = video_length(video)
+        frames = _video_frames_with_points(video, archive, (h, w), gaps)
+        total = len(archive.members)
     else:
         right_img = io.read_image(folder / "Right_Image.png")
         points = _check_points(io.read_tiff(folder / "left_depth_map.tiff"), (h, w), str(folder / "left_depth_map.tiff"))
         frames = iter([(0, left_img, right_img, points)])
         total = 1
-    rows = []
+    rows: list[tuple[int, float]] = []
+    beyond_png = 0
     bar = tqdm(frames, total=min(total, max_frames or total), desc=f"dataset {src.dataset} keyframe {src.keyframe}",
                unit="frame", leave=False)
-    for index, left, right, points in bar:
-        if max_frames is not None and len(rows) >= max_frames:
-            break
-        name = f"{index:06d}.png"
-        io.write_image(data / "left_rectified" / name, rect.rectify_left(left))
-        io.write_image(data / "right_rectified" / name, rect.rectify_right(right))
-        disp = convert(points, rect)
-        io.write_disparity_png(data / "disparity" / name, disp, DISPARITY_SCALE)
-        if original_depth:
-            io.write_tiff(data / "depth_original" / f"{index:06d}.tiff",
-                          np.where(_known(points), points[..., 2], 0.0).astype(np.float32))
-        rows.append((index, float((disp > 0).mean())))
+    try:
+        for index, left, right, points in bar:
+            name = f"{index:06d}.png"
+            io.write_image(data / "left_rectified" / name, rect.rectify_left(left))
+            io.write_image(data / "right_rectified" / name, rect.rectify_right(right))
+            disp = convert(points, rect)
+            # points a few mm from the lens (SCARED: z < f·B/512 ≈ 8 mm) are outliers beyond any
+            # protocol's 0 < gt < 192; the PNG cannot hold them, so they are written unknown and counted
+            too_far = disp > PNG_DISPARITY_LIMIT
+            beyond_png += int(too_far.sum())
+            disp[too_far] = 0.0
+            io.write_disparity_png(data / "disparity" / name, disp, DISPARITY_SCALE)
+            if original_depth:
+                io.write_tiff(data / "depth_original" / f"{index:06d}.tiff",
+                              np.where(_known(points), points[..., 2], 0.0).astype(np.float32))
+            rows.append((index, float((disp > 0).mean())))
+            if max_frames is not None and len(rows) >= max_frames:
+                break
+    finally:
+        bar.close()
+        if archive is not None:
+            archive.close()
+    complete = max_frames is None or len(rows) < max_frames
+    for message in gaps.messages(video, archive_path) if complete else []:
+        warnings.warn(message, stacklevel=3)
+    if beyond_png:
+        warnings.warn(f"{folder}: {beyond_png} GT pixel(s) had disparity > {PNG_DISPARITY_LIMIT:.2f} px (beyond "
+                      "the ×128 PNG's range, points a few mm from the lens): written as unknown", stacklevel=3)
     (dest / "coverage.csv").write_text("frame,coverage\n" + "".join(f"{i:06d},{c:.6f}\n" for i, c in rows))
-    return {"frames": float(len(rows)), "mean_coverage": float(np.mean([c for _, c in rows])) if rows else 0.0}
+    return {"frames": float(len(rows)), "mean_coverage": float(np.mean([c for _, c in rows])) if rows else 0.0,
+            "frames_without_points": float(len(gaps.without_points) if complete else 0),
+            "pixels_beyond_png_range": float(beyond_png)}
 
 
-def _video_frames_with_points(video: Path, archive: Path, shape: tuple[int, int]
+def _video_frames_with_points(video: Path, archive: PointMapArchive, shape: tuple[int, int], gaps: FrameGaps
                               ) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
-    maps = _point_maps(archive)
-    next_map = next(maps, None)
+    """(index, left, right, points) for every video frame with a point map; ``gaps`` records the rest."""
+    wanted = set(archive.members)
     for index, frame in enumerate(video_frames(video)):
-        while next_map is not None and next_map[0] < index:
-            next_map = next(maps, None)
-        if next_map is None:
-            warnings.warn(f"{archive}: no point map for frame {index} and after; stopping there", stacklevel=2)
-            return
-        if next_map[0] != index:
-            continue  # frames without a point map are skipped
-        top, bottom = split_stacked(frame, str(video))
+        gaps.frames_read = index + 1
+        if index not in wanted:
+            gaps.without_points.append(index)
+            continue
+        top, bottom = split_stereo_frame(frame, "stacked", f"{video} frame {index}")
         if top.shape[:2] != shape:
             raise io.DataFormatError(f"{video}: each view is {top.shape[:2]}, but Left_Image.png is {shape}")
-        yield index, _bgr_to_rgb01(top), _bgr_to_rgb01(bottom), _check_points(next_map[1], shape, f"{archive}[{index}]")
+        points = _check_points(archive.read(index), shape, f"{archive.path}[{archive.members[index].name}]")
+        yield index, bgr_to_rgb01(top), bgr_to_rgb01(bottom), points
+    gaps.maps_after_video = [i for i in archive.indices if i >= gaps.frames_read]
 
 
 def scared_prepare(raw: Path, out: Path, alpha: float = 0.0, method: str = "gather", use_video: bool = True,
-                   max_frames: int | None = None, original_depth: bool = False) -> dict[str, dict[str, float]]:
+                   max_frames: int | None = None, original_depth: bool = False,
+                   force: bool = False) -> dict[str, dict[str, float]]:
+    """Convert every keyframe under ``raw`` into ``out`` (see the module docstring).
+
+    Every keyframe's output folder is checked before any work starts: one left by an earlier
+    run is refused unless ``force`` (which replaces it).
+    """
+    _check_max_frames(max_frames)
+    keyframes = find_scared_keyframes(raw)
+    if not force:
+        for src in keyframes:
+            claim_output(keyframe_output_dir(out, src.dataset, src.keyframe), False,
+                         f"dataset {src.dataset} keyframe {src.keyframe}")
     summary = {}
-    for src in tqdm(find_scared_keyframes(raw), desc="SCARED keyframes", unit="keyframe"):
+    for src in tqdm(keyframes, desc="SCARED keyframes", unit="keyframe"):
         summary[f"dataset_{src.dataset}/keyframe_{src.keyframe}"] = prepare_scared_keyframe(
-            src, out, alpha, method, use_video, max_frames, original_depth)
+            src, out, alpha, method, use_video, max_frames, original_depth, force)
     return summary
 
 
@@ -306,37 +406,71 @@ def find_stereomis_sequences(raw: Path) -> list[tuple[Path, Path]]:
 
 
 def stereomis_prepare(raw: Path, out: Path, every: int = 10, alpha: float = 0.0,
-                      max_frames: int | None = None) -> dict[str, int]:
+                      max_frames: int | None = None, layout: str = "stacked", force: bool = False) -> dict[str, int]:
+    """Every ``every``-th frame of each sequence, split (``layout``) and rectified; {sequence: pairs}."""
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
+    if layout not in VIDEO_LAYOUTS:
+        raise ValueError(f"--layout must be one of {', '.join(VIDEO_LAYOUTS)}, got {layout!r}")
+    _check_max_frames(max_frames)
+    sequences = find_stereomis_sequences(raw)
+    if not force:
+        for _, ini in sequences:
+            claim_output(out / ini.parent.name, False, f"sequence {ini.parent.name}")
     summary = {}
-    for video, ini in find_stereomis_sequences(raw):
-        name = ini.parent.name
-        raw_calib = load_stereomis_ini(ini)
-        rect: Rectification | None = None
-        dest = out / name
-        written = 0
-        total = video_length(video)
-        for index, frame in enumerate(tqdm(video_frames(video), total=total, desc=name, unit="frame", leave=False)):
-            if index % every:
-                continue
-            if max_frames is not None and written >= max_frames:
-                break
-            top, bottom = split_stacked(frame, str(video))
-            if rect is None:
-                rect = _stereomis_rectification(raw_calib, top.shape[:2], ini, dest, alpha)
-            io.write_image(dest / "left" / f"{index:06d}.png", rect.rectify_left(_bgr_to_rgb01(top)))
-            io.write_image(dest / "right" / f"{index:06d}.png", rect.rectify_right(_bgr_to_rgb01(bottom)))
-            written += 1
-        summary[name] = written
+    for video, ini in sequences:
+        dest = out / ini.parent.name
+        claim_output(dest, force, f"sequence {ini.parent.name}")
+        try:
+            summary[ini.parent.name] = _convert_sequence(video, ini, dest, every, alpha, max_frames, layout)
+        except BaseException:
+            shutil.rmtree(dest, ignore_errors=True)
+            raise
     return summary
 
 
+def _convert_sequence(video: Path, ini: Path, dest: Path, every: int, alpha: float, max_frames: int | None,
+                      layout: str) -> int:
+    raw_calib = load_stereomis_ini(ini)
+    rect: Rectification | None = None
+    written, read = 0, 0
+    total = video_length(video)
+    with tqdm(total=total, desc=ini.parent.name, unit="frame", leave=False) as bar:
+        for index, frame in enumerate(video_frames(video)):
+            read = index + 1
+            bar.update(1)
+            if index % every:
+                continue
+            left, right = split_stereo_frame(frame, layout, f"{video} frame {index}")
+            if rect is None:
+                rect = _stereomis_rectification(raw_calib, left.shape[:2], ini, dest, alpha, layout)
+            io.write_image(dest / "left" / f"{index:06d}.png", rect.rectify_left(bgr_to_rgb01(left)))
+            io.write_image(dest / "right" / f"{index:06d}.png", rect.rectify_right(bgr_to_rgb01(right)))
+            written += 1
+            if max_frames is not None and written >= max_frames:
+                return written
+    if total > read:
+        warnings.warn(f"{video}: its header claims {total} frames but only {read} could be decoded "
+                      "(a truncated file?)", stacklevel=3)
+    if not written:
+        raise io.DataFormatError(f"{video}: no frame could be decoded")
+    return written
+
+
 def _stereomis_rectification(raw_calib: StereoCalibration, shape: tuple[int, ...], ini: Path, dest: Path,
-                             alpha: float) -> Rectification:
+                             alpha: float, layout: str) -> Rectification:
     h, w = shape[:2]
     if raw_calib.width is not None and (raw_calib.width, raw_calib.height) != (w, h):
-        raise ValueError(f"{ini}: calibration is for {raw_calib.width}×{raw_calib.height} but each video view is {w}×{h}")
+        raise ValueError(f"{ini}: calibration is for {raw_calib.width}×{raw_calib.height} but each video view is "
+                         f"{w}×{h} (--layout {layout}; is the video cut the other way?)")
+    # without res_x/res_y, the principal points tell a wrong cut apart: a real camera's lies in
+    # the middle half of its image, a view cut the wrong way halves one side and doubles the other
+    for name in ("K1", "K2"):
+        cx, cy = raw_calib.matrices[name][0, 2], raw_calib.matrices[name][1, 2]
+        if not (w / 4 < cx < 3 * w / 4 and h / 4 < cy < 3 * h / 4):
+            raise ValueError(f"{ini}: {name}'s principal point ({cx:g}, {cy:g}) is far from the centre of the "
+                             f"{w}×{h} view that --layout {layout} cuts from the video: the layout or the "
+                             "calibration is wrong")
     rect = stereo_rectify(raw_calib, size=(w, h), alpha=alpha)
     dest.mkdir(parents=True, exist_ok=True)
     save_opencv_json(dest / "stereo_calib.json", rect.calib)

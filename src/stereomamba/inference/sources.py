@@ -14,9 +14,10 @@ import cv2
 import numpy as np
 
 from ..data.datasets import IMAGE_SUFFIXES
+from ..data.video import VIDEO_LAYOUTS, bgr_to_rgb01, open_video, split_stereo_frame
 
-VIDEO_LAYOUTS = ("stacked", "side-by-side")
-
+__all__ = ["VIDEO_LAYOUTS", "PairSource", "StereoFrame", "StereoVideoSource", "TwoVideoSource", "folder_pairs",
+           "single_pair", "split_stereo_frame"]
 
 @dataclass
 class StereoFrame:
@@ -72,35 +73,6 @@ def folder_pairs(left_dir: str | Path, right_dir: str | Path) -> PairSource:
     return PairSource([(lefts[s], rights[s]) for s in stems], stems)
 
 
-def _open_video(path: Path) -> cv2.VideoCapture:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such video file")
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise ValueError(f"{path}: OpenCV cannot open this video")
-    return cap
-
-
-def _bgr_to_rgb_float(frame: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(frame[..., ::-1], dtype=np.float32) / 255.0
-
-
-def split_stereo_frame(frame: np.ndarray, layout: str, where: str) -> tuple[np.ndarray, np.ndarray]:
-    """Cut one frame holding both views: left on top (``stacked``) or on the left (``side-by-side``)."""
-    h, w = frame.shape[:2]
-    if layout == "stacked":
-        if h % 2:
-            raise ValueError(f"{where}: frame height {h} is odd, so it cannot hold two stacked views "
-                             "(is it --layout side-by-side?)")
-        return frame[: h // 2], frame[h // 2:]
-    if layout == "side-by-side":
-        if w % 2:
-            raise ValueError(f"{where}: frame width {w} is odd, so it cannot hold two side-by-side views "
-                             "(is it --layout stacked?)")
-        return frame[:, : w // 2], frame[:, w // 2:]
-    raise ValueError(f"--layout must be one of {', '.join(VIDEO_LAYOUTS)}, got {layout!r}")
-
-
 class StereoVideoSource:
     """One video whose frames hold both views."""
 
@@ -108,7 +80,7 @@ class StereoVideoSource:
         if layout not in VIDEO_LAYOUTS:
             raise ValueError(f"--layout must be one of {', '.join(VIDEO_LAYOUTS)}, got {layout!r}")
         self.path, self.layout = Path(path), layout
-        cap = _open_video(self.path)
+        cap = open_video(self.path)
         self.frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
         cap.release()
@@ -117,7 +89,7 @@ class StereoVideoSource:
         return self.frames
 
     def __iter__(self) -> Iterator[StereoFrame]:
-        cap = _open_video(self.path)
+        cap = open_video(self.path)
         try:
             index = 0
             while True:
@@ -125,7 +97,7 @@ class StereoVideoSource:
                 if not ok:
                     break
                 left, right = split_stereo_frame(frame, self.layout, f"{self.path} frame {index}")
-                yield StereoFrame(f"frame_{index:06d}", _bgr_to_rgb_float(left), _bgr_to_rgb_float(right))
+                yield StereoFrame(f"frame_{index:06d}", bgr_to_rgb01(left), bgr_to_rgb01(right))
                 index += 1
         finally:
             cap.release()
@@ -138,7 +110,7 @@ class TwoVideoSource:
         self.left, self.right = Path(left), Path(right)
         counts = []
         for p in (self.left, self.right):
-            cap = _open_video(p)
+            cap = open_video(p)
             counts.append(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
             if p == self.left:
                 self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
@@ -149,7 +121,7 @@ class TwoVideoSource:
         return self.frames
 
     def __iter__(self) -> Iterator[StereoFrame]:
-        cl, cr = _open_video(self.left), _open_video(self.right)
+        cl, cr = open_video(self.left), open_video(self.right)
         try:
             index = 0
             while True:
@@ -161,7 +133,7 @@ class TwoVideoSource:
                                      "the two videos must have the same number of frames")
                 if not ok_l:
                     break
-                yield StereoFrame(f"frame_{index:06d}", _bgr_to_rgb_float(fl), _bgr_to_rgb_float(fr))
+                yield StereoFrame(f"frame_{index:06d}", bgr_to_rgb01(fl), bgr_to_rgb01(fr))
                 index += 1
         finally:
             cl.release()
