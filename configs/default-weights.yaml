@@ -1,7 +1,8 @@
 # The bundled default weights (issue 8): a small StereoMamba trained only on procedural pairs, on a CPU.
 # Reproduce with:
 #   stereomamba train configs/default-weights.yaml --out runs/default-weights
-# then continue with configs/default-weights-stage2.yaml (the bundled weights are stage 2's final checkpoint).
+# then continue with stages 2, 3 and 4 (configs/default-weights-stage{2,3,4}.yaml, in the README's order):
+# the bundled weights are stage 4's step 4500.
 # Design: a 96-px disparity range at 4x downsampling (24 cost levels) is what a 2-core CPU can train in an
 # hour or two; real pairs with larger disparities are run with `--scale`. The procedural data covers the
 # whole range with a mixed near/far distribution, and colour/asymmetric augmentation imitates real rigs.

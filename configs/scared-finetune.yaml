@@ -25,7 +25,6 @@ optim:
 schedule:
   name: constant
   epochs: 150
-  pct_start: 0.3
 loss:
   weights: [0.5, 0.5, 0.7, 1.0]
 train:

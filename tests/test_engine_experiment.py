@@ -59,3 +59,33 @@ def test_shipped_recipes_follow_the_paper() -> None:
     assert (ft.schedule.name, oc.schedule.name) == ("constant", "onecycle")
     for c in (ft, oc):
         assert (c.optim.lr, c.schedule.epochs, c.data.batch_size, c.data.crop_size) == (1e-3, 150, 5, (384, 640))
+
+
+def test_the_retired_eval_section_loads_only_with_its_old_inert_defaults(tmp_path: Path) -> None:
+    import yaml
+
+    from stereomamba.config import to_dict
+
+    data = yaml.safe_load((CONFIGS / "tiny-synthetic.yaml").read_text())
+    # run folders written before its removal hold this section with its defaults
+    old = {**data, "eval": {"protocol": "disparity", "max_disp": 192.0, "min_gt_fraction": 0.1}}
+    assert resolve_experiment(old) == resolve_experiment(data)
+    stored = tmp_path / "config.yaml"
+    stored.write_text(yaml.safe_dump({**to_dict(resolve_experiment(data)), "eval": old["eval"]}))
+    assert load_yaml(stored) == resolve_experiment(data)
+    # a value someone set there never had an effect: say so instead of ignoring it again
+    with pytest.raises(ConfigError, match=r"eval: this section never reached any code.*--gt-max-disp"):
+        resolve_experiment({**data, "eval": {"max_disp": 96}})
+
+
+def test_validation_panels_draw_one_frame_in_the_same_colours_whatever_the_prediction() -> None:
+    import torch
+
+    from stereomamba.engine.visualize import validation_panel
+
+    left = torch.zeros(3, 8, 10)
+    gt = torch.full((8, 10), 20.0)
+    gt[0, 0] = 40.0
+    a = validation_panel(left, torch.full((8, 10), 20.0), gt)
+    b = validation_panel(left, torch.full((8, 10), 60.0), gt)
+    assert (a[8:, :10] == b[8:, :10]).all()  # the ground-truth quadrant

@@ -85,3 +85,48 @@ def test_corrupt_state_file_is_named(tmp_path: Path, model: torch.nn.Module) -> 
     (folder / "state.pt").write_bytes(b"not a torch file")
     with pytest.raises(CheckpointError, match="state.pt: corrupt"):
         st.load_state(folder)
+
+
+def test_a_torn_last_metrics_line_is_dropped_and_other_bad_lines_named(tmp_path: Path) -> None:
+    import json
+
+    from stereomamba.engine.records import MetricsLog
+
+    log = MetricsLog(tmp_path, tensorboard=False)
+    for step in (1, 2, 3):
+        log.write({"step": step, "loss": 1.0})
+    with (tmp_path / "metrics.jsonl").open("a") as f:
+        f.write('{"step": 4, "epoch": 0, "lo')  # killed mid-append
+    with pytest.warns(UserWarning, match="dropping its unreadable last line"):
+        log.truncate_after(2)
+    assert [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1}\nnot json\n{"step": 2}\n')
+    with pytest.raises(ValueError, match=r"metrics.jsonl, line 2: not a metrics record"):
+        log.truncate_after(2)
+
+
+def test_code_version_ignores_a_repository_that_does_not_track_the_package(tmp_path: Path) -> None:
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    import stereomamba
+
+    project = tmp_path / "project"
+    site = project / "venv" / "site"
+    shutil.copytree(Path(stereomamba.__file__).parent, site / "stereomamba",
+                    ignore=shutil.ignore_patterns("weights", "__pycache__", "*.so"))
+    (project / ".gitignore").write_text("venv/\n")
+    env = {"GIT_AUTHOR_NAME": "a", "GIT_AUTHOR_EMAIL": "a@b", "GIT_COMMITTER_NAME": "a",
+           "GIT_COMMITTER_EMAIL": "a@b", "PATH": "/usr/bin:/bin"}
+    for args in (["init", "-q"], ["add", ".gitignore"], ["commit", "-qm", "x"]):
+        subprocess.run(["git", *args], cwd=project, check=True, env=env)
+    code = "import json; from stereomamba.engine.records import code_version; print(json.dumps(code_version()))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                          env={"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}, timeout=300)
+    assert done.returncode == 0, done.stderr
+    version = json.loads(done.stdout.strip().splitlines()[-1])
+    assert version["git_commit"] is None and version["git_dirty"] is None

@@ -288,3 +288,71 @@ def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path) 
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["reason"].startswith("stopped") and 1 <= summary["step"] < 1000
     assert (run / "checkpoints" / "latest").read_text().strip() == f"step_{summary['step']:06d}"
+
+
+def test_skipped_steps_are_counted_in_every_record(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    _nan_on_call(monkeypatch, bad_call=3)
+    train(tiny_config("train.on_nonfinite=skip", "train.log_every=2", "train.val_every=0",
+                      "train.val_at_start=false"), tmp_path / "skip")
+    records = {r["step"]: r for r in read_metrics(tmp_path / "skip")}
+    assert sorted(records) == [2, 4]
+    assert records[2]["skipped_steps"] == 0 and records[4]["skipped_steps"] == 1
+    assert math.isfinite(records[4]["loss"])  # the mean over the window's one finite step
+    assert "1 of the last 2 step(s) had a non-finite loss" in capsys.readouterr().err
+
+
+def test_validation_steps_close_the_logging_window(tmp_path: Path) -> None:
+    train(tiny_config("train.log_every=3", "train.val_every=2", "train.val_at_start=false"), tmp_path / "w")
+    records = read_metrics(tmp_path / "w")
+    assert [r["step"] for r in records] == [2, 3, 4]
+    # every record carries the same fields, validation or not
+    assert all({"loss", "lr", "it_s", "skipped_steps"} <= set(r) for r in records)
+    assert [("val_epe" in r) for r in records] == [True, False, True]
+
+
+def test_a_run_that_fails_before_its_first_checkpoint_can_simply_be_rerun(tmp_path: Path) -> None:
+    run = tmp_path / "r"
+    with pytest.raises(ValueError, match="4 prediction"):
+        train(tiny_config("loss.weights=[1.0]"), run)  # found at the first step, after validation
+    assert not run.exists()
+    assert train(tiny_config("schedule.max_steps=1", "train.val_at_start=false"), run)["step"] == 1
+
+
+@pytest.mark.parametrize("override", ["train.seed=-1", "data.val_batch_size=0", "train.keep_checkpoints=-3",
+                                      "train.time_budget_s=-5", "train.stop_after_steps=-1"])
+def test_values_that_would_silently_mean_off_are_refused(override: str, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=override.split("=")[0].replace(".", r"\.")):
+        Trainer.new(tiny_config(override), tmp_path / "x")
+    assert not (tmp_path / "x").exists()
+
+
+def test_validation_batches_mixed_image_sizes(tmp_path: Path) -> None:
+    import numpy as np
+
+    from stereomamba.data.io import write_image, write_pfm
+
+    for split, sizes in (("train", [(64, 96)] * 2), ("val", [(40, 72), (48, 80), (48, 80)])):
+        for i, (h, w) in enumerate(sizes):
+            g = np.random.default_rng(i)
+            for side in ("left", "right"):
+                write_image(tmp_path / "ds" / split / side / f"{i}.png", g.random((h, w, 3)))
+            write_pfm(tmp_path / "ds" / split / "disparity" / f"{i}.pfm", np.full((h, w), 3.0, np.float32))
+    folder = ["data.dataset=folder", f"data.root={tmp_path / 'ds'}", "data.train_split=train",
+              "data.val_split=val", "train.val_images=0"]
+    one = Trainer.new(tiny_config(*folder), tmp_path / "one").validate()
+    batched = Trainer.new(tiny_config(*folder, "data.val_batch_size=3"), tmp_path / "three").validate()
+    assert batched["val_epe"] == pytest.approx(one["val_epe"], rel=1e-5)
+
+
+def test_a_failed_resume_changes_nothing_in_the_run(full_run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(full_run, run)
+    (run / "checkpoints" / "step_000004" / "weights.safetensors").write_bytes(b"not safetensors")
+    before = {p.name: p.read_bytes() for p in (run / "version.json", run / "config.yaml", run / "metrics.jsonl")}
+    with pytest.raises(CheckpointError, match="weights.safetensors"):
+        Trainer.resume(run)
+    assert {p.name: p.read_bytes() for p in (run / "version.json", run / "config.yaml",
+                                             run / "metrics.jsonl")} == before

@@ -181,13 +181,6 @@ class TrainConfig:
 
 
 @dataclass
-class EvalConfig:
-    protocol: str = "disparity"
-    max_disp: float = 192.0
-    min_gt_fraction: float = 0.1
-
-
-@dataclass
 class ExperimentConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -195,7 +188,6 @@ class ExperimentConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
     # registry entry whose default ModelConfig the YAML's `model:` section overrides ("" = use
     # `model:` as a complete config; see stereomamba.engine.experiment)
     model_name: str = ""
@@ -368,10 +360,30 @@ def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
     return data
 
 
+# Configs written before 0.1.0's release carried an ``eval:`` section that no code read; files
+# holding its untouched defaults (every run folder's config.yaml of that time) still load.
+_LEGACY_EVAL_DEFAULTS = {"protocol": "disparity", "max_disp": 192.0, "min_gt_fraction": 0.1}
+
+
+def drop_legacy_sections(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` without the retired ``eval:`` section; one that sets anything is refused, since
+    its values never had an effect (evaluation options are ``stereomamba evaluate``'s flags)."""
+    if "eval" not in data:
+        return data
+    section = data["eval"] or {}
+    if not isinstance(section, dict) or any(_LEGACY_EVAL_DEFAULTS.get(k, object()) != v for k, v in section.items()):
+        raise ConfigError("eval: this section never reached any code and is gone; evaluation options are "
+                          "`stereomamba evaluate`'s flags (--protocol, --gt-max-disp, --min-gt-fraction). "
+                          "Delete the section")
+    return {k: v for k, v in data.items() if k != "eval"}
+
+
 def load_yaml(path: str | Path, cls: type[T] = ExperimentConfig) -> T:  # type: ignore[assignment]
     path = Path(path)
     data = read_yaml_mapping(path)
     try:
+        if cls is ExperimentConfig:
+            data = drop_legacy_sections(data)
         return from_dict(cls, data)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None

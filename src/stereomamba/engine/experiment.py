@@ -15,7 +15,15 @@ from typing import Any
 
 import torch.nn as nn
 
-from ..config import ConfigError, ExperimentConfig, from_dict, parse_override, read_yaml_mapping, to_dict
+from ..config import (
+    ConfigError,
+    ExperimentConfig,
+    drop_legacy_sections,
+    from_dict,
+    parse_override,
+    read_yaml_mapping,
+    to_dict,
+)
 from ..registry import build_from_config, get_entry
 
 
@@ -43,7 +51,7 @@ def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
 
 def resolve_experiment(data: dict[str, Any], overrides: list[str] | None = None) -> ExperimentConfig:
     """Resolve a raw config mapping plus ``key=value`` overrides into a full ExperimentConfig."""
-    data = copy.deepcopy(data)  # overrides must not change the caller's mapping
+    data = drop_legacy_sections(copy.deepcopy(data))  # overrides must not change the caller's mapping
     for key, value in map(parse_override, overrides or []):
         _set_dotted(data, key, value)
     name = data.get("model_name", "")

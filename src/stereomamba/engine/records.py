@@ -7,6 +7,7 @@ import math
 import platform
 import subprocess
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -46,11 +47,27 @@ class MetricsLog:
                     self.writer.add_scalar(k, v, record["step"])
 
     def truncate_after(self, step: int) -> None:
-        """Drop records beyond ``step`` (written after the checkpoint a run resumes from)."""
+        """Drop records beyond ``step`` (written after the checkpoint a run resumes from).
+
+        A torn last line (the process was killed mid-append) is dropped too; a bad line anywhere
+        else is an error naming the file and line, since records would be lost with it.
+        """
         if not self.path.is_file():
             return
-        kept = [line for line in self.path.read_text().splitlines()
-                if line.strip() and json.loads(line)["step"] <= step]
+        lines = [line for line in self.path.read_text().splitlines() if line.strip()]
+        kept = []
+        for number, line in enumerate(lines, 1):
+            try:
+                record = json.loads(line)
+                record_step = int(record["step"])
+            except (ValueError, KeyError, TypeError) as e:
+                if number == len(lines):
+                    warnings.warn(f"{self.path}: dropping its unreadable last line (a write cut short): "
+                                  f"{line[:60]!r}", stacklevel=2)
+                    break
+                raise ValueError(f"{self.path}, line {number}: not a metrics record ({e})") from None
+            if record_step <= step:
+                kept.append(line)
         atomic_write_bytes(self.path, "".join(line + "\n" for line in kept).encode())
 
     def close(self) -> None:
@@ -76,7 +93,10 @@ def code_version() -> dict[str, Any]:
     from .. import __version__
 
     here = Path(__file__).resolve().parent
-    commit = _git(["rev-parse", "HEAD"], here)
+    # only our own checkout counts: a package copied into someone else's repository (a venv in a
+    # project folder) would otherwise record that project's commit
+    tracked = _git(["ls-files", "--error-unmatch", Path(__file__).name], here)
+    commit = _git(["rev-parse", "HEAD"], here) if tracked else None
     status = _git(["status", "--porcelain", "--untracked-files=no"], here) if commit else None
     return {
         "package": "stereomamba",

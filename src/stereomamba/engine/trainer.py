@@ -17,8 +17,10 @@ import math
 import os
 import random
 import signal
+import sys
 import time
 import warnings
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import asdict
 from pathlib import Path
@@ -107,6 +109,15 @@ def _check_choices(cfg: ExperimentConfig) -> None:
             raise ValueError(f"train.{name} must be >= 0 (0 = only at the end), got {getattr(t, name)}")
     if cfg.optim.grad_clip < 0:
         raise ValueError(f"optim.grad_clip must be >= 0 (0 = off), got {cfg.optim.grad_clip}")
+    # values that would otherwise be silently read as "off" or crash deep inside a step
+    if t.seed < 0:
+        raise ValueError(f"train.seed must be >= 0, got {t.seed}")
+    if cfg.data.val_batch_size < 1:
+        raise ValueError(f"data.val_batch_size must be >= 1, got {cfg.data.val_batch_size}")
+    for name, meaning in (("keep_checkpoints", "keep all"), ("time_budget_s", "no limit"),
+                          ("stop_after_steps", "no limit"), ("val_images", "none")):
+        if getattr(t, name) < 0:
+            raise ValueError(f"train.{name} must be >= 0 (0 = {meaning}), got {getattr(t, name)}")
 
 
 def load_init_weights(model: nn.Module, directory: str) -> None:
@@ -143,19 +154,26 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.checkpoints = self.run_dir / "checkpoints"
         self.ctx = dist_utils.setup(cfg.train.device)
-        existed = self.run_dir.exists()
+        self._existed = self.run_dir.exists()
+        self._fresh = resume_from is None
         prepared = False
         try:
             self._prepare_run_dir(resume_from)
             prepared = True
             self._build(resume_from)
+            if resume_from is not None:  # only once the checkpoint has loaded: a failed resume changes nothing
+                self._on_main(lambda: self._write_session_files(resume_from))
         except BaseException:
-            if prepared and resume_from is None and self.ctx.is_main:
-                # the folder was empty or absent: leave it so, or the corrected rerun meets
-                # "already exists" with nothing to resume
-                self._clear_run_dir(remove_folder=not existed)
+            if prepared:
+                self._forget_failed_run()
             dist_utils.teardown(self.ctx)
             raise
+
+    def _forget_failed_run(self) -> None:
+        """A new run that failed before its first checkpoint leaves its folder as it found it (empty
+        or absent): otherwise the corrected rerun meets "already exists" with nothing to resume."""
+        if self._fresh and self.ctx.is_main and read_pointer(self.checkpoints, "latest") is None:
+            self._clear_run_dir(remove_folder=not self._existed)
 
     def _clear_run_dir(self, remove_folder: bool) -> None:
         import shutil
@@ -217,9 +235,6 @@ class Trainer:
                     (self.run_dir / "val").mkdir(exist_ok=True)
                     save_yaml(self.cfg, self.run_dir / "config.yaml")
                     write_version(self.run_dir, self.ctx.world_size)
-                else:
-                    save_yaml(self.cfg, self.run_dir / "config.yaml")  # only session keys can differ
-                    write_version(self.run_dir, self.ctx.world_size, resumed_from=resume_from.name)
             except RunExistsError as e:
                 error = ("exists", str(e))
             except OSError as e:
@@ -227,6 +242,22 @@ class Trainer:
         error = dist_utils.broadcast_object(self.ctx, error)
         if error:
             raise RunExistsError(error[1]) if error[0] == "exists" else RuntimeError(error[1])
+
+    def _write_session_files(self, resume_from: Path) -> None:
+        save_yaml(self.cfg, self.run_dir / "config.yaml")  # only session keys can differ
+        write_version(self.run_dir, self.ctx.world_size, resumed_from=resume_from.name)
+
+    def _on_main(self, action: Callable[[], None]) -> None:
+        """Run ``action`` on rank 0; every rank raises if it failed, so that none is left waiting."""
+        error = None
+        if self.ctx.is_main:
+            try:
+                action()
+            except OSError as e:
+                error = f"cannot write the run directory {self.run_dir}: {e}"
+        error = dist_utils.broadcast_object(self.ctx, error)
+        if error:
+            raise RuntimeError(error)
 
     def _build(self, resume_from: Path | None) -> None:
         cfg, ctx = self.cfg, self.ctx
@@ -283,7 +314,7 @@ class Trainer:
             restore_rng(rng[self.ctx.rank])
         elif self.ctx.is_main:
             tqdm.write(f"note: {folder} was written by {len(rng)} processes, this run has "
-                       f"{self.ctx.world_size}; RNG streams are re-seeded (weights and data order continue)")
+                       f"{self.ctx.world_size}; RNG streams are re-seeded (weights and data order continue)", file=sys.stderr)
         if self.log is not None:
             self.log.truncate_after(self.step)
 
@@ -354,11 +385,7 @@ class Trainer:
         bs = max(1, self.cfg.data.val_batch_size)
         for start in range(0, len(mine), bs):
             items = [self.val_view[i] for i in mine[start:start + bs]]
-            left = torch.stack([it["left"] for it in items]).to(self.ctx.device)
-            right = torch.stack([it["right"] for it in items]).to(self.ctx.device)
-            with self._autocast():
-                pred = model(left, right)
-            pred = pred.float().cpu()
+            pred = self._predict_validation_batch(model, items)
             for j, it in enumerate(items):
                 gt = it["disparity"]
                 mask = (gt > 0) & (gt < self.cfg.model.max_disp)
@@ -376,6 +403,22 @@ class Trainer:
         if images == 0:
             raise RuntimeError("validation set has no pixel with valid ground truth below model.max_disp")
         return {"val_epe": epe_sum / images, "val_bad3": bad_sum / images}
+
+    def _predict_validation_batch(self, model: nn.Module, items: list[dict[str, Any]]) -> list[torch.Tensor]:
+        """Predictions for ``items``, batched by image size (Middlebury, ETH3D and users' folders mix sizes)."""
+        preds: list[torch.Tensor] = []
+        start = 0
+        while start < len(items):
+            end = start + 1
+            size = items[start]["left"].shape
+            while end < len(items) and items[end]["left"].shape == size:
+                end += 1
+            left = torch.stack([it["left"] for it in items[start:end]]).to(self.ctx.device)
+            right = torch.stack([it["right"] for it in items[start:end]]).to(self.ctx.device)
+            with self._autocast():
+                preds.extend(model(left, right).float().cpu())
+            start = end
+        return preds
 
     # -- checkpoints --------------------------------------------------------------------------------------
 
@@ -438,7 +481,7 @@ class Trainer:
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not (ctx.is_main and t.progress),
                    dynamic_ncols=True, desc="train")
         last_val: float | None = None
-        reason = "finished"
+        reason, failed = "finished", False
         try:
             if self.step == 0 and t.val_at_start:
                 record = self._record(None)
@@ -447,6 +490,7 @@ class Trainer:
                 if self.log is not None:
                     self.log.write(record)
             window_loss, window_n, window_steps, window_t = 0.0, 0, 0, time.monotonic()
+            window_skipped = 0
             while self.step < self.total_steps:
                 epoch, within = divmod(self.step, self.order.steps_per_epoch)
                 batches = self.order.local_batches(epoch, ctx.rank, start_step=within)
@@ -460,21 +504,30 @@ class Trainer:
                     if loss is not None:
                         window_loss += loss
                         window_n += 1
+                    else:  # on_nonfinite=skip; every rank skipped it (the decision is collective)
+                        window_skipped += 1
                     done = self.step >= self.total_steps
                     over_budget = t.time_budget_s > 0 and time.monotonic() - started >= t.time_budget_s
                     enough = t.stop_after_steps > 0 and self.step - start_step >= t.stop_after_steps
                     stop = dist_utils.any_rank(ctx, stop_requested["flag"] or over_budget or enough)
                     record: dict[str, Any] = {}
-                    if self._due(t.log_every) or done or stop:
+                    validating = self._due(t.val_every) or done or stop
+                    # a validation step closes the logging window too, so every record carries the
+                    # same fields (loss = mean over its window, it_s, skipped_steps)
+                    if self._due(t.log_every) or validating:
                         total, count = dist_utils.all_sum(ctx, [window_loss, float(window_n)])
                         now = time.monotonic()
                         record = self._record(total / count if count else None)
                         record["it_s"] = window_steps / (now - window_t) if now > window_t else None
-                        window_loss, window_n, window_steps, window_t = 0.0, 0, 0, now
+                        record["skipped_steps"] = window_skipped
+                        if window_skipped and ctx.is_main:
+                            tqdm.write(f"warning: {window_skipped} of the last {window_steps} step(s) had a "
+                                       f"non-finite loss and were skipped (train.on_nonfinite=skip; step {self.step})",
+                                       file=sys.stderr)
+                        window_loss, window_n, window_steps, window_skipped = 0.0, 0, 0, 0
                     improved = False
                     # a stopped run validates too, so its last metrics describe its last weights
-                    if self._due(t.val_every) or done or stop:
-                        record = record or self._record(loss)
+                    if validating:
                         improved = self._validate_and_record(record)
                         last_val = record["val_epe"]
                     if record and self.log is not None:
@@ -484,12 +537,17 @@ class Trainer:
                                         lr=f"{record['lr']:.2e}")
                     if self._due(t.save_every) or done or stop or improved:
                         self.save(mark_best=improved)
+                    if record:  # the next window's rate counts training steps only, not this validation/save
+                        window_t = time.monotonic()
                     if stop and not done:
                         reason = "stopped (budget or signal)"
                         return self._summary(reason, started)
                     if done:
                         break
             return self._summary(reason, started)
+        except BaseException:
+            failed = True
+            raise
         finally:
             bar.close()
             if self.log is not None:
@@ -497,6 +555,8 @@ class Trainer:
             if previous_handler is not None:
                 signal.signal(signal.SIGTERM, previous_handler)
             dist_utils.teardown(ctx)
+            if failed:
+                self._forget_failed_run()  # failed before its first checkpoint: nothing to resume
 
     def _record(self, loss: float | None) -> dict[str, Any]:
         return {"step": self.step, "epoch": self.step // self.order.steps_per_epoch, "loss": loss,

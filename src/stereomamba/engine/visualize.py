@@ -14,17 +14,23 @@ def _colorize(values: np.ndarray, vmax: float, colormap: int) -> np.ndarray:
     return cv2.applyColorMap((scaled * 255).astype(np.uint8), colormap)
 
 
-def validation_panel(left: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, max_error: float = 3.0) -> np.ndarray:
+def validation_panel(left: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, max_error: float = 3.0,
+                     vmax: float | None = None) -> np.ndarray:
     """A 2x2 BGR uint8 grid: left | prediction / ground truth | |error| (black where gt is invalid).
 
     ``left`` is 3xHxW in [0, 1]; ``pred`` and ``gt`` are HxW (gt 0 = invalid). Prediction and ground
-    truth share one colour scale so that they can be compared by eye; errors saturate at ``max_error``.
+    truth share one colour scale so that they can be compared by eye: ``vmax``, by default the
+    ground truth's largest value, so that one frame is drawn in the same colours at every
+    validation whatever the model predicts (the prediction's 99th percentile only without GT).
+    Errors saturate at ``max_error``.
     """
     left_np = (left.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8)
     pred_np = pred.detach().float().cpu().numpy()
     gt_np = gt.detach().float().cpu().numpy()
     valid = gt_np > 0
-    vmax = float(max(gt_np[valid].max() if valid.any() else 0.0, np.percentile(pred_np, 99), 1.0))
+    if vmax is None:
+        vmax = float(gt_np[valid].max()) if valid.any() else float(np.percentile(pred_np, 99))
+    vmax = max(vmax, 1.0)
     error = np.where(valid, np.abs(pred_np - gt_np), 0.0)
     err_img = _colorize(error, max_error, cv2.COLORMAP_INFERNO)
     err_img[~valid] = 0
