@@ -2,8 +2,10 @@
 
     OMP_NUM_THREADS=1 python benchmarks/synthetic.py --size 256x512 --count 100
 
-Prints pairs/s by wall clock and by this process's CPU time (the latter is what one core can do
-when the machine is shared), with the per-stage split, the load average, and the goal (>= 20 /s).
+Prints pairs/s by wall clock and by this process's CPU time, with the per-stage split, the load
+average, and the goal (>= 20 /s). OpenCV and torch are held to one thread, so on an idle machine
+the two rates agree; on a shared one the wall-clock rate falls and the CPU-time rate is the figure
+for one core (it can still read high or low where the hypervisor's accounting is coarse).
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ import os
 import platform
 import time
 
+import cv2
 import numpy as np
+import torch
 
 from stereomamba.data import synthetic as S
 
@@ -27,6 +31,8 @@ def main() -> None:
     parser.add_argument("--sgbm", type=int, default=0, metavar="N",
                         help="also score OpenCV SGBM on N pairs (how hard the data is)")
     args = parser.parse_args()
+    cv2.setNumThreads(1)  # one core: OpenCV would otherwise spread remap/LUT over a thread pool
+    torch.set_num_threads(1)
     h, w = (int(v) for v in args.size.split("x"))
     t0 = time.perf_counter()
     bank = S.texture_bank(0)

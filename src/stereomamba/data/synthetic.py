@@ -220,14 +220,14 @@ class Layer:
         return inside
 
     def colour(self, x: np.ndarray, y: np.ndarray, bank: np.ndarray) -> np.ndarray:
-        """RGB (h×w×3) of the surface at left coordinates (x, y) (float arrays of one shape)."""
+        """RGB (h×w×3) of the surface at left coordinates (x, y): float32 arrays broadcasting to
+        h×w (a 1×w row or an h×1 column is cheapest: its products are taken before broadcasting)."""
         m = self.tex_affine.astype(np.float32)
-        x32, y32 = x.astype(np.float32), y.astype(np.float32)
         size = np.float32(bank.shape[1] - 1)
         # the textures are periodic: wrap the coordinates into [0, size) (the bank's extra row and
         # column hold the wrapped neighbours)
-        u = _wrap(m[0, 0] * x32 + m[0, 1] * y32 + m[0, 2], size)
-        v = _wrap(m[1, 0] * x32 + m[1, 1] * y32 + m[1, 2], size)
+        u = _wrap(m[0, 0] * x + m[0, 1] * y + m[0, 2], size)
+        v = _wrap(m[1, 0] * x + m[1, 1] * y + m[1, 2], size)
         tex = cv2.remap(bank[self.texture], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return cv2.transform(tex, self.colour_matrix())
 
@@ -419,7 +419,9 @@ def _render_view(scene: list[Layer], bank: np.ndarray, height: int, width: int, 
         ys = np.arange(r0, r1, dtype=np.float32)[:, None]
         sx = layer.surface_x(xs, ys) if right else xs
         disp = layer.disparity(sx, ys)
-        mask = layer.covers(sx, ys) & (disp > zbuf[r0:r1, c0:c1])
+        mask = disp > zbuf[r0:r1, c0:c1]
+        if layer.shape != "all":
+            mask &= layer.covers(sx, ys)
         np.copyto(zbuf[r0:r1, c0:c1], disp, where=mask)
         np.copyto(ids[r0:r1, c0:c1], np.int16(index), where=mask)
         surface.append((r0, r1, c0, c1, sx, ys))
@@ -435,8 +437,8 @@ def _render_view(scene: list[Layer], bank: np.ndarray, height: int, width: int, 
             continue
         # texture the tight box around the visible pixels densely (vector ops beat gathering)
         a, b, c, d = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-        full_x, full_y = np.broadcast_arrays(sx, ys)
-        rgb = layer.colour(full_x[a:b, c:d], full_y[a:b, c:d], bank)
+        box_x = sx[a:b, c:d] if sx.shape[0] > 1 else sx[:, c:d]  # a 1×w row for the left view
+        rgb = layer.colour(box_x, ys[a:b], bank)
         np.copyto(image[r0 + a:r0 + b, c0 + c:c0 + d], rgb, where=shown[a:b, c:d, None])
     return image, zbuf, ids
 
@@ -483,8 +485,7 @@ def _add_blob(img: np.ndarray, cx: float, cy: float, sigma: float, amp: float) -
 
 def _photometric(left: np.ndarray, right: np.ndarray, disp: np.ndarray, rng: np.random.Generator
                  ) -> tuple[np.ndarray, np.ndarray]:
-    height, width = disp.shape
-    left, right = left.copy(), right.copy()
+    height, width = disp.shape  # left and right are changed in place (make_pair's fresh renders)
     # specular highlights: view dependent, so they move differently from the surface between views
     for _ in range(int(rng.integers(0, 6))):
         px, py = rng.uniform(0, width), rng.uniform(0, height)
@@ -511,7 +512,10 @@ def _photometric(left: np.ndarray, right: np.ndarray, disp: np.ndarray, rng: np.
         if rng.random() < 0.3:
             img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.0))
         # sensor noise: uniform (4x cheaper to draw than Gaussian), std up to 0.02
-        img += (rng.random(img.shape, dtype=np.float32) - np.float32(0.5)) * np.float32(rng.uniform(0, 0.07))
+        noise = rng.random(img.shape, dtype=np.float32)
+        noise -= np.float32(0.5)
+        noise *= np.float32(rng.uniform(0, 0.07))
+        img += noise
         views.append(np.clip(img, 0, 1))
     return views[0], views[1]
 
