@@ -208,3 +208,17 @@ def test_pgm_maxval_sets_white(tmp_path):
     (tmp_path / "a.pgm").write_bytes(header + pixels)
     img = io.read_image(tmp_path / "a.pgm")
     np.testing.assert_allclose(img[..., 0], [[0, 2048 / 4095, 1], [1, 1024 / 4095, 0]], rtol=1e-6)
+
+
+def test_a_jpeg_cut_short_with_an_end_marker_appended_is_refused(tmp_path):
+    import cv2
+
+    g = np.random.default_rng(0)
+    img = cv2.GaussianBlur((g.random((96, 128, 3)) * 255).astype(np.uint8), (0, 0), 2)
+    raw = cv2.imencode(".jpg", img)[1].tobytes()
+    # the decoder would return the image with grey blocks where the data stopped
+    (tmp_path / "cut.jpg").write_bytes(raw[: len(raw) * 6 // 10] + b"\xff\xd9")
+    with pytest.raises(io.DataFormatError, match=r"cut.jpg: corrupt JPEG: the image data ends early"):
+        io.read_image(tmp_path / "cut.jpg")
+    (tmp_path / "whole.jpg").write_bytes(raw)
+    assert np.abs(io.read_image(tmp_path / "whole.jpg") * 255 - img[..., ::-1]).mean() < 3

@@ -22,7 +22,13 @@ Decoded disparities are float32 H×W with every invalid pixel set to 0.
 
 from __future__ import annotations
 
+import os
 import re
+import sys
+import tempfile
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import cv2
@@ -110,13 +116,62 @@ def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
     if not raw:
         raise DataFormatError(f"{path}: empty file")
     _check_complete(raw, path)
+    is_jpeg = raw.startswith(b"\xff\xd8")
     try:
-        img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), flags)
+        with _libjpeg_messages() if is_jpeg else nullcontext([]) as messages:
+            img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), flags)
     except cv2.error as e:  # OpenCV rejects some corrupt headers by raising
         raise DataFormatError(f"{path}: cannot decode image ({e.msg if hasattr(e, 'msg') else e})") from None
+    if is_jpeg:
+        _check_jpeg_messages(messages, path)
     if img is None or img.size == 0:
         raise DataFormatError(f"{path}: not a readable image (corrupt, truncated or unsupported format)")
     return img
+
+
+# libjpeg's warnings that mean blocks were missing and the decoder filled them with grey
+_JPEG_DATA_LOST = ("premature end of data segment", "premature end of jpeg file")
+
+
+@contextmanager
+def _libjpeg_messages() -> Iterator[list[str]]:
+    """Collect what the C decoders print to file descriptor 2 during the block.
+
+    libjpeg reports a scan that ended early (a file cut short, with an end marker after the
+    cut) only as a printed warning, and OpenCV returns the image with grey blocks: the only way
+    to notice is to read that warning. Anything else printed meanwhile (libjpeg's other
+    warnings, or another thread's output) comes back as a Python warning naming the file.
+    """
+    messages: list[str] = []
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2 (a daemon): decode without listening
+        yield messages
+        return
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield messages
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            text = capture.read()
+    if text:
+        messages.extend(text.decode(errors="replace").splitlines())
+
+
+def _check_jpeg_messages(messages: list[str], path: PathLike) -> None:
+    lost = [m for m in messages if any(k in m.lower() for k in _JPEG_DATA_LOST)]
+    if lost:
+        raise DataFormatError(f"{path}: corrupt JPEG: the image data ends early ({lost[0].strip()}); "
+                              "the decoder would fill the rest with grey")
+    others = [m for m in messages if m.strip()]
+    if others:
+        # e.g. "Corrupt JPEG data: 3 extraneous bytes before marker": the image is complete,
+        # but say so, and give back what another thread may have printed meanwhile
+        warnings.warn(f"{path}: the JPEG decoder said: {' | '.join(m.strip() for m in others)}", stacklevel=4)
 
 
 # ---------------------------------------------------------------------------------------------
