@@ -356,3 +356,19 @@ def test_a_failed_resume_changes_nothing_in_the_run(full_run: Path, tmp_path: Pa
         Trainer.resume(run)
     assert {p.name: p.read_bytes() for p in (run / "version.json", run / "config.yaml",
                                              run / "metrics.jsonl")} == before
+
+
+def test_a_stopped_run_checkpoints_before_its_extra_validation_and_keeps_it_out_of_best(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    summary = train(tiny_config("train.time_budget_s=0.001", "train.val_at_start=false"), tmp_path / "a")
+    assert summary["step"] == 1 and "val_epe" in read_metrics(tmp_path / "a")[-1]
+    # step 1 is no scheduled validation (val_every=2): an uninterrupted run never scored it
+    assert not (tmp_path / "a" / "checkpoints" / "best").exists()
+
+    def slow_validation(self):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt  # torchrun's SIGKILL, 30 s after SIGTERM, in the middle of it
+
+    monkeypatch.setattr(Trainer, "validate", slow_validation)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_config("train.time_budget_s=0.001", "train.val_at_start=false"), tmp_path / "b")
+    assert (tmp_path / "b" / "checkpoints" / "latest").read_text().strip() == "step_000001"

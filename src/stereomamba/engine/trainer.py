@@ -526,9 +526,15 @@ class Trainer:
                                        file=sys.stderr)
                         window_loss, window_n, window_steps, window_skipped = 0.0, 0, 0, 0
                     improved = False
-                    # a stopped run validates too, so its last metrics describe its last weights
+                    # a stopped run validates too, so its last metrics describe its last weights;
+                    # that extra validation comes after the checkpoint (torchrun kills a process
+                    # 30 s after SIGTERM) and stays out of `best`, which an uninterrupted run
+                    # would not have seen either, so a resumed run selects its best the same way
                     if validating:
-                        improved = self._validate_and_record(record)
+                        scheduled = self._due(t.val_every) or done
+                        if not scheduled:
+                            self.save(mark_best=False)
+                        improved = self._validate_and_record(record, counts_for_best=scheduled)
                         last_val = record["val_epe"]
                     if record and self.log is not None:
                         self.log.write(record)
