@@ -222,3 +222,16 @@ def test_a_jpeg_cut_short_with_an_end_marker_appended_is_refused(tmp_path):
         io.read_image(tmp_path / "cut.jpg")
     (tmp_path / "whole.jpg").write_bytes(raw)
     assert np.abs(io.read_image(tmp_path / "whole.jpg") * 255 - img[..., ::-1]).mean() < 3
+
+
+def test_complete_images_with_bytes_after_their_end_are_read(tmp_path):
+    import cv2
+
+    img = (np.random.default_rng(0).random((16, 16, 3)) * 255).astype(np.uint8)
+    for suffix in (".jpg", ".png"):
+        raw = cv2.imencode(suffix, img)[1].tobytes()
+        (tmp_path / f"trailer{suffix}").write_bytes(raw + b"\x00" * 7 + b"camera trailer \xff\xd8 data")
+        assert io.read_image(tmp_path / f"trailer{suffix}").shape == (16, 16, 3)
+        (tmp_path / f"cut{suffix}").write_bytes(raw[: len(raw) - 20])
+        with pytest.raises(io.DataFormatError, match=f"cut{suffix}: truncated"):
+            io.read_image(tmp_path / f"cut{suffix}")

@@ -44,7 +44,7 @@ def test_sceneflow_lists_and_dataset(tmp_path):
     _sceneflow_tree(tmp_path)
     with pytest.warns(UserWarning, match=r"Monkaa: 1 left frame\(s\) without a right image or disparity.*9999"):
         counts = write_sceneflow_lists(tmp_path, tmp_path / "lists")
-    assert counts == {"train": 6, "test": 2}
+    assert counts == {"train": {"FlyingThings3D": 3, "Monkaa": 2, "Driving": 1}, "test": {"FlyingThings3D": 2}}
     rows = read_list(tmp_path / "lists" / "sceneflow_cleanpass_train.txt")
     assert rows[0] == ("FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png",
                        "FlyingThings3D/frames_cleanpass/TRAIN/A/0000/right/0006.png",
@@ -299,6 +299,7 @@ def _middlebury_tree(root):
     _pair(root / "Adirondack" / "im0.png", root / "Adirondack" / "im1.png")
     io.write_pfm(root / "Adirondack" / "disp0GT.pfm", np.full((H, W), 30.5, np.float32))
     _pair(root / "Cones" / "im2.png", root / "Cones" / "im6.png")
+    cv2.imwrite(str(root / "Cones" / "disp2.png"), np.full((H, W), 40, np.uint8))  # 2003: x4
 
 
 def _ris_tree(root):
@@ -341,3 +342,64 @@ def test_auto_names_every_layout_it_looked_for(tmp_path):
         build_dataset("auto", tmp_path)
     with pytest.raises(LayoutError, match="no sub-folder 'val'"):
         build_dataset("auto", tmp_path, split="val")
+
+
+def test_kitti_train_and_val_hold_out_the_last_training_frames(tmp_path):
+    tr = tmp_path / "training"
+    for i in (0, 159, 160, 199):
+        _pair(tr / "image_2" / f"{i:06d}_10.png", tr / "image_3" / f"{i:06d}_10.png", i)
+        io.write_disparity_png(tr / "disp_occ_0" / f"{i:06d}_10.png", np.full((H, W), 10.5), 256)
+    names = {split: [e.name for e in build_dataset("kitti2015", tmp_path, split=split).entries]
+             for split in ("training", "train", "val")}
+    assert names == {"training": ["000000_10", "000159_10", "000160_10", "000199_10"],
+                     "train": ["000000_10", "000159_10"], "val": ["000160_10", "000199_10"]}
+    with pytest.raises(ValueError, match="training, testing, train, val"):
+        build_dataset("kitti2015", tmp_path, split="validation")
+
+
+def test_files_a_layout_names_are_checked_when_the_dataset_is_built(tmp_path):
+    _sceneflow_tree(tmp_path / "sf")
+    with pytest.warns(UserWarning):
+        write_sceneflow_lists(tmp_path / "sf", tmp_path / "lists")
+    listed = tmp_path / "lists" / "sceneflow_cleanpass_test.txt"
+    listed.write_text(listed.read_text() + "FlyingThings3D/frames_cleanpass/TEST/A/9999/left/0006.png "
+                      "FlyingThings3D/frames_cleanpass/TEST/A/9999/right/0006.png "
+                      "FlyingThings3D/disparity/TEST/A/9999/left/0006.pfm\n")  # a stale line
+    with pytest.raises(LayoutError, match=r"3 file\(s\) its pairs name do not exist, e.g. .*9999/left/0006.png"):
+        build_dataset("sceneflow", tmp_path / "sf", split="test", list_file=listed)
+    # a keyframe with a frame's disparity missing: said when built, not at that frame
+    _scared_tree(tmp_path / "scared")
+    (tmp_path / "scared" / "test_data" / "dataset_8" / "keyframe_0" / "data" / "disparity" / "000001.png").unlink()
+    with pytest.warns(UserWarning, match=r"1 of 30 frames have no ground-truth disparity \(e.g. dataset_8/keyframe_0/000001\)"):
+        build_dataset("scared", tmp_path / "scared", split="test", datasets=[8, 9])
+    # a gt_root that is not there is not "no ground truth"
+    scene = tmp_path / "eth3d" / "delivery_area_1l"
+    _pair(scene / "im0.png", scene / "im1.png")
+    with pytest.raises(LayoutError, match="ETH3D ground truth"):
+        build_dataset("eth3d", tmp_path / "eth3d", gt_root=tmp_path / "no_such_gt")
+
+
+def test_sceneflow_lists_are_written_only_when_every_split_is_there(tmp_path, capsys):
+    import shutil
+
+    from stereomamba.cli.main import main
+
+    _sceneflow_tree(tmp_path / "sf")
+    shutil.rmtree(tmp_path / "sf" / "FlyingThings3D" / "frames_cleanpass" / "TEST")
+    with pytest.raises(LayoutError, match="TEST"), pytest.warns(UserWarning):
+        write_sceneflow_lists(tmp_path / "sf", tmp_path / "lists")
+    assert not (tmp_path / "lists").exists()
+    _sceneflow_tree(tmp_path / "sf2")
+    with pytest.warns(UserWarning):
+        assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--out", str(tmp_path / "l2")]) == 0
+    assert "train: 6 pairs (the paper has 35454) = FlyingThings3D 3 + Monkaa 2 + Driving 1" in capsys.readouterr().out
+    # a merged root must have the disparity folder of every frames folder
+    merged = tmp_path / "merged"
+    for subset in ("FlyingThings3D", "Monkaa", "Driving"):
+        for kind in ("frames_cleanpass", "disparity"):
+            for child in (tmp_path / "sf2" / subset / kind).iterdir():
+                (merged / kind).mkdir(parents=True, exist_ok=True)
+                child.rename(merged / kind / child.name)
+    shutil.rmtree(merged / "disparity" / "TRAIN")
+    with pytest.raises(LayoutError, match=r"disparity/TRAIN/ beside frames_cleanpass/TRAIN/"):
+        build_dataset("sceneflow", merged, split="train")

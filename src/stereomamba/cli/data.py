@@ -118,9 +118,11 @@ def _sceneflow(args: argparse.Namespace) -> int:
 
     out = args.out or Path(__file__).resolve().parents[1] / "data" / "splits"
     counts = write_sceneflow_lists(args.root, out, args.render_pass)
-    for split, n in counts.items():
+    for split, by_subset in counts.items():
+        n = sum(by_subset.values())
         note = "" if n == SCENEFLOW_PAPER_COUNTS[split] else f" (the paper has {SCENEFLOW_PAPER_COUNTS[split]})"
-        print(f"{split}: {n} pairs{note} -> {out / f'sceneflow_{args.render_pass}_{split}.txt'}")
+        parts = " + ".join(f"{subset} {count}" for subset, count in by_subset.items())
+        print(f"{split}: {n} pairs{note} = {parts} -> {out / f'sceneflow_{args.render_pass}_{split}.txt'}")
     return 0
 
 

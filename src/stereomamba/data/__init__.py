@@ -14,7 +14,7 @@ from typing import Any
 from torch.utils.data import ConcatDataset, Dataset
 
 from . import io, transforms
-from .datasets import LayoutError, PairEntry, StereoDataset, folder_layout, load_entry
+from .datasets import LayoutError, PairEntry, StereoDataset, check_entries, folder_layout, load_entry
 from .synthetic import SyntheticStereo, make_pair
 
 Layout = Callable[..., list[PairEntry]]
@@ -61,7 +61,9 @@ def build_dataset(name: str, root: str | Path | None = None, split: str | None =
     else:
         label = name
     entries = _LAYOUTS[name](root, split, **options)
-    return StereoDataset(entries, transform=transform, description=f"{label} at {root}" + (f" ({split})" if split else ""))
+    description = f"{label} at {root}" + (f" ({split})" if split else "")
+    check_entries(entries, description)
+    return StereoDataset(entries, transform=transform, description=description)
 
 
 def concat_datasets(datasets: Sequence[Dataset]) -> ConcatDataset:

@@ -8,6 +8,7 @@ folder it is given and, when it does not match, says what it expected where.
 from __future__ import annotations
 
 import re
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +48,23 @@ class PairEntry:
     # 1920×1080 video frames to the 1280×1024 camera image at (320, 28); other sizes are kept
     crop: tuple[tuple[int, int], tuple[int, int, int, int]] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+def check_entries(entries: list[PairEntry], where: str) -> None:
+    """Refuse a layout's pairs when files they name are missing, and warn when only some frames
+    have ground truth: found when the dataset is built, not an epoch or an evaluation later (a
+    stale list, an incomplete download, a wrong ``gt_root``)."""
+    missing = [str(path) for e in entries for path in (e.left, e.right, e.disparity, e.mask)
+               if path is not None and not path.is_file()]
+    if missing:
+        raise LayoutError(f"{where}: {len(missing)} file(s) its pairs name do not exist, e.g. "
+                          f"{', '.join(missing[:3])}")
+    without = [e.name for e in entries if e.disparity is None]
+    if without and len(without) < len(entries):
+        # a warning, not an error: the photometric protocols and prediction need no ground truth
+        warnings.warn(f"{where}: {len(without)} of {len(entries)} frames have no ground-truth disparity "
+                      f"(e.g. {', '.join(without[:5])}) while the others have: an incomplete copy? Training "
+                      "and the disparity protocols will stop at the first of them", stacklevel=3)
 
 
 def _to_chw(img: np.ndarray) -> torch.Tensor:

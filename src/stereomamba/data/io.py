@@ -63,15 +63,18 @@ def _read_bytes(path: PathLike) -> bytes:
 def _check_complete(raw: bytes, path: PathLike) -> None:
     """Refuse PNG / JPEG streams without their end marker: some decoders return a partial image."""
     if raw.startswith(b"\x89PNG\r\n\x1a\n"):
-        if b"IEND" not in raw[-16:]:
-            raise DataFormatError(f"{path}: truncated PNG (no IEND chunk at the end)")
+        if not _png_has_end(raw):
+            raise DataFormatError(f"{path}: truncated PNG (its chunks end before the IEND chunk)")
         # a corrupt header can claim gigapixels: refuse before the decoder allocates them
         width, height = int.from_bytes(raw[16:20], "big"), int.from_bytes(raw[20:24], "big")
         if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
             raise DataFormatError(f"{path}: implausible PNG size {width}x{height}")
     if raw.startswith(b"\xff\xd8"):
-        if b"\xff\xd9" not in raw.rstrip(b"\x00")[-4:]:
-            raise DataFormatError(f"{path}: truncated JPEG (no end-of-image marker)")
+        # image data stuffs every 0xFF byte (FF 00), so an FF D9 after the first scan header is the
+        # end marker (bytes after it, as some cameras append, are not the image's)
+        scan = raw.find(b"\xff\xda")
+        if scan < 0 or raw.find(b"\xff\xd9", scan) < 0:
+            raise DataFormatError(f"{path}: truncated JPEG (no end-of-image marker after its image data)")
         size = _jpeg_size(raw)
         if size is None:
             raise DataFormatError(f"{path}: corrupt JPEG (no frame header)")
@@ -79,6 +82,17 @@ def _check_complete(raw: bytes, path: PathLike) -> None:
         # a header can claim 30000x30000 in a few kB: the decoder would allocate gigabytes of grey
         if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE) or width * height > MAX_JPEG_PIXELS_PER_BYTE * len(raw):
             raise DataFormatError(f"{path}: implausible JPEG size {width}x{height} for a {len(raw)}-byte file")
+
+
+def _png_has_end(raw: bytes) -> bool:
+    """Whether the chunk sequence (length, type, data, CRC) reaches IEND within ``raw``."""
+    i = 8
+    while i + 8 <= len(raw):
+        length = int.from_bytes(raw[i:i + 4], "big")
+        if raw[i + 4:i + 8] == b"IEND":
+            return i + 12 <= len(raw)
+        i += 12 + length
+    return False
 
 
 # even a flat grey JPEG needs about a bit per 8x8 block; 5,000 pixels per byte is far beyond any real file

@@ -49,7 +49,9 @@ def _sceneflow_bases(root: Path, subset: str, split: str, render_pass: str) -> l
             names = driving if subset == "Driving" else [
                 d.name for d in sorted(merged.iterdir())
                 if d.is_dir() and d.name not in ("TRAIN", "TEST") and d.name not in driving]
-        return [(require_dir(merged / n, f"SceneFlow {subset} frames"), root / "disparity" / n) for n in names]
+        return [(require_dir(merged / n, f"SceneFlow {subset} frames"),
+                 require_dir(root / "disparity" / n, f"SceneFlow {subset} disparities (disparity/{n}/ beside "
+                             f"frames_{render_pass}/{n}/)")) for n in names]
     frames_dir = root / subset / f"frames_{render_pass}"
     disp_dir = root / subset / "disparity"
     if subset == "FlyingThings3D":
@@ -83,34 +85,39 @@ def _collect_sceneflow(frames_dir: Path, disp_dir: Path, triples: list, missing:
                 missing.append(right if not right.is_file() else disp)
 
 
-def sceneflow_list(root: Path, split: str, render_pass: str = "cleanpass") -> list[tuple[str, str, str]]:
-    """The paper's split from the folders: train = FlyingThings3D TRAIN + Monkaa + Driving,
-    test = FlyingThings3D TEST. Paths are relative to ``root``."""
+def sceneflow_rows_by_subset(root: Path, split: str, render_pass: str = "cleanpass"
+                             ) -> dict[str, list[tuple[str, str, str]]]:
+    """The paper's split from the folders, per subset: train = FlyingThings3D TRAIN + Monkaa +
+    Driving, test = FlyingThings3D TEST. Paths are relative to ``root``."""
     if split not in SCENEFLOW_PAPER_COUNTS:
         raise ValueError(f"SceneFlow split must be 'train' or 'test', got {split!r}")
     subsets = SCENEFLOW_SUBSETS if split == "train" else ("FlyingThings3D",)
-    rows = []
-    for subset in subsets:
-        for triple in _sceneflow_frames(root, subset, split, render_pass):
-            rows.append(tuple(p.relative_to(root).as_posix() for p in triple))
-    return rows  # type: ignore[return-value]
+    return {subset: [tuple(p.relative_to(root).as_posix() for p in triple)  # type: ignore[misc]
+                     for triple in _sceneflow_frames(root, subset, split, render_pass)] for subset in subsets}
+
+
+def sceneflow_list(root: Path, split: str, render_pass: str = "cleanpass") -> list[tuple[str, str, str]]:
+    """:func:`sceneflow_rows_by_subset`, in one list."""
+    return [row for rows in sceneflow_rows_by_subset(root, split, render_pass).values() for row in rows]
 
 
 def list_name(split: str, render_pass: str = "cleanpass") -> str:
     return f"sceneflow_{render_pass}_{split}.txt"
 
 
-def write_sceneflow_lists(root: Path, out_dir: Path, render_pass: str = "cleanpass") -> dict[str, int]:
-    """Write ``sceneflow_<pass>_{train,test}.txt`` (``left right disparity`` per line, relative)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    counts = {}
-    for split in ("train", "test"):
-        rows = sceneflow_list(root, split, render_pass)
-        if not rows:
+def write_sceneflow_lists(root: Path, out_dir: Path, render_pass: str = "cleanpass") -> dict[str, dict[str, int]]:
+    """Write ``sceneflow_<pass>_{train,test}.txt`` (``left right disparity`` per line, relative);
+    returns {split: {subset: pairs}}. Both splits are gathered before either file is written, so
+    a tree that fails for one leaves no half-made set of lists."""
+    gathered = {split: sceneflow_rows_by_subset(root, split, render_pass) for split in ("train", "test")}
+    for split, by_subset in gathered.items():
+        if not any(by_subset.values()):
             raise LayoutError(f"no SceneFlow {split} pairs under {root} (expected FlyingThings3D/frames_{render_pass}/...)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for split, by_subset in gathered.items():
+        rows = [row for subset_rows in by_subset.values() for row in subset_rows]
         (out_dir / list_name(split, render_pass)).write_text("".join(" ".join(r) + "\n" for r in rows))
-        counts[split] = len(rows)
-    return counts
+    return {split: {subset: len(rows) for subset, rows in by_subset.items()} for split, by_subset in gathered.items()}
 
 
 def read_list(path: Path) -> list[tuple[str, str, str]]:
@@ -246,12 +253,20 @@ def _check_scared_test_counts(entries: list[PairEntry], base: Path) -> None:
 # KITTI
 
 
+# a hold-out for validation, as PSMNet and GwcNet use: the training folder's frames from this
+# index on (2015: 000160-000199, 40 pairs; 2012: 000160-000193, 34 pairs)
+KITTI_VAL_FROM = 160
+KITTI_SPLITS = ("training", "testing", "train", "val")
+
+
 def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ: bool, year: str,
            calib_keys: tuple[str, str] = ("P_rect_02", "P_rect_03")) -> list[PairEntry]:
     split = split or "training"
-    folder = {"train": "training", "training": "training", "test": "testing", "testing": "testing"}.get(split)
+    folder = {"train": "training", "val": "training", "training": "training", "test": "testing",
+              "testing": "testing"}.get(split)
     if folder is None:
-        raise ValueError(f"KITTI split must be 'training' or 'testing', got {split!r}")
+        raise ValueError(f"KITTI split must be one of {', '.join(KITTI_SPLITS)} (train/val: frames below / from "
+                         f"{KITTI_VAL_FROM:06d} of training), got {split!r}")
     left_name, right_name, occ_name, noc_name = names
     # a root that holds the split's folders itself (e.g. a copy of training/) is accepted as that split
     base = root if (root / left_name).is_dir() and not (root / folder).is_dir() else root / folder
@@ -264,6 +279,8 @@ def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ:
     for left in images_in(left_dir):
         if not left.stem.endswith("_10"):
             continue  # the _11 frames are the flow partners, without disparity
+        if split in ("train", "val") and (int(left.stem[:6]) >= KITTI_VAL_FROM) != (split == "val"):
+            continue
         disp = disp_dir / left.name
         entries.append(PairEntry(left.stem, left, right_dir / left.name, disp if disp.is_file() else None, "kitti",
                                  calib=_kitti_calib(base, left.stem[:6], calib_keys)))
@@ -388,6 +405,7 @@ def eth3d_layout(root: Path, split: str | None = None, gt_root: str | Path | Non
     ``mask0nocc.png`` in the scene folder or in ``gt_root/<scene>/`` (two_view_training_gt)."""
     if gt_root is None:
         return middlebury_layout(root, split, nonocc)
+    require_dir(Path(gt_root), "the ETH3D ground truth (gt_root: two_view_training_gt/<scene>/disp0GT.pfm)")
     entries = middlebury_layout(root, split)
     for e in entries:
         gt = Path(gt_root) / e.name
