@@ -75,3 +75,28 @@ def test_augmentation_depends_only_on_epoch_and_index() -> None:
     assert torch.equal(a["left"], b["left"]) and torch.equal(a["right"], b["right"])
     c = view[(2, 6)]
     assert not torch.equal(a["left"], c["left"])  # a new epoch draws a new crop / jitter
+
+
+def test_data_mix_adds_datasets_to_the_training_set_only(tmp_path) -> None:
+    import numpy as np
+
+    from stereomamba.data.io import write_image, write_pfm
+    from stereomamba.engine.data import build_datasets
+
+    for i in range(3):
+        for side in ("left", "right"):
+            write_image(tmp_path / "own" / side / f"{i}.png", np.full((40, 72, 3), 0.1 * i))
+        write_pfm(tmp_path / "own" / "disparity" / f"{i}.pfm", np.full((40, 72), 5.0 + i, np.float32))
+    base = {"model_name": "stereomamba-tiny", "data": {"synthetic_train_size": 4, "synthetic_val_size": 2}}
+    mixed = resolve_experiment(base, [f"data.mix=[{{dataset: folder, root: {tmp_path / 'own'}, split: null, repeat: 2}}, "
+                                      "{dataset: synthetic, options: {length: 3}}]"])
+    train, val = build_datasets(mixed)
+    assert len(train) == 4 + 2 * 3 + 3 and len(val) == 2
+    assert float(train[4]["disparity"][0, 0]) == 5.0 and float(train[9]["disparity"][0, 0]) == 7.0
+    # the mixed-in synthetic set follows the training seed unless its options say otherwise
+    assert torch.equal(train[10]["left"], build_datasets(resolve_experiment(base))[0][0]["left"])
+    for bad, message in (("{root: x}", "dataset required"), ("{dataset: folder, root: x, weight: 2}", "got dataset, root, weight"),
+                         ("{dataset: synthetic, repeat: 0}", r"repeat must be an integer >= 1"),
+                         ("{dataset: folder}", "needs a root")):
+        with pytest.raises(ValueError, match=message):
+            build_datasets(resolve_experiment(base, [f"data.mix=[{bad}]"]))

@@ -135,6 +135,11 @@ class DataConfig:
     val_max_pairs: int = 0  # > 0 validates on only the first N pairs (long real-data val sets)
     # layout options for build_dataset, both splits (e.g. {disparity_scale: 256} for PNG ground truth)
     dataset_options: dict[str, Any] = field(default_factory=dict)
+    # more training data, mixed in (validation stays on `dataset`): one mapping per dataset with
+    # keys dataset, root, split (default train_split; null for a folder layout without split
+    # sub-folders), options (layout options) and repeat (how many times it is listed per epoch,
+    # to weight a small set up); see engine.data.MIX_KEYS
+    mix: tuple[dict[str, Any], ...] = ()
 
 
 @dataclass

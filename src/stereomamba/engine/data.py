@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 
 from ..config import ExperimentConfig
 from ..data.transforms import jitter_views, random_crop
@@ -123,6 +123,7 @@ def make_loader(view: TrainView, batches: list[list[int]], epoch: int, num_worke
 def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
     """(train, validation) datasets of the configured kind, in the ``stereomamba.data`` dict format."""
     d = cfg.data
+    train: Dataset
     if d.dataset == "synthetic":
         from ..data.synthetic import SyntheticStereo
 
@@ -130,10 +131,46 @@ def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
                                 seed=cfg.train.seed, max_disp=d.synthetic_max_disp)
         val = SyntheticStereo(height=d.val_size[0], width=d.val_size[1], length=d.synthetic_val_size,
                               seed=d.synthetic_val_seed, max_disp=d.synthetic_max_disp)
-        return train, val
+    else:
+        from ..data import build_dataset
+
+        if not d.root:
+            raise ValueError(f"data.root is empty; dataset {d.dataset!r} needs the folder that holds it")
+        train = build_dataset(d.dataset, d.root, split=d.train_split, **d.dataset_options)
+        val = build_dataset(d.dataset, d.root, split=d.val_split, **d.dataset_options)
+    if d.mix:
+        train = ConcatDataset([train] + [part for i, spec in enumerate(d.mix) for part in _mixed_in(spec, i, cfg)])
+    return train, val
+
+
+MIX_KEYS = {"dataset", "root", "split", "options", "repeat"}
+
+
+def _mixed_in(spec: dict[str, Any], index: int, cfg: ExperimentConfig) -> list[Dataset]:
+    """One ``data.mix`` entry: its training dataset, listed ``repeat`` times."""
     from ..data import build_dataset
 
-    if not d.root:
-        raise ValueError(f"data.root is empty; dataset {d.dataset!r} needs the folder that holds it")
-    return (build_dataset(d.dataset, d.root, split=d.train_split, **d.dataset_options),
-            build_dataset(d.dataset, d.root, split=d.val_split, **d.dataset_options))
+    d = cfg.data
+    where = f"data.mix[{index}]"
+    unknown = sorted(set(spec) - MIX_KEYS)
+    if unknown or "dataset" not in spec:
+        raise ValueError(f"{where}: expected keys {', '.join(sorted(MIX_KEYS))} (dataset required), got "
+                         f"{', '.join(sorted(spec)) or 'none'}")
+    repeat = spec.get("repeat", 1)
+    if not isinstance(repeat, int) or isinstance(repeat, bool) or repeat < 1:
+        raise ValueError(f"{where}.repeat must be an integer >= 1, got {repeat!r}")
+    options = spec.get("options") or {}
+    if not isinstance(options, dict):
+        raise ValueError(f"{where}.options must be a mapping of layout options, got {options!r}")
+    name = str(spec["dataset"])
+    if name == "synthetic":
+        from ..data.synthetic import SyntheticStereo
+
+        options = {"height": d.crop_size[0], "width": d.crop_size[1], "max_disp": d.synthetic_max_disp,
+                   "length": d.synthetic_train_size, "seed": cfg.train.seed} | options
+        dataset: Dataset = SyntheticStereo(**options)
+    else:
+        if not spec.get("root"):
+            raise ValueError(f"{where}: dataset {name!r} needs a root")
+        dataset = build_dataset(name, spec["root"], split=spec.get("split", d.train_split), **options)
+    return [dataset] * repeat
