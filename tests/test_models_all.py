@@ -114,6 +114,10 @@ def test_bad_inputs_raise_clear_errors(name, built):
     nan[0, 1, 3, 4] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         model(nan, finite)
+    with pytest.raises(ValueError, match=r"share dtype and device"):
+        model(finite, finite.double())
+    with pytest.raises(ValueError, match=r"empty input \(0, 3, 32, 256\)"):
+        model(finite[:0], finite[:0])
 
 
 def test_sgbm_is_parameter_free_and_rejects_bad_shapes():

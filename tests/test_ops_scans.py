@@ -168,3 +168,41 @@ def test_forced_unusable_backend_is_an_error(monkeypatch):
     monkeypatch.setenv(backends.ENV_VAR, "nonsense")
     with pytest.raises(ValueError, match="not one of"):
         ops.selective_scan(**inp)
+
+
+@pytest.mark.parametrize("wanted", ["u", "delta", "A", "B", "C"])
+def test_gradients_reach_each_input_alone_across_blocks(backend, monkeypatch, wanted):
+    # one input requiring grad: the first block's state may then carry no graph at all (only C)
+    monkeypatch.setattr(selective_scan_torch, "_BLOCK_ELEMENTS", 64)
+    monkeypatch.setattr(ssd_torch, "_BLOCK_ELEMENTS", 1)
+    inp = _selective_inputs(1, 4, 203, 3, 2)
+    inp[wanted].requires_grad_()
+    _assert_grads_match(ops.selective_scan(**inp), selective_scan_loop(**inp), [inp[wanted]])
+    ssd_in = _ssd_inputs(1, 53, 2, 2, 1, 3)
+    name = {"u": "x", "delta": "dt"}.get(wanted, wanted)
+    ssd_in[name].requires_grad_()
+    _assert_grads_match(ops.ssd(**ssd_in, chunk_size=8), ssd_loop(**ssd_in), [ssd_in[name]])
+
+
+def test_empty_batches_and_sequences_differentiate_to_zero(backend):
+    for b, length in ((0, 5), (1, 0)):
+        inp = {k: v.requires_grad_() for k, v in _selective_inputs(b, 4, length, 2, 1).items()}
+        out = ops.selective_scan(**inp)
+        assert out.shape == (b, 4, length)
+        out.sum().backward()  # the C++ kernel used to divide by the batch size here
+        assert all(t.grad is not None and not t.grad.any() for t in inp.values())
+        ssd_in = {k: v.requires_grad_() for k, v in _ssd_inputs(b, length, 2, 2, 1, 3).items()}
+        y = ops.ssd(**ssd_in, chunk_size=8)
+        y.sum().backward()
+        assert y.shape == ssd_in["x"].shape and all(not t.grad.any() for t in ssd_in.values())
+
+
+def test_a_second_derivative_is_refused_not_wrong(backend):
+    inp = _selective_inputs(1, 4, 40, 2, 1)
+    inp["delta"].requires_grad_()
+    out = ops.selective_scan(**inp, delta_softplus=True).sum()
+    # the scans' backward builds no graph: create_graph=True would give a partial second derivative
+    with pytest.raises(RuntimeError, match="second derivatives through stereomamba"):
+        torch.autograd.grad(out, inp["delta"], create_graph=True)
+    (g,) = torch.autograd.grad(ops.selective_scan(**inp, delta_softplus=True).sum(), inp["delta"])
+    assert torch.isfinite(g).all()

@@ -9,7 +9,8 @@ PAD_MODES = ("replicate", "zeros")
 
 
 def check_stereo_pair(left: torch.Tensor, right: torch.Tensor, what: str = "model") -> None:
-    """Both views B x 3 x H x W, same shape, floating point, finite; raise ValueError otherwise."""
+    """Both views B x 3 x H x W (none of them 0), same shape, dtype and device, floating point,
+    finite; raise ValueError otherwise."""
     for side, img in (("left", left), ("right", right)):
         if not isinstance(img, torch.Tensor):
             raise ValueError(f"{what}: {side} image must be a tensor, got {type(img).__name__}")
@@ -19,6 +20,11 @@ def check_stereo_pair(left: torch.Tensor, right: torch.Tensor, what: str = "mode
             raise ValueError(f"{what}: {side} image must be floating point (normalised), got {img.dtype}")
     if left.shape != right.shape:
         raise ValueError(f"{what}: left {tuple(left.shape)} and right {tuple(right.shape)} images differ in shape")
+    if left.dtype != right.dtype or left.device != right.device:
+        raise ValueError(f"{what}: left ({left.dtype}, {left.device}) and right ({right.dtype}, {right.device}) "
+                         "images must share dtype and device")
+    if left.shape[0] == 0 or left.shape[2] == 0 or left.shape[3] == 0:
+        raise ValueError(f"{what}: empty input {tuple(left.shape)} (batch, height and width must be >= 1)")
     for side, img in (("left", left), ("right", right)):
         if not bool(torch.isfinite(img).all()):
             raise ValueError(f"{what}: {side} image contains NaN or infinite values")

@@ -85,6 +85,15 @@ def _float_or_none(t: torch.Tensor | None) -> torch.Tensor | None:
     return None if t is None else t.float()
 
 
+def _empty_result(empty: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
+    """An empty output still connected to every input that requires grad (zero gradients), so
+    that a backward through an L = 0 call works as it does for any other length."""
+    for t in inputs:
+        if t.requires_grad:
+            empty = empty + (t.sum() * 0).to(empty.dtype)
+    return empty
+
+
 def selective_scan(
     u: torch.Tensor,
     delta: torch.Tensor,
@@ -108,7 +117,7 @@ def selective_scan(
     optional = [t for t in (D, z, delta_bias) if t is not None]
     dtype = _compute_dtype(u, delta, A, B, C, *optional)
     if length == 0:  # before any backend: not every compiled kernel accepts an empty sequence
-        return u.new_zeros(b, d, 0)
+        return _empty_result(u.new_zeros(b, d, 0), u, delta, A, B, C, *optional)
     if backend == "mamba_ssm":
         from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
 
@@ -183,7 +192,7 @@ def ssd(
     optional = [t for t in (D, dt_bias) if t is not None]
     dtype = _compute_dtype(x, dt, A, B, C, *optional)  # refuses integer inputs, also for L = 0
     if x.shape[1] == 0:  # before any backend, as in selective_scan
-        return x.new_zeros(x.shape)
+        return _empty_result(x.new_zeros(x.shape), x, dt, A, B, C, *optional)
     if backend == "mamba_ssm":
         from mamba_ssm.ops.triton.ssd_combined import mamba_chunk_scan_combined
 

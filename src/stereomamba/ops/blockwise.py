@@ -33,6 +33,15 @@ def _forward_blocks(step: StepFn, seq: Sequence[torch.Tensor], seq_dims: Sequenc
     return (torch.cat(outs, dim=out_dim) if len(outs) > 1 else outs[0]), starts, boundaries
 
 
+def refuse_double_backward() -> None:
+    """Called first in a scan's backward: that backward builds no graph of its own, so under
+    ``create_graph=True`` (grad mode on in the backward) a second derivative would silently miss
+    the scan's part; raise instead."""
+    if torch.is_grad_enabled():
+        raise RuntimeError("second derivatives through stereomamba's scans are not supported (their "
+                           "backward is not itself differentiable); use create_graph=False")
+
+
 class _Blockwise(torch.autograd.Function):
     @staticmethod
     def forward(ctx, step, seq_dims, out_dim, block_len, n_seq, *tensors):  # type: ignore[override]
@@ -46,6 +55,7 @@ class _Blockwise(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out):  # type: ignore[override]
+        refuse_double_backward()
         saved = ctx.saved_tensors
         n_in = len(saved) - sum(ctx.has_state)
         tensors, states_iter = saved[:n_in], iter(saved[n_in:])
@@ -67,12 +77,18 @@ class _Blockwise(torch.autograd.Function):
                 state_in = state_in.detach().requires_grad_(True)
             with torch.enable_grad():
                 out, state_out = ctx.step(state_in, blocks, static_req)
-            outputs, grads = [out], [grad_out.narrow(ctx.out_dim, start, size)]
+            pairs = [(out, grad_out.narrow(ctx.out_dim, start, size))]
             if grad_state is not None:
-                outputs.append(state_out)
-                grads.append(grad_state)
+                pairs.append((state_out, grad_state))
+            # an output none of the differentiated inputs reaches carries no graph (the state of
+            # the first block when only C requires grad): leave it out rather than fail
+            pairs = [(o, g) for o, g in pairs if o.requires_grad]
             wrt = [x for x in [state_in, *blocks, *static_req] if x is not None and x.requires_grad]
-            got = iter(torch.autograd.grad(outputs, wrt, grads, allow_unused=True))
+            if pairs:
+                found = torch.autograd.grad([o for o, _ in pairs], wrt, [g for _, g in pairs], allow_unused=True)
+            else:
+                found = (None,) * len(wrt)
+            got = iter(found)
             grad_state = next(got) if state_in is not None else None
             for i, blk in enumerate(blocks):
                 g = next(got) if blk.requires_grad else None

@@ -23,6 +23,8 @@ from types import ModuleType
 
 import torch
 
+from .blockwise import refuse_double_backward
+
 _SOURCES = [Path(__file__).with_name("csrc") / name
             for name in ("selective_scan.cpp", "ssd.cpp", "soft_argmin.cpp", "depth_taps.cpp", "batch_norm.cpp",
                           "gwc_volume.cpp")]
@@ -169,8 +171,12 @@ class _SelectiveScanCpp(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_y):  # type: ignore[override]
+        refuse_double_backward()
         module = _loaded_module()
         u, delta, A, Bt, Ct = ctx.saved_tensors
+        if grad_y.numel() == 0:  # batch 0: nothing to differentiate (the kernel splits work by batch)
+            return tuple(torch.zeros_like(t) for t in (u, delta, A)) + tuple(
+                torch.zeros_like(t).transpose(-1, -2) for t in (Bt, Ct))
         gu, gdelta, gA, gBt, gCt = module.backward(u, delta, A, Bt, Ct, grad_y.contiguous())
         return gu, gdelta, gA, gBt.transpose(-1, -2), gCt.transpose(-1, -2)
 
@@ -195,8 +201,11 @@ class _SsdCpp(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_y):  # type: ignore[override]
+        refuse_double_backward()
         module = _loaded_module()
         x, dt, A, B, C, checkpoints = ctx.saved_tensors
+        if grad_y.numel() == 0:  # batch 0: nothing to differentiate (the kernel splits work by batch)
+            return tuple(torch.zeros_like(t) for t in (x, dt, A, B, C))
         return tuple(module.ssd_backward(x, dt, A, B, C, grad_y.contiguous(), checkpoints))
 
 
