@@ -124,16 +124,21 @@ def test_kitti(tmp_path, year, names):
         build_dataset(year, tmp_path / "empty")
 
 
+def _merge_sceneflow(split_root, merged):
+    """Move a per-subset tree into the merged layout the official archives extract to."""
+    for subset in ("FlyingThings3D", "Monkaa", "Driving"):
+        for kind in ("frames_cleanpass", "disparity"):
+            for child in (split_root / subset / kind).iterdir():
+                (merged / kind).mkdir(parents=True, exist_ok=True)
+                child.rename(merged / kind / child.name)
+    return merged
+
+
 def test_sceneflow_merged_root(tmp_path):
     # the official archives extracted into one folder: frames_cleanpass/{TRAIN,TEST,<Monkaa scene>,
     # <Driving focal length>}/..., disparity/... beside it (what GwcNet's and PSMNet's lists expect)
     _sceneflow_tree(tmp_path / "split")
-    merged = tmp_path / "merged"
-    for subset in ("FlyingThings3D", "Monkaa", "Driving"):
-        for kind in ("frames_cleanpass", "disparity"):
-            for child in (tmp_path / "split" / subset / kind).iterdir():
-                (merged / kind).mkdir(parents=True, exist_ok=True)
-                child.rename(merged / kind / child.name)
+    merged = _merge_sceneflow(tmp_path / "split", tmp_path / "merged")
     from stereomamba.data.layouts import detect_layout, sceneflow_list
 
     assert detect_layout(merged) == "sceneflow"
@@ -394,12 +399,7 @@ def test_sceneflow_lists_are_written_only_when_every_split_is_there(tmp_path, ca
         assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--out", str(tmp_path / "l2")]) == 0
     assert "train: 6 pairs (the paper has 35454) = FlyingThings3D 3 + Monkaa 2 + Driving 1" in capsys.readouterr().out
     # a merged root must have the disparity folder of every frames folder
-    merged = tmp_path / "merged"
-    for subset in ("FlyingThings3D", "Monkaa", "Driving"):
-        for kind in ("frames_cleanpass", "disparity"):
-            for child in (tmp_path / "sf2" / subset / kind).iterdir():
-                (merged / kind).mkdir(parents=True, exist_ok=True)
-                child.rename(merged / kind / child.name)
+    merged = _merge_sceneflow(tmp_path / "sf2", tmp_path / "merged")
     shutil.rmtree(merged / "disparity" / "TRAIN")
     with pytest.raises(LayoutError, match=r"disparity/TRAIN/ beside frames_cleanpass/TRAIN/"):
         build_dataset("sceneflow", merged, split="train")
