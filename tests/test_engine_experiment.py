@@ -89,3 +89,20 @@ def test_validation_panels_draw_one_frame_in_the_same_colours_whatever_the_predi
     a = validation_panel(left, torch.full((8, 10), 20.0), gt)
     b = validation_panel(left, torch.full((8, 10), 60.0), gt)
     assert (a[8:, :10] == b[8:, :10]).all()  # the ground-truth quadrant
+
+
+def test_packaged_configs_are_found_from_any_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from stereomamba.engine.experiment import packaged_configs
+
+    # the repository's configs/ is the packaged folder (a link), so an installed package has them
+    assert sorted(p.name for p in packaged_configs().glob("*.yaml")) == sorted(p.name for p in CONFIGS.glob("*.yaml"))
+    monkeypatch.chdir(tmp_path)
+    want = load_experiment(CONFIGS / "tiny-synthetic.yaml")
+    assert load_experiment("configs/tiny-synthetic.yaml") == want == load_experiment("tiny-synthetic")
+    assert "using the packaged" in capsys.readouterr().err
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "tiny-synthetic.yaml").write_text("model_name: stereomamba-tiny\n")
+    assert load_experiment("configs/tiny-synthetic.yaml") != want  # a file that is there wins
+    with pytest.raises(ConfigError, match="config file not found: no-such-config"):
+        load_experiment("no-such-config")

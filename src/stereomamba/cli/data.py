@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 from ..data.video import VIDEO_LAYOUTS
@@ -51,7 +52,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p = action("sceneflow-lists", "write the paper's SceneFlow split lists from the folders",
                "stereomamba data sceneflow-lists /data/sceneflow --out lists/")
     p.add_argument("root", type=Path, help="folder holding FlyingThings3D/, Monkaa/, Driving/")
-    p.add_argument("--out", type=Path, default=None, help="where to write (default: the package's data/splits/)")
+    p.add_argument("--out", type=Path, default=None, help="where to write (default: the package's data/splits/, in a source checkout only; an installed package needs --out)")
     p.add_argument("--pass", dest="render_pass", choices=("cleanpass", "finalpass"), default="cleanpass")
 
     p = action("synthetic", "write procedural pairs in the folder layout (PNG + PFM)",
@@ -113,10 +114,22 @@ def _stereomis(args: argparse.Namespace) -> int:
     return 0
 
 
+def _packaged_splits_for_a_checkout() -> Path:
+    """The package's own splits folder, as the default only in a source checkout (to commit the
+    lists): in an installed package they would sit untracked in site-packages, outlive
+    reinstalls and be picked up silently by every later SceneFlow dataset."""
+    splits = Path(__file__).resolve().parents[1] / "data" / "splits"
+    installed = any(part in ("site-packages", "dist-packages") for part in splits.parts)
+    if installed or not os.access(splits, os.W_OK):
+        raise ValueError(f"give --out DIR: the default, the package's {splits}, is for a source checkout; "
+                         "then pass the list with --dataset-option list_file=DIR/sceneflow_cleanpass_train.txt")
+    return splits
+
+
 def _sceneflow(args: argparse.Namespace) -> int:
     from ..data.layouts import SCENEFLOW_PAPER_COUNTS, write_sceneflow_lists
 
-    out = args.out or Path(__file__).resolve().parents[1] / "data" / "splits"
+    out = args.out or _packaged_splits_for_a_checkout()
     counts = write_sceneflow_lists(args.root, out, args.render_pass)
     for split, by_subset in counts.items():
         n = sum(by_subset.values())

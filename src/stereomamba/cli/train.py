@@ -13,8 +13,9 @@ from pathlib import Path
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", nargs="?", help="experiment YAML (e.g. configs/tiny-synthetic.yaml); "
-                        "optional with --resume, where the run's stored config.yaml is used")
+    parser.add_argument("config", nargs="?", help="experiment YAML (e.g. configs/tiny-synthetic.yaml; a name "
+                        "of the packaged configs such as tiny-synthetic, sceneflow or scared-finetune works from "
+                        "any folder); optional with --resume, where the run's stored config.yaml is used")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config value, e.g. --set schedule.max_steps=100 (repeatable)")
     parser.add_argument("--out", help="new run directory (must not exist or be empty); "

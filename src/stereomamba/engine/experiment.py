@@ -10,6 +10,7 @@ written out) reproduces the same model when loaded again.
 from __future__ import annotations
 
 import copy
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -67,8 +68,30 @@ def resolve_experiment(data: dict[str, Any], overrides: list[str] | None = None)
     return from_dict(ExperimentConfig, _deep_merge(to_dict(base), data))
 
 
-def load_experiment(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
+def packaged_configs() -> Path:
+    """The configs shipped inside the package (the repository's ``configs/`` links to them)."""
+    from importlib import resources
+
+    return Path(str(resources.files("stereomamba") / "configs"))
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """``path`` itself, or, where no such file exists, the packaged config of that name: so the
+    documented ``configs/tiny-synthetic.yaml`` (or just ``tiny-synthetic``) works from any folder
+    with an installed package, not only in a checkout of the repository."""
     path = Path(path)
+    if path.is_file() or path.is_absolute() or path.parent.name not in ("", "configs"):
+        return path
+    name = path.name if path.suffix in (".yaml", ".yml") else f"{path.name}.yaml"
+    packaged = packaged_configs() / name
+    if packaged.is_file():
+        print(f"note: {path} is not here; using the packaged {packaged}", file=sys.stderr)
+        return packaged
+    return path
+
+
+def load_experiment(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
+    path = resolve_config_path(path)
     try:
         return resolve_experiment(read_yaml_mapping(path), overrides)
     except ConfigError as e:

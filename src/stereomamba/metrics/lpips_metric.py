@@ -29,7 +29,8 @@ def lpips_unavailable_reason(net: str = "alex") -> str | None:
         import lpips  # noqa: F401
         import torchvision  # noqa: F401
     except ImportError as e:
-        return f"the {e.name} package is not installed (pip install 'stereomamba[lpips]')"
+        return (f"the {e.name} package is not installed (pip install lpips, plus the torchvision release "
+                "that matches your torch, so that pip does not replace torch)")
     import torch
 
     trunk = Path(torch.hub.get_dir()) / "checkpoints" / _TRUNK_FILES[net]

@@ -34,8 +34,11 @@ _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 
 def _extension_name() -> str:
     source = "".join(path.read_text() for path in _SOURCES)
-    # the name changes with the source and flags, so an edited kernel is never served stale
-    tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + torch.__version__).encode())
+    # the name changes with the source and flags, so an edited kernel is never served stale, and
+    # with where the sources and torch live: torch writes those absolute paths into the build
+    # files, so two environments sharing one folder would rebuild it for each other in turn
+    where = f"{_SOURCES[0].parent.resolve()} {Path(torch.__file__).resolve().parent}"
+    tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + torch.__version__ + where).encode())
     return f"stereomamba_scan_{tag.hexdigest()[:10]}"
 
 
