@@ -403,3 +403,21 @@ def test_sceneflow_lists_are_written_only_when_every_split_is_there(tmp_path, ca
     shutil.rmtree(merged / "disparity" / "TRAIN")
     with pytest.raises(LayoutError, match=r"disparity/TRAIN/ beside frames_cleanpass/TRAIN/"):
         build_dataset("sceneflow", merged, split="train")
+
+
+def test_unknown_options_and_a_root_for_synthetic_data_are_refused_by_name(tmp_path):
+    _middlebury_tree(tmp_path / "mb")
+    with pytest.raises(ValueError, match=r"dataset 'middlebury' has no option nonoc; its options are factor, nonocc"):
+        build_dataset("middlebury", tmp_path / "mb", nonoc=True)  # a typo would score every pixel
+    _stereomis_tree(tmp_path / "mis")  # its options reach the folder layout of each sequence
+    assert len(build_dataset("stereomis", tmp_path / "mis", disparity_scale=256)) > 0
+    with pytest.raises(ValueError, match="has no option scale"):
+        build_dataset("stereomis", tmp_path / "mis", scale=2)
+    with pytest.raises(ValueError, match=r"'synthetic' is generated, it reads no folder: drop --root"):
+        build_dataset("synthetic", tmp_path / "mb", length=1)
+    with pytest.raises(ValueError, match="has no option lenght"):
+        build_dataset("synthetic", lenght=2)
+    with pytest.raises(ValueError, match="length must be an integer, got 1.5"):
+        build_dataset("synthetic", length=1.5)
+    with pytest.raises(ValueError, match="max_disp must be a number, got 'abc'"):
+        build_dataset("synthetic", max_disp="abc")

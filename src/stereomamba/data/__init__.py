@@ -7,6 +7,7 @@ bool H×W; name: str; calib (where known)}``. :data:`DATASETS` lists the layout 
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -45,7 +46,14 @@ def build_dataset(name: str, root: str | Path | None = None, split: str | None =
     """
     _load_layouts()
     if name == "synthetic":
-        return SyntheticStereo(transform=transform, **options)
+        if root is not None and str(root) != "":
+            raise ValueError(f"dataset 'synthetic' is generated, it reads no folder: drop --root {root} (or name "
+                             "the layout of the pairs there, e.g. --dataset folder)")
+        _check_options(SyntheticStereo.__init__, options, "synthetic", exclude={"self", "transform"})
+        try:
+            return SyntheticStereo(transform=transform, **options)
+        except TypeError as e:  # a value of the wrong type, e.g. length=abc
+            raise ValueError(f"dataset 'synthetic': bad option value ({e})") from None
     if name not in _LAYOUTS and name != "auto":
         raise ValueError(f"unknown dataset {name!r}; known: {', '.join(dataset_names())}")
     if root is None or str(root) == "":
@@ -60,10 +68,33 @@ def build_dataset(name: str, root: str | Path | None = None, split: str | None =
         label = f"{name} (recognised by 'auto')"
     else:
         label = name
+    _check_options(_LAYOUTS[name], options, name)
     entries = _LAYOUTS[name](root, split, **options)
     description = f"{label} at {root}" + (f" ({split})" if split else "")
     check_entries(entries, description)
     return StereoDataset(entries, transform=transform, description=description)
+
+
+def _option_names(function: Callable[..., Any], exclude: set[str]) -> set[str] | None:
+    """The keyword options ``function`` takes (None: it takes any, a user's ``**kwargs`` layout)."""
+    params = inspect.signature(function).parameters.values()
+    names = {p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)} - exclude
+    forwarded = getattr(function, "forwards_options_to", None)  # e.g. stereomis -> the folder layout
+    if forwarded is not None:
+        more = _option_names(forwarded, exclude)
+        return None if more is None else names | more
+    swallows = [p.name for p in params if p.kind == p.VAR_KEYWORD]
+    return None if swallows and swallows[0] != "_" else names
+
+
+def _check_options(function: Callable[..., Any], options: dict[str, Any], name: str,
+                   exclude: set[str] | None = None) -> None:
+    """An option the layout does not know is a typo (``nonoc=true``), never silently dropped."""
+    known = _option_names(function, exclude if exclude is not None else {"root", "split"})
+    unknown = sorted(set(options) - known) if known is not None else []
+    if unknown:
+        raise ValueError(f"dataset {name!r} has no option {', '.join(unknown)}; its options are "
+                         f"{', '.join(sorted(known)) or 'none'}")  # type: ignore[arg-type]
 
 
 def concat_datasets(datasets: Sequence[Dataset]) -> ConcatDataset:

@@ -546,4 +546,5 @@ register_layout("kitti", kitti2015_layout)
 register_layout("middlebury", middlebury_layout)
 register_layout("eth3d", eth3d_layout)
 register_layout("ris2017", ris2017_layout)
+stereomis_layout.forwards_options_to = folder_layout  # type: ignore[attr-defined]
 register_layout("stereomis", stereomis_layout)

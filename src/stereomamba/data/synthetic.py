@@ -551,6 +551,14 @@ class SyntheticStereo(Dataset):
     def __init__(self, height: int = 256, width: int = 512, length: int = 1000, seed: int = 0,
                  max_disp: float = 96.0, min_disp: float = 1.0, distribution: str = "mixed",
                  photometric: bool = True, layers: tuple[int, int] = (3, 9), transform: Any = None) -> None:
+        for key, value in (("height", height), ("width", width), ("length", length), ("seed", seed)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+                raise ValueError(f"SyntheticStereo: {key} must be an integer, got {value!r}")
+        for key, value in (("max_disp", max_disp), ("min_disp", min_disp)):
+            if not isinstance(value, (int, float, np.number)) or isinstance(value, bool):
+                raise ValueError(f"SyntheticStereo: {key} must be a number, got {value!r}")
+        if not 0 < min_disp < max_disp:
+            raise ValueError(f"SyntheticStereo: need 0 < min_disp < max_disp, got {min_disp}, {max_disp}")
         if length < 1:
             raise ValueError(f"SyntheticStereo: length must be >= 1, got {length}")
         if distribution not in DISTRIBUTIONS:
