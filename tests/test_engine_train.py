@@ -261,7 +261,8 @@ def test_bf16_is_refused_on_a_gpu_without_native_bf16(monkeypatch) -> None:
     _check_amp("bf16", torch.device("cpu"))  # CPU autocast does bf16 itself
 
 
-def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path) -> None:
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])  # SIGINT: Ctrl-C keeps the work too
+def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path, signame: str) -> None:
     import signal
     import time
 
@@ -279,7 +280,7 @@ def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path) 
         while not (run / "metrics.jsonl").is_file() or not (run / "metrics.jsonl").read_text().strip():
             assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
             time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(getattr(signal, signame))
         out, err = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:

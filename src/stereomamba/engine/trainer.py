@@ -471,13 +471,25 @@ class Trainer:
         started = time.monotonic()
         start_step = self.step
         stop_requested = {"flag": False}
-        previous_handler = None
+        previous_handlers: dict[int, Any] = {}
+
+        def on_interrupt(signum: int, frame: Any) -> None:
+            # Ctrl-C stops like SIGTERM, after the current step with a checkpoint; a second one aborts
+            if stop_requested["flag"]:
+                raise KeyboardInterrupt
+            stop_requested["flag"] = True
+            if ctx.is_main:
+                tqdm.write("stopping after this step with a checkpoint (Ctrl-C again to abort)", file=sys.stderr)
+
         # every rank listens (torchrun forwards SIGTERM to all); the flag is agreed on via any_rank
-        if hasattr(signal, "SIGTERM"):
+        for signum, handler in ((getattr(signal, "SIGTERM", None), lambda *_: stop_requested.update(flag=True)),
+                                (signal.SIGINT, on_interrupt)):
+            if signum is None:
+                continue
             try:
-                previous_handler = signal.signal(signal.SIGTERM, lambda *_: stop_requested.update(flag=True))
-            except ValueError:  # not the main thread
-                previous_handler = None
+                previous_handlers[signum] = signal.signal(signum, handler)
+            except ValueError:  # not the main thread: no handlers of ours
+                break
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not (ctx.is_main and t.progress),
                    dynamic_ncols=True, desc="train")
         last_val: float | None = None
@@ -558,8 +570,8 @@ class Trainer:
             bar.close()
             if self.log is not None:
                 self.log.close()
-            if previous_handler is not None:
-                signal.signal(signal.SIGTERM, previous_handler)
+            for signum, previous in previous_handlers.items():
+                signal.signal(signum, previous)
             dist_utils.teardown(ctx)
             if failed:
                 self._forget_failed_run()  # failed before its first checkpoint: nothing to resume
