@@ -349,3 +349,15 @@ def test_depth_png_scale_for_a_metre_calibration_keeps_millimetres(tmp_path):
     assert json.loads((out / "predict.json").read_text())["depth"]["png"]["scale"] == 1000.0
     depth16 = cv2.imread(str(out / "pair_L_depth16.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
     np.testing.assert_allclose(depth16[valid] / 1000, depth[valid], atol=0.5e-3 + 1e-9)
+
+
+def test_a_pair_too_small_at_the_network_is_refused_and_sgbm_reports_its_searched_range():
+    from stereomamba.inference.predictor import Predictor, load_model_for_inference
+
+    left, right = make_shifted_pair(96, 160, 4)
+    predictor = Predictor(load_model_for_inference("default"), device="cpu", scale=0.1)
+    with pytest.raises(ValueError, match=r"96x160 \(HxW\) pair at --scale 0.1 is 10x16 at the network, below 32 px"):
+        predictor(left, right)
+    # OpenCV searches max_disp rounded up to 16: that is the range outputs and colour maps need
+    sgbm = Predictor(load_model_for_inference("sgbm", max_disp=50), device="cpu")
+    assert sgbm.max_disp_for(160) == 64.0

@@ -84,6 +84,11 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
     return model.eval()
 
 
+# below this, a network's 1/4-resolution features (1/16 in the hourglass) hold a pixel or two:
+# its output is padding artefacts, not a disparity
+MIN_NETWORK_SIDE = 32
+
+
 def _resize_disparity(disp: np.ndarray, width: int, height: int) -> np.ndarray:
     """Bilinear resize to width x height, values scaled by the width ratio (disparity is a
     horizontal distance). A pixel that would blend in a hole (not positive, e.g. SGBM's) is a hole:
@@ -133,9 +138,14 @@ class Predictor:
         if self._max_disp is not None:
             return self._max_disp
         fixed = getattr(self.model, "fixed_input_size", None)
+        searched = self.config.max_disp
+        if self.config.architecture == "sgbm":
+            from ..models.sgbm import searched_range
+
+            searched = searched_range(self.config)
         if fixed is not None:  # the pair is resized to the graph's width, the answer stretched back
-            return self.config.max_disp * width / fixed[1]
-        return self.config.max_disp / self.scale
+            return searched * width / fixed[1]
+        return searched / self.scale
 
     @property
     def device_name(self) -> str:
@@ -189,6 +199,10 @@ class Predictor:
             sh, sw = fixed
         else:
             sw, sh = max(1, round(w * self.scale)), max(1, round(h * self.scale))
+            if min(sw, sh) < MIN_NETWORK_SIDE and self.config.architecture != "sgbm":
+                raise ValueError(f"a {h}x{w} (HxW) pair at --scale {self.scale:g} is {sh}x{sw} at the network, below "
+                                 f"{MIN_NETWORK_SIDE} px a side: the network's 1/4-resolution features and 1/16 "
+                                 "hourglass have nothing left to match (raise --scale, or give larger images)")
         if (sh, sw) != (h, w):
             left, right = self._resize(left, sw, sh), self._resize(right, sw, sh)
         disp = self.run_network(self._to_tensor(left), self._to_tensor(right))[0].cpu().numpy()

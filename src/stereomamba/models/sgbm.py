@@ -37,6 +37,12 @@ def _num_disparities(max_disp: int) -> int:
     return max(16, -(-int(max_disp) // 16) * 16)
 
 
+def searched_range(cfg: ModelConfig) -> float:
+    """The largest disparity SGBM can answer: OpenCV searches ``numDisparities`` (``max_disp``
+    rounded up to 16) from ``minDisparity``, so it can exceed the ``max_disp`` asked for."""
+    return float(cfg.sgbm_min_disparity + _num_disparities(cfg.max_disp))
+
+
 def build_matcher(cfg: ModelConfig) -> cv2.StereoSGBM:
     """A StereoSGBM object from the ``sgbm_*`` fields of ``cfg`` (validated)."""
     if cfg.sgbm_mode not in _MODES:
