@@ -43,3 +43,43 @@ def test_doctor_reports_backend(capsys, monkeypatch):
     monkeypatch.setenv("STEREOMAMBA_SCAN_BACKEND", "nonsense")
     assert main(["doctor"]) == 1
     assert "is not one of" in capsys.readouterr().out
+
+
+def test_what_would_fail_after_long_work_is_refused_first(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    evaluate = ["evaluate", "--model", "sgbm", "--dataset", "synthetic", "--dataset-option", "length=1"]
+    for extra, message in ((["--out", str(tmp_path / "afile")], "is a file; it must be a folder"),
+                           (["--out", str(tmp_path / "e"), "--gt-max-disp", "0"], "--gt-max-disp must be > 0"),
+                           (["--out", str(tmp_path / "e"), "--quantize-even"], "photometric-paper protocol only")):
+        assert main(evaluate + extra) == 1
+        assert message in capsys.readouterr().err
+    (tmp_path / "dir.onnx").mkdir()
+    assert main(["export", "--model", "default", "--size", "64x96", "-o", str(tmp_path / "dir.onnx")]) == 1
+    assert "is a folder" in capsys.readouterr().err
+    assert main(["benchmark", "--model", "sgbm", "--size", "64x96", "--runs", "0"]) == 1
+    assert "--runs must be >= 1" in capsys.readouterr().err
+    assert main(["benchmark", "--model", "sgbm", "--size", "64x96", "--json", str(tmp_path / "afile" / "x.json")]) == 1
+    assert "cannot write a file there" in capsys.readouterr().err
+    # an unknown model is one failed target: the others are still measured and reported
+    assert main(["benchmark", "--model", "sgbm", "--model", "nope", "--max-disp", "32", "--size", "64x96",
+                 "--runs", "1", "--warmup", "0", "--json", str(tmp_path / "b.json")]) == 1
+    import json
+
+    entries = json.loads((tmp_path / "b.json").read_text())
+    assert any(e["model"] == "sgbm" and "median_ms" in e for e in entries)
+    assert any(e["model"] == "nope" and "unknown model" in e["error"] for e in entries)
+
+
+def test_warnings_are_one_line_naming_the_command(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "stereomamba", "data", "inspect", "--dataset", "synthetic",
+                           "--dataset-option", "length=1", "--dataset-option", "height=64",
+                           "--dataset-option", "width=96"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    import warnings
+
+    from stereomamba.cli.main import _one_line_warnings
+
+    with _one_line_warnings("predict"):
+        line = warnings.formatwarning("the message", UserWarning, "/x/y.py", 3)
+    assert line == "stereomamba predict: warning: the message\n"
+    assert warnings.formatwarning("m", UserWarning, "/x/y.py", 3) != line  # restored afterwards

@@ -361,3 +361,14 @@ def test_a_pair_too_small_at_the_network_is_refused_and_sgbm_reports_its_searche
     # OpenCV searches max_disp rounded up to 16: that is the range outputs and colour maps need
     sgbm = Predictor(load_model_for_inference("sgbm", max_disp=50), device="cpu")
     assert sgbm.max_disp_for(160) == 64.0
+
+
+def test_an_image_given_as_a_video_is_refused(tmp_path):
+    from stereomamba.data.io import write_image
+    from stereomamba.inference.sources import StereoVideoSource, TwoVideoSource
+
+    write_image(tmp_path / "frame.png", np.zeros((8, 8, 3)))
+    for make in (lambda: StereoVideoSource(tmp_path / "frame.png", "stacked"),
+                 lambda: TwoVideoSource(tmp_path / "frame.png", tmp_path / "frame.png")):
+        with pytest.raises(ValueError, match="frame.png: an image, not a video"):
+            make()

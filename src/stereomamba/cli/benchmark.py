@@ -45,6 +45,13 @@ def run(args: argparse.Namespace) -> int:
         cv2.setNumThreads(args.threads)  # SGBM runs on OpenCV's pool: compare on equal terms
     if not (args.model or args.weights or args.onnx):
         raise ValueError("name at least one --model, --weights or --onnx to benchmark")
+    # what can be known to fail is refused before minutes of timing
+    if args.runs < 1 or args.warmup < 0:
+        raise ValueError(f"--runs must be >= 1 and --warmup >= 0, got {args.runs} and {args.warmup}")
+    if args.json and (Path(args.json).is_dir() or any(p.exists() and not p.is_dir()
+                                                      for p in Path(args.json).parents)):
+        raise ValueError(f"--json {args.json}: cannot write a file there (a folder of that name, or a file "
+                         "where a folder should be)")
     targets = [(name, dict(model_name=name)) for name in args.model]
     targets += [(Path(w).name, dict(weights=w)) for w in args.weights]
     targets += [(f"{Path(f).name} (onnxruntime)", dict(onnx=f)) for f in args.onnx]
@@ -55,7 +62,9 @@ def run(args: argparse.Namespace) -> int:
     for label, source in targets:
         try:
             label, model, run_device = _load_target(label, source, args, device)
-        except (ValueError, RuntimeError, OSError) as e:  # one bad target must not cost the others' figures
+        except (ValueError, KeyError, RuntimeError, OSError) as e:  # one bad target must not cost the others'
+            if isinstance(e, KeyError):  # an unknown model name
+                e = ValueError(str(e).strip("'\""))
             print(f"{label}: not measured ({e})", flush=True)
             failed += [{"model": label, "height": h, "width": w, "error": str(e)} for h, w in sizes]
             continue

@@ -47,9 +47,17 @@ def run(args: argparse.Namespace) -> int:
     opts = EvalOptions(args.protocol, args.gt_max_disp, args.min_gt_fraction, args.quantize_even, args.limit)
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
+    if not args.gt_max_disp > 0:
+        raise ValueError(f"--gt-max-disp must be > 0 (ground truth counts where 0 < gt < it), got {args.gt_max_disp}")
+    if not 0 <= args.min_gt_fraction <= 1:
+        raise ValueError(f"--min-gt-fraction must lie in [0, 1], got {args.min_gt_fraction}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():  # found now, not after every frame has been evaluated
+        raise ValueError(f"--out {out} is a file; it must be a folder (for per_image.csv, summary.json, summary.md)")
+    if args.quantize_even and args.protocol != "photometric-paper":
+        raise ValueError("--quantize-even belongs to the photometric-paper protocol only")
     options = dict(parse_override(item) for item in args.dataset_option)
     dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
-    out = Path(args.out)
     summaries = {}
     for label, model_name, weights, onnx in targets:
         predictor = build_predictor(args, model_name, weights, onnx)

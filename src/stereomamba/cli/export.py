@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -42,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     height, width = parse_size(args.size)
     if not args.output.endswith(".onnx"):
         raise ValueError(f"-o must name a .onnx file, got {args.output!r}")
+    if Path(args.output).is_dir():
+        raise ValueError(f"-o {args.output} is a folder; name the .onnx file to write")
     # everything that can be known to fail is checked before minutes of tracing
     check_opset(args.opset)
     require_onnx()

@@ -8,9 +8,10 @@ and ``doctor`` stay fast. A subcommand whose module does not exist yet says so a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 # name -> (one-line help, example)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -70,6 +71,25 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _one_line_warnings(command: str) -> Iterator[None]:
+    """Warnings as one line naming the command, not Python's file:line plus the source line,
+    which tell a command-line user nothing (STEREOMAMBA_DEBUG=1 keeps Python's format)."""
+    import os
+    import warnings
+
+    previous = warnings.formatwarning
+    if not os.environ.get("STEREOMAMBA_DEBUG"):
+        def formatted(message, category, filename, lineno, line=None):  # type: ignore[no-untyped-def]
+            return f"stereomamba {command}: warning: {message}\n"
+
+        warnings.formatwarning = formatted
+    try:
+        yield
+    finally:
+        warnings.formatwarning = previous
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if a in COMMANDS), None)
@@ -83,7 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write(f"stereomamba {args.command}: not implemented yet in this version\n")
         return 2
     try:
-        return int(module.run(args) or 0)
+        with _one_line_warnings(args.command):
+            return int(module.run(args) or 0)
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130

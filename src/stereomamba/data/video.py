@@ -19,6 +19,10 @@ def open_video(path: Path) -> cv2.VideoCapture:
     """An opened capture; a missing or unreadable file is an error naming it."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such video file")
+    from .datasets import IMAGE_SUFFIXES
+
+    if path.suffix.lower() in IMAGE_SUFFIXES:  # OpenCV would read it as a one-frame "video"
+        raise ValueError(f"{path}: an image, not a video (a pair of images is given as LEFT RIGHT)")
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise ValueError(f"{path}: OpenCV cannot open this video")

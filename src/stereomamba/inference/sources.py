@@ -81,7 +81,7 @@ class StereoVideoSource:
             raise ValueError(f"--layout must be one of {', '.join(VIDEO_LAYOUTS)}, got {layout!r}")
         self.path, self.layout = Path(path), layout
         cap = open_video(self.path)
-        self.frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.frames = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)  # an image "video" reports garbage
         self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
         cap.release()
 
@@ -111,7 +111,7 @@ class TwoVideoSource:
         counts = []
         for p in (self.left, self.right):
             cap = open_video(p)
-            counts.append(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+            counts.append(max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0))
             if p == self.left:
                 self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
             cap.release()
