@@ -83,3 +83,21 @@ def test_warnings_are_one_line_naming_the_command(tmp_path):
         line = warnings.formatwarning("the message", UserWarning, "/x/y.py", 3)
     assert line == "stereomamba predict: warning: the message\n"
     assert warnings.formatwarning("m", UserWarning, "/x/y.py", 3) != line  # restored afterwards
+
+
+def test_messages_name_what_was_given_wrong(tmp_path, capsys):
+    from stereomamba.checkpoint import CheckpointError, read_config
+
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "pairs").mkdir()
+    assert main(["predict", str(tmp_path / "pairs"), str(tmp_path / "afile"), "--model", "sgbm",
+                 "--out", str(tmp_path / "o")]) == 1
+    assert "pairs: a folder, not an image (folders of pairs: --left-dir/--right-dir)" in capsys.readouterr().err
+    assert main(["predict", str(tmp_path / "afile"), str(tmp_path / "afile"), "--model", "sgbm",
+                 "--out", str(tmp_path / "afile")]) == 1
+    assert "--out" in capsys.readouterr().err
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "best").write_text("step_000004\n")
+    with pytest.raises(CheckpointError, match=r"a training run: give .*checkpoints/best"):
+        read_config(run)

@@ -121,8 +121,11 @@ def read_config(directory: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     directory = Path(directory)
     path = directory / CONFIG_NAME
     if not path.is_file():
+        hint = ""
+        if (directory / "checkpoints" / "best").is_file():  # a training run's folder
+            hint = f" (a training run: give {directory / 'checkpoints' / 'best'} or .../latest)"
         raise CheckpointError(f"{directory}: no {CONFIG_NAME}; expected a directory written by "
-                              "`stereomamba convert` or training (weights.safetensors + config.json)")
+                              f"`stereomamba convert` or training (weights.safetensors + config.json){hint}")
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:

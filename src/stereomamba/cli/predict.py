@@ -183,6 +183,8 @@ def run(args: argparse.Namespace) -> int:
     from stereomamba.inference.outputs import ColorVideoWriter, write_frame_outputs
 
     _check_output_arguments(args)
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ValueError(f"--out {args.out} is a file; it must be a folder for the outputs")
     source = _source(args)
     calib = _calibration(args)
     predictor = build_predictor(args)

@@ -227,7 +227,9 @@ class Trainer:
         if self.ctx.is_main:
             try:
                 if resume_from is None:
-                    if self.run_dir.exists() and (not self.run_dir.is_dir() or any(self.run_dir.iterdir())):
+                    if self.run_dir.exists() and not self.run_dir.is_dir():
+                        raise RunExistsError(f"run directory {self.run_dir} is a file; choose another --out")
+                    if self.run_dir.exists() and any(self.run_dir.iterdir()):
                         raise RunExistsError(
                             f"run directory {self.run_dir} already exists and is not empty; choose another "
                             f"--out, or continue it with --resume {self.run_dir}")

@@ -47,7 +47,8 @@ def single_pair(left: str | Path, right: str | Path) -> PairSource:
     left, right = Path(left), Path(right)
     for p in (left, right):
         if not p.is_file():
-            raise FileNotFoundError(f"{p}: no such image file")
+            raise FileNotFoundError(f"{p}: a folder, not an image (folders of pairs: --left-dir/--right-dir)"
+                                    if p.is_dir() else f"{p}: no such image file")
     return PairSource([(left, right)], [left.stem])
 
 

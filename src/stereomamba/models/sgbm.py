@@ -122,7 +122,7 @@ class SGBM(nn.Module):
         if left.shape[-1] <= search:
             # OpenCV would fail with a bogus allocation error: say what is wrong instead
             raise ValueError(f"sgbm: image width {left.shape[-1]} must exceed minDisparity + numDisparities "
-                             f"= {search}; lower max_disp (--max-disp) or use wider images")
+                             f"= {search}; lower max_disp (--max-disp where the command has it) or use wider images")
         views_left, views_right = self._to_uint8(left), self._to_uint8(right)
         out = []
         for gl, gr in zip(views_left, views_right):
