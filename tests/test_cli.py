@@ -101,3 +101,25 @@ def test_messages_name_what_was_given_wrong(tmp_path, capsys):
     (run / "checkpoints" / "best").write_text("step_000004\n")
     with pytest.raises(CheckpointError, match=r"a training run: give .*checkpoints/best"):
         read_config(run)
+
+
+def test_an_interrupted_benchmark_reports_what_it_measured(tmp_path, monkeypatch, capsys):
+    import json
+
+    from stereomamba.inference import benchmark as bench
+
+    real, calls = bench.time_model, {"n": 0}
+
+    def second_call_interrupted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(bench, "time_model", second_call_interrupted)
+    rc = main(["benchmark", "--model", "sgbm", "--max-disp", "32", "--size", "64x96", "--size", "64x128",
+               "--runs", "1", "--warmup", "0", "--json", str(tmp_path / "b.json")])
+    assert rc == 130
+    entries = json.loads((tmp_path / "b.json").read_text())
+    assert [e.get("width") for e in entries if "median_ms" in e] == [96]
+    assert "| sgbm |" in capsys.readouterr().out

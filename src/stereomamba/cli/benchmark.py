@@ -30,7 +30,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from stereomamba.inference.benchmark import markdown_table, parse_size, set_tf32, time_model
+    from stereomamba.inference.benchmark import markdown_table, parse_size, set_tf32
     from stereomamba.inference.predictor import resolve_device, resolve_dtype
 
     sizes = [parse_size(s) for s in (args.size or ["256x512"])]
@@ -59,6 +59,30 @@ def run(args: argparse.Namespace) -> int:
     if args.onnx and dtype != torch.float32:
         raise ValueError(f"--dtype {args.dtype} cannot change an exported graph's precision (fixed at export)")
     failed: list[dict[str, object]] = []
+    try:
+        _measure_all(targets, sizes, args, device, dtype, results, failed)
+    except KeyboardInterrupt:
+        # the figures measured so far are kept: printed and written like a finished run's
+        failed.append({"model": "(interrupted)", "height": 0, "width": 0, "error": "stopped with Ctrl-C"})
+        print("\ninterrupted: reporting what was measured", flush=True)
+    print()
+    print(markdown_table(results), end="")
+    if failed:
+        print("\nNot measured: " + "; ".join(f"{f['model']} {f['height']}x{f['width']} ({f['error']})"
+                                            for f in failed))
+    if args.json:
+        # one entry per (model, size): the figures, or {"model", "height", "width", "error"}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps([r.as_dict() for r in results] + failed, indent=2) + "\n")
+    if any(f["model"] == "(interrupted)" for f in failed):
+        return 130
+    return 1 if failed else 0
+
+
+def _measure_all(targets, sizes, args, device, dtype, results, failed) -> None:  # type: ignore[no-untyped-def]
+    """Time every (target, size); failures go to ``failed`` and the others are still measured."""
+    from stereomamba.inference.benchmark import time_model
+
     for label, source in targets:
         try:
             label, model, run_device = _load_target(label, source, args, device)
@@ -84,16 +108,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"{label} {size[0]}x{size[1]}: median {result.median_ms:.1f} ms, {result.fps:.3g} FPS, "
                   f"peak {result.peak_memory_mb:.0f} MB", flush=True)
         del model
-    print()
-    print(markdown_table(results), end="")
-    if failed:
-        print("\nNot measured: " + "; ".join(f"{f['model']} {f['height']}x{f['width']} ({f['error']})"
-                                            for f in failed))
-    if args.json:
-        # one entry per (model, size): the figures, or {"model", "height", "width", "error"}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps([r.as_dict() for r in results] + failed, indent=2) + "\n")
-    return 1 if failed else 0
 
 
 def _load_target(label: str, source: dict, args: argparse.Namespace, device):  # type: ignore[no-untyped-def]
