@@ -158,7 +158,8 @@ class Trainer:
         self._fresh = resume_from is None
         prepared = False
         try:
-            self._prepare_run_dir(resume_from)
+            if resume_from is None:
+                self._on_main(self._create_run_dir)
             prepared = True
             self._build(resume_from)
             if resume_from is not None:  # only once the checkpoint has loaded: a failed resume changes nothing
@@ -221,22 +222,29 @@ class Trainer:
                               "when resuming (start a new run, e.g. with train.init_weights, otherwise)")
         return cls(wanted, run_dir, resume_from=latest)
 
-    def _prepare_run_dir(self, resume_from: Path | None) -> None:
-        # rank 0 decides; every rank raises the same error so that none is left waiting
+    def _create_run_dir(self) -> None:
+        if self.run_dir.exists() and not self.run_dir.is_dir():
+            raise RunExistsError(f"run directory {self.run_dir} is a file; choose another --out")
+        if self.run_dir.exists() and any(self.run_dir.iterdir()):
+            raise RunExistsError(
+                f"run directory {self.run_dir} already exists and is not empty; choose another "
+                f"--out, or continue it with --resume {self.run_dir}")
+        (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "val").mkdir(exist_ok=True)
+        save_yaml(self.cfg, self.run_dir / "config.yaml")
+        write_version(self.run_dir, self.ctx.world_size)
+
+    def _write_session_files(self, resume_from: Path) -> None:
+        save_yaml(self.cfg, self.run_dir / "config.yaml")  # only session keys can differ
+        write_version(self.run_dir, self.ctx.world_size, resumed_from=resume_from.name)
+
+    def _on_main(self, action: Callable[[], None]) -> None:
+        """Run ``action`` on rank 0; every rank raises the same error if it failed, so that none is
+        left waiting."""
         error: tuple[str, str] | None = None
         if self.ctx.is_main:
             try:
-                if resume_from is None:
-                    if self.run_dir.exists() and not self.run_dir.is_dir():
-                        raise RunExistsError(f"run directory {self.run_dir} is a file; choose another --out")
-                    if self.run_dir.exists() and any(self.run_dir.iterdir()):
-                        raise RunExistsError(
-                            f"run directory {self.run_dir} already exists and is not empty; choose another "
-                            f"--out, or continue it with --resume {self.run_dir}")
-                    (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-                    (self.run_dir / "val").mkdir(exist_ok=True)
-                    save_yaml(self.cfg, self.run_dir / "config.yaml")
-                    write_version(self.run_dir, self.ctx.world_size)
+                action()
             except RunExistsError as e:
                 error = ("exists", str(e))
             except OSError as e:
@@ -244,22 +252,6 @@ class Trainer:
         error = dist_utils.broadcast_object(self.ctx, error)
         if error:
             raise RunExistsError(error[1]) if error[0] == "exists" else RuntimeError(error[1])
-
-    def _write_session_files(self, resume_from: Path) -> None:
-        save_yaml(self.cfg, self.run_dir / "config.yaml")  # only session keys can differ
-        write_version(self.run_dir, self.ctx.world_size, resumed_from=resume_from.name)
-
-    def _on_main(self, action: Callable[[], None]) -> None:
-        """Run ``action`` on rank 0; every rank raises if it failed, so that none is left waiting."""
-        error = None
-        if self.ctx.is_main:
-            try:
-                action()
-            except OSError as e:
-                error = f"cannot write the run directory {self.run_dir}: {e}"
-        error = dist_utils.broadcast_object(self.ctx, error)
-        if error:
-            raise RuntimeError(error)
 
     def _build(self, resume_from: Path | None) -> None:
         cfg, ctx = self.cfg, self.ctx
@@ -384,7 +376,7 @@ class Trainer:
             n = min(n, self.cfg.data.val_max_pairs)
         mine = list(range(self.ctx.rank, n, self.ctx.world_size))
         epe_sum = bad_sum = images = 0.0
-        bs = max(1, self.cfg.data.val_batch_size)
+        bs = self.cfg.data.val_batch_size  # >= 1, checked with the config
         for start in range(0, len(mine), bs):
             items = [self.val_view[i] for i in mine[start:start + bs]]
             pred = self._predict_validation_batch(model, items)
