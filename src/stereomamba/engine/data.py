@@ -163,12 +163,10 @@ def _mixed_in(spec: dict[str, Any], index: int, cfg: ExperimentConfig) -> list[D
     if not isinstance(options, dict):
         raise ValueError(f"{where}.options must be a mapping of layout options, got {options!r}")
     name = str(spec["dataset"])
-    if name == "synthetic":
-        from ..data.synthetic import SyntheticStereo
-
+    if name == "synthetic":  # through build_dataset too, for its option checks
         options = {"height": d.crop_size[0], "width": d.crop_size[1], "max_disp": d.synthetic_max_disp,
                    "length": d.synthetic_train_size, "seed": cfg.train.seed} | options
-        dataset: Dataset = SyntheticStereo(**options)
+        dataset: Dataset = build_dataset("synthetic", **options)
     else:
         if not spec.get("root"):
             raise ValueError(f"{where}: dataset {name!r} needs a root")
