@@ -34,9 +34,10 @@ import re
 import shutil
 import tarfile
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from tqdm import tqdm
@@ -48,6 +49,7 @@ from .video import VIDEO_LAYOUTS, bgr_to_rgb01, split_stereo_frame, video_frames
 
 SCARED_TEST_DATASETS = (8, 9)
 DISPARITY_SCALE = 128.0
+T = TypeVar("T")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov")
 
 
@@ -270,9 +272,16 @@ def prepare_scared_keyframe(src: KeyframeSource, out: Path, alpha: float = 0.0, 
     if method not in ("gather", "splat"):
         raise ValueError(f"unknown disparity method {method!r}; expected 'gather' or 'splat'")
     dest = keyframe_output_dir(out, src.dataset, src.keyframe)
-    claim_output(dest, force, f"dataset {src.dataset} keyframe {src.keyframe}")
+    return _into_fresh_folder(dest, force, f"dataset {src.dataset} keyframe {src.keyframe}",
+                              lambda: _convert_keyframe(src, dest, alpha, method, use_video, max_frames, original_depth))
+
+
+def _into_fresh_folder(dest: Path, force: bool, what: str, convert: Callable[[], T]) -> T:
+    """Run ``convert`` into ``dest`` claimed by :func:`claim_output`; a failure part-way (Ctrl-C
+    included) removes the folder again, so nothing half-converted is left for a dataset to read."""
+    claim_output(dest, force, what)
     try:
-        return _convert_keyframe(src, dest, alpha, method, use_video, max_frames, original_depth)
+        return convert()
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         raise
@@ -420,12 +429,10 @@ def stereomis_prepare(raw: Path, out: Path, every: int = 10, alpha: float = 0.0,
     summary = {}
     for video, ini in sequences:
         dest = out / ini.parent.name
-        claim_output(dest, force, f"sequence {ini.parent.name}")
-        try:
-            summary[ini.parent.name] = _convert_sequence(video, ini, dest, every, alpha, max_frames, layout)
-        except BaseException:
-            shutil.rmtree(dest, ignore_errors=True)
-            raise
+        summary[ini.parent.name] = _into_fresh_folder(
+            dest, force, f"sequence {ini.parent.name}",
+            # called at once, inside this iteration: the loop variables are the current ones
+            lambda: _convert_sequence(video, ini, dest, every, alpha, max_frames, layout))  # noqa: B023
     return summary
 
 

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from ..geometry.calibration import StereoCalibration, calibration_field
 from ..metrics import protocols as P
-from ..metrics.depth import depth_from_disparity, depth_mae
+from ..metrics.depth import disparity_depth_mae
 from ..metrics.disparity import INVALID_PREDICTION_POLICY, fill_invalid_predictions
 from ..metrics.lpips_metric import LpipsDistance, load_lpips, lpips_unavailable_reason
 from ..metrics.photometric import SSIM_WINDOW
@@ -139,12 +139,8 @@ class FrameEvaluator:
         if out is None:
             return f"no ground-truth pixel with 0 < gt < {self.opts.max_disp:g}"
         if calib is not None:
-            has_gt = np.isfinite(gt) & (gt > 0)  # inf marks "no GT" in Middlebury/ETH3D PFMs
-            if valid is not None:
-                has_gt &= valid
             filled = fill_invalid_predictions(np.asarray(pred, dtype=np.float64))
-            out["depth_mae"] = depth_mae(depth_from_disparity(filled, *calib),
-                                         depth_from_disparity(np.where(has_gt, gt, 0.0), *calib), has_gt)
+            out["depth_mae"] = disparity_depth_mae(filled, gt, *calib, mask=valid)
         return out
 
     def _scared_challenge(self, sample: dict[str, Any], pred: np.ndarray) -> dict[str, float] | str:

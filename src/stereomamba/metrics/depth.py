@@ -18,6 +18,18 @@ def depth_from_disparity(disp: np.ndarray, fx: float, baseline: float, doffs: fl
     return disparity_to_depth(disp, fx, baseline, doffs, dtype=np.float64)
 
 
+def disparity_depth_mae(pred: np.ndarray, gt: np.ndarray, fx: float, baseline: float, doffs: float = 0.0,
+                        mask: np.ndarray | None = None) -> float:
+    """Depth MAE of a disparity map against disparity ground truth, both turned into depth, over the
+    pixels with a finite gt > 0 (and in ``mask``); ``pred`` should have its holes filled already."""
+    with np.errstate(invalid="ignore"):
+        has_gt = np.isfinite(gt) & (gt > 0)  # inf marks "no GT" in Middlebury/ETH3D PFMs
+    if mask is not None:
+        has_gt &= mask
+    return depth_mae(depth_from_disparity(pred, fx, baseline, doffs),
+                     depth_from_disparity(np.where(has_gt, gt, 0.0), fx, baseline, doffs), has_gt)
+
+
 def depth_mae(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray) -> float:
     """Mean absolute depth error over ``valid`` (NaN when nothing is valid)."""
     if pred_depth.shape != gt_depth.shape:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .depth import depth_from_disparity, depth_mae
+from .depth import depth_mae, disparity_depth_mae
 from .disparity import as_float_map, disparity_metrics, fill_invalid_predictions
 from .lpips_metric import LpipsDistance
 from .photometric import (
@@ -57,8 +57,7 @@ def scared_paper_frame(pred: np.ndarray, gt: np.ndarray, fx: float, baseline: fl
     if fraction < min_gt_fraction:
         return None
     out = disparity_metrics(pred_map, gt_map, max_disp=max_disp)
-    out["depth_mae"] = depth_mae(depth_from_disparity(pred_map, fx, baseline),
-                                 depth_from_disparity(np.where(has_gt, gt_map, 0.0), fx, baseline), has_gt)
+    out["depth_mae"] = disparity_depth_mae(pred_map, gt_map, fx, baseline)
     out["gt_fraction"] = fraction
     return out
 
