@@ -42,13 +42,19 @@ def video_frames(path: Path) -> Iterator[np.ndarray]:
         cap.release()
 
 
-def video_length(path: Path) -> int:
-    """The frame count the container's header claims (a truncated file may hold fewer)."""
+def video_header(path: Path) -> tuple[int, float | None]:
+    """(frame count, frames per second) as the container's header claims them: a truncated file
+    may hold fewer frames; some streams report 0 frames, or no rate (None)."""
     cap = open_video(path)
     try:
-        return max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
+        return max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0), float(cap.get(cv2.CAP_PROP_FPS)) or None
     finally:
         cap.release()
+
+
+def video_length(path: Path) -> int:
+    """The frame count the container's header claims (a truncated file may hold fewer)."""
+    return video_header(path)[0]
 
 
 def bgr_to_rgb01(frame: np.ndarray) -> np.ndarray:

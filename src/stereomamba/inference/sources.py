@@ -10,11 +10,17 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..data.datasets import IMAGE_SUFFIXES
-from ..data.video import VIDEO_LAYOUTS, bgr_to_rgb01, open_video, split_stereo_frame
+from ..data.video import (
+    VIDEO_LAYOUTS,
+    bgr_to_rgb01,
+    open_video,
+    split_stereo_frame,
+    video_frames,
+    video_header,
+)
 
 __all__ = ["VIDEO_LAYOUTS", "PairSource", "StereoFrame", "StereoVideoSource", "TwoVideoSource", "folder_pairs",
            "single_pair", "split_stereo_frame"]
@@ -81,27 +87,15 @@ class StereoVideoSource:
         if layout not in VIDEO_LAYOUTS:
             raise ValueError(f"--layout must be one of {', '.join(VIDEO_LAYOUTS)}, got {layout!r}")
         self.path, self.layout = Path(path), layout
-        cap = open_video(self.path)
-        self.frames = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)  # an image "video" reports garbage
-        self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
-        cap.release()
+        self.frames, self.fps = video_header(self.path)
 
     def __len__(self) -> int:
         return self.frames
 
     def __iter__(self) -> Iterator[StereoFrame]:
-        cap = open_video(self.path)
-        try:
-            index = 0
-            while True:
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                left, right = split_stereo_frame(frame, self.layout, f"{self.path} frame {index}")
-                yield StereoFrame(f"frame_{index:06d}", bgr_to_rgb01(left), bgr_to_rgb01(right))
-                index += 1
-        finally:
-            cap.release()
+        for index, frame in enumerate(video_frames(self.path)):
+            left, right = split_stereo_frame(frame, self.layout, f"{self.path} frame {index}")
+            yield StereoFrame(f"frame_{index:06d}", bgr_to_rgb01(left), bgr_to_rgb01(right))
 
 
 class TwoVideoSource:
@@ -109,14 +103,8 @@ class TwoVideoSource:
 
     def __init__(self, left: str | Path, right: str | Path) -> None:
         self.left, self.right = Path(left), Path(right)
-        counts = []
-        for p in (self.left, self.right):
-            cap = open_video(p)
-            counts.append(max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0))
-            if p == self.left:
-                self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
-            cap.release()
-        self.frames = min(counts)
+        (left_frames, self.fps), (right_frames, _) = video_header(self.left), video_header(self.right)
+        self.frames = min(left_frames, right_frames)
 
     def __len__(self) -> int:
         return self.frames
