@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 
 import cv2
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 
 from stereomamba.data import synthetic as S
+from stereomamba.inference.benchmark import device_name
 
 
 def main() -> None:
@@ -61,8 +61,9 @@ def main() -> None:
             S._photometric(left, right, disp, rng)
         lap("photometric")
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    print(f"{platform.processor() or platform.machine()}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    # the rate differs by 2x between CPUs of this class: always print which one it was
+    print(f"{device_name(torch.device('cpu'))}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
+          f"load average {os.getloadavg()[0]:.1f}")
     print(f"{args.count} pairs at {h}x{w}, max_disp {args.max_disp}: {args.count / wall:.1f} pairs/s wall, "
           f"{args.count / cpu:.1f} pairs/s per CPU-second (goal >= 20)")
     print("per pair: " + ", ".join(f"{k} {1000 * v / args.count:.1f} ms" for k, v in stages.items()))
