@@ -235,3 +235,119 @@ def test_complete_images_with_bytes_after_their_end_are_read(tmp_path):
         (tmp_path / f"cut{suffix}").write_bytes(raw[: len(raw) - 20])
         with pytest.raises(io.DataFormatError, match=f"cut{suffix}: truncated"):
             io.read_image(tmp_path / f"cut{suffix}")
+
+
+# --- strictness found by the 2026-12-17 audit ------------------------------------------------
+
+
+@pytest.mark.parametrize("header, extra", [
+    (b"Pf\n4 3 7\n-1.0\n", b""),     # a fourth number on the size line: "7" read as the scale
+    (b"Pf\n4 3\n-1.0 junk\n", b""),  # text after the scale: the data would start at "junk"
+    (b"Pf\n4 3\n-1.0\n", bytes(48)),  # twice the data the header announces
+])
+def test_pfm_header_misread_or_extra_data_is_refused(tmp_path, header, extra):
+    path = tmp_path / "a.pfm"
+    path.write_bytes(header + np.arange(12, dtype="<f4").tobytes() + extra)
+    with pytest.raises(io.DataFormatError, match="a.pfm: malformed PFM"):
+        io.read_pfm(path)
+
+
+def test_pfm_cr_line_ends_with_a_first_data_byte_of_0x0a(tmp_path):
+    values = np.array([[struct.unpack("<f", b"\x0a\x00\x80\x3f")[0], 2.0]], dtype=np.float32)
+    path = tmp_path / "cr.pfm"
+    path.write_bytes(b"Pf\r2 1\r-1.0\r" + values.astype("<f4").tobytes())
+    np.testing.assert_array_equal(io.read_pfm(path), values)
+    # the same bytes with CRLF line ends, cut one byte short, stay truncated
+    path.write_bytes(b"Pf\r\n2 1\r\n-1.0\r\n" + values.astype("<f4").tobytes()[:-1])
+    with pytest.raises(io.DataFormatError, match="truncated"):
+        io.read_pfm(path)
+
+
+def test_corrupt_lzw_tiff_is_refused_not_half_decoded(tmp_path):
+    import tifffile
+
+    good = tmp_path / "x.tif"
+    cv2.imwrite(str(good), (np.random.default_rng(0).random((64, 64, 3)) * 255).astype(np.uint8))  # LZW
+    page = tifffile.TiffFile(good).pages[0]
+    start, count = page.dataoffsets[-1], page.databytecounts[-1]
+    raw = bytearray(good.read_bytes())
+    raw[start + count // 3:start + count] = bytes(count - count // 3)
+    bad = tmp_path / "y.tif"
+    bad.write_bytes(bytes(raw))
+    assert io.read_image(good).shape == (64, 64, 3)
+    with pytest.raises(io.DataFormatError, match="y.tif: corrupt TIFF"):
+        io.read_image(bad)
+
+
+def test_tiff_writer_stores_one_interleaved_page_that_other_readers_see(tmp_path):
+    points = np.random.default_rng(1).random((4, 5, 3)).astype(np.float32)
+    io.write_tiff(tmp_path / "p.tif", points)
+    np.testing.assert_array_equal(io.read_tiff(tmp_path / "p.tif"), points)
+    assert cv2.imread(str(tmp_path / "p.tif"), cv2.IMREAD_UNCHANGED).shape == (4, 5, 3)  # libtiff agrees
+    two = np.random.default_rng(2).random((4, 5, 2)).astype(np.float32)
+    io.write_tiff(tmp_path / "q.tif", two)
+    np.testing.assert_array_equal(io.read_tiff(tmp_path / "q.tif"), two)
+
+
+def test_tiff_planar_palette_and_white_is_zero_images(tmp_path):
+    import tifffile
+
+    rgb = (np.random.default_rng(3).random((4, 5, 3)) * 255).astype(np.uint8)
+    tifffile.imwrite(tmp_path / "planar.tif", np.ascontiguousarray(rgb.transpose(2, 0, 1)), photometric="rgb",
+                     planarconfig="separate", metadata=None)  # another writer's planar RGB
+    np.testing.assert_allclose(io.read_image(tmp_path / "planar.tif"), rgb / 255.0, atol=1e-6)
+    colormap = np.zeros((3, 256), np.uint16)
+    colormap[:, 1] = (65535, 0, 0)  # index 1 = red
+    colormap[:, 2] = (0, 0, 65535)  # index 2 = blue
+    tifffile.imwrite(tmp_path / "pal.tif", np.array([[1, 2]], np.uint8), photometric="palette", colormap=colormap)
+    np.testing.assert_allclose(io.read_image(tmp_path / "pal.tif"), [[[1, 0, 0], [0, 0, 1]]])
+    tifffile.imwrite(tmp_path / "white.tif", np.array([[0, 255]], np.uint8), photometric="miniswhite")
+    np.testing.assert_allclose(io.read_image(tmp_path / "white.tif")[..., 0], [[1.0, 0.0]])
+
+
+def test_ascii_pgm_with_a_12_bit_maxval(tmp_path):
+    (tmp_path / "a.pgm").write_bytes(b"P2\n2 1\n4095\n0 4095\n")
+    np.testing.assert_allclose(io.read_image(tmp_path / "a.pgm")[..., 0], [[0.0, 1.0]])
+
+
+def test_middlebury_disparity_must_be_8_bit(tmp_path):
+    cv2.imwrite(str(tmp_path / "k.png"), np.array([[2560, 12800]], np.uint16))  # a KITTI-style file
+    for kind in ("middlebury-2003", "middlebury-2005"):
+        with pytest.raises(io.DataFormatError, match="k.png: .*must be an 8-bit"):
+            io.read_disparity(tmp_path / "k.png", kind)
+    np.testing.assert_allclose(io.read_disparity(tmp_path / "k.png", np.int64(256)), [[10.0, 50.0]])
+
+
+def test_disparity_png_keeps_tiny_positive_disparities_valid_and_refuses_bad_scales(tmp_path):
+    path = tmp_path / "d.png"
+    io.write_disparity_png(path, np.array([[1e-3, 0.0, -2.0, np.nan, 3.0]]), 256)
+    np.testing.assert_array_equal(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), [[1, 0, 0, 0, 768]])
+    for scale in (float("nan"), float("inf"), 0, -1):
+        with pytest.raises(ValueError, match="scale must be a positive number"):
+            io.write_disparity_png(path, np.ones((2, 2)), scale)
+
+
+def test_writers_refuse_what_the_readers_would_refuse(tmp_path):
+    with pytest.raises(ValueError, match="non-empty"):
+        io.write_pfm(tmp_path / "e.pfm", np.zeros((0, 4), np.float32))
+    for suffix in (".pfm", ".npy"):
+        with pytest.raises(ValueError, match="H×W disparity"):
+            io.write_disparity(tmp_path / f"c{suffix}", np.zeros((4, 5, 3), np.float32))
+
+
+def test_jpeg_exif_orientation_is_applied(tmp_path):
+    img = np.zeros((2, 6, 3), np.uint8)
+    img[:, :3] = 255
+    ok, buf = cv2.imencode(".jpg", img)
+    raw = buf.tobytes()
+    # an APP1 Exif segment with Orientation = 6 (rotate 90° clockwise), inserted after SOI
+    tiff = b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01" + b"\x01\x12\x00\x03\x00\x00\x00\x01\x00\x06\x00\x00" + b"\x00" * 4
+    app1 = b"Exif\x00\x00" + tiff
+    jpeg = raw[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + raw[2:]
+    (tmp_path / "r.jpg").write_bytes(jpeg)
+    assert io.read_image(tmp_path / "r.jpg").shape == cv2.imread(str(tmp_path / "r.jpg")).shape == (6, 2, 3)
+
+
+def test_a_folder_given_as_a_file_is_named_as_a_folder(tmp_path):
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        io.read_image(tmp_path)

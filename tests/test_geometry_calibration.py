@@ -308,3 +308,67 @@ def test_write_ply_colour_types_and_shapes(tmp_path):
         write_ply(tmp_path / "b.ply", np.zeros((3, 4)))
     with pytest.raises(ValueError, match="RGB of the points' shape"):
         write_ply(tmp_path / "b.ply", pts, np.zeros((2, 4), dtype=np.uint8))
+
+
+def _stereomis_lines(rig, right_extra=(), left_extra=()):
+    lines = []
+    for section, K, D, extra in (("StereoLeft", rig["K1"], rig["D1"], left_extra),
+                                 ("StereoRight", rig["K2"], rig["D2"], right_extra)):
+        lines += [f"[{section}]", f"fc_x = {K[0, 0]}", f"fc_y = {K[1, 1]}", f"cc_x = {K[0, 2]}", f"cc_y = {K[1, 2]}"]
+        lines += [f"kc_{i} = {D[0, i] if i < 5 else 0.0}" for i in range(8)] + list(extra)
+    lines += [f"R_{i} = {v}" for i, v in enumerate(rig["R"].ravel())]
+    return lines + [f"T_{i} = {v}" for i, v in enumerate(rig["T"].ravel())]
+
+
+def test_every_loader_validates_what_it_returns(tmp_path):
+    from stereomamba.geometry.calibration import load_middlebury_calib, load_stereomis_ini
+
+    rig = _rig()
+    rig["K2"] = rig["K2"].copy()
+    rig["K2"][0, 0] = 0.0  # a zero focal length on the right camera: rectification would give NaN
+    (tmp_path / "p.ini").write_text("\n".join(_stereomis_lines(rig)) + "\n")
+    with pytest.raises(CalibrationError, match="p.ini: K2 must have positive focal lengths"):
+        load_stereomis_ini(tmp_path / "p.ini")  # as the StereoMIS layout and converter call it
+    for line, message in (("baseline=-176.252", "baseline must be positive"), ("baseline=0", "baseline must be"),
+                          ("doffs=nan", "non-finite values in doffs")):
+        key = line.split("=")[0]
+        text = "\n".join(line if row.startswith(key + "=") else row for row in ADIRONDACK.splitlines())
+        (tmp_path / "calib.txt").write_text(text)
+        with pytest.raises(CalibrationError, match=message):
+            load_middlebury_calib(tmp_path / "calib.txt")
+    with pytest.raises(CalibrationError, match="non-finite"):
+        StereoCalibration.from_rectified(np.array([[np.nan, 0, 5, 0], [0, 1, 5, 0], [0, 0, 1, 0]]),
+                                         np.array([[1.0, 0, 5, -1], [0, 1, 5, 0], [0, 0, 1, 0]]))
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("cam0=[4161.221 0 1445.577", "cam0=[4161.221 3 1445.577", "no skew"),
+    ("0 0 1]\ncam1", "0 0 2]\ncam1", "last row"),
+    ("doffs=209.059", "doffs=150", "doffs = 150 but cam1's cx - cam0's cx = 209.059"),
+    ("width=2880", "width=-5", "width must be a positive whole number"),
+    ("ndisp=290", "ndisp=0", "ndisp must be positive"),
+])
+def test_calib_txt_inconsistencies_are_refused(tmp_path, old, new, message):
+    assert old in ADIRONDACK
+    (tmp_path / "calib.txt").write_text(ADIRONDACK.replace(old, new, 1))
+    with pytest.raises(CalibrationError, match=message):
+        StereoCalibration.load(tmp_path / "calib.txt")
+
+
+def test_yaml_image_size_and_stereomis_resolutions(tmp_path):
+    calib = _rectified(tmp_path)
+    path = tmp_path / "stereo_calib.yaml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key in ("P1", "P2"):
+        fs.write(key, calib.matrices[key])
+    fs.write("image_size", np.array([[1280, 1024]], dtype=np.float64))
+    fs.release()
+    back = StereoCalibration.load(path)
+    assert (back.width, back.height) == (1280, 1024)
+    lines = _stereomis_lines(_rig(), right_extra=["res_x = 1280", "res_y = 1024"],
+                             left_extra=["res_x = 1920", "res_y = 1080"])
+    (tmp_path / "StereoCalibration.ini").write_text("\n".join(lines) + "\n")
+    with pytest.raises(CalibrationError, match="different resolutions .*1920x1080 vs 1280x1024"):
+        StereoCalibration.load(tmp_path / "StereoCalibration.ini")
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        StereoCalibration.load(tmp_path)

@@ -22,6 +22,7 @@ Decoded disparities are float32 H×W with every invalid pixel set to 0.
 
 from __future__ import annotations
 
+import numbers
 import os
 import re
 import sys
@@ -55,6 +56,8 @@ class DataFormatError(ValueError):
 
 def _read_bytes(path: PathLike) -> bytes:
     p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"{p}: is a folder, expected a file")
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
     return p.read_bytes()
@@ -131,8 +134,12 @@ def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
         raise DataFormatError(f"{path}: empty file")
     _check_complete(raw, path)
     is_jpeg = raw.startswith(b"\xff\xd8")
+    if is_jpeg and flags == cv2.IMREAD_UNCHANGED:
+        # JPEGs are 8-bit grey or colour anyway; IMREAD_COLOR also applies the EXIF orientation
+        # (a camera's portrait shot), which IMREAD_UNCHANGED would silently ignore
+        flags = cv2.IMREAD_COLOR
     try:
-        with _libjpeg_messages() if is_jpeg else nullcontext([]) as messages:
+        with _decoder_messages() if is_jpeg else nullcontext([]) as messages:
             img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), flags)
     except cv2.error as e:  # OpenCV rejects some corrupt headers by raising
         raise DataFormatError(f"{path}: cannot decode image ({e.msg if hasattr(e, 'msg') else e})") from None
@@ -148,12 +155,13 @@ _JPEG_DATA_LOST = ("premature end of data segment", "premature end of jpeg file"
 
 
 @contextmanager
-def _libjpeg_messages() -> Iterator[list[str]]:
+def _decoder_messages() -> Iterator[list[str]]:
     """Collect what the C decoders print to file descriptor 2 during the block.
 
     libjpeg reports a scan that ended early (a file cut short, with an end marker after the
-    cut) only as a printed warning, and OpenCV returns the image with grey blocks: the only way
-    to notice is to read that warning. Anything else printed meanwhile (libjpeg's other
+    cut) only as a printed warning, and OpenCV returns the image with grey blocks; libtiff's
+    errors on a corrupt strip reach OpenCV's log, and the half-decoded image is returned anyway:
+    the only way to notice is to read what they print. Anything else printed meanwhile (other
     warnings, or another thread's output) comes back as a Python warning naming the file.
     """
     messages: list[str] = []
@@ -174,6 +182,15 @@ def _libjpeg_messages() -> Iterator[list[str]]:
             text = capture.read()
     if text:
         messages.extend(text.decode(errors="replace").splitlines())
+
+
+def _check_tiff_messages(messages: list[str], path: PathLike) -> None:
+    errors = [m.strip() for m in messages if "tiff_error" in m.lower() or "tiffreaddirectory" in m.lower()]
+    if errors:
+        raise DataFormatError(f"{path}: corrupt TIFF: libtiff reported {errors[0]}")
+    others = [m.strip() for m in messages if m.strip()]
+    if others:
+        warnings.warn(f"{path}: the TIFF decoder said: {' | '.join(others)}", stacklevel=4)
 
 
 def _check_jpeg_messages(messages: list[str], path: PathLike) -> None:
@@ -199,7 +216,7 @@ def read_image(path: PathLike) -> np.ndarray:
     scaled by their type's maximum; float images must already lie in [0, 1].
     """
     if Path(path).suffix.lower() in (".tif", ".tiff"):
-        img = _read_tiff_array(path)
+        img = _read_tiff_array(path, as_image=True)
     else:
         raw = _read_bytes(path)
         img = _decode(path, cv2.IMREAD_UNCHANGED, raw)
@@ -213,9 +230,9 @@ def read_image(path: PathLike) -> np.ndarray:
 
 
 def _netpbm_maxval(raw: bytes, path: PathLike) -> int | None:
-    """The maxval of a binary PGM/PPM (P5/P6) header, None for other files."""
+    """The maxval of a PGM/PPM header (binary P5/P6 or ASCII P2/P3), None for other files."""
     head = raw[:512]
-    if head[:2] not in (b"P5", b"P6"):
+    if head[:2] not in (b"P2", b"P3", b"P5", b"P6"):
         return None
     text = re.sub(rb"#[^\n]*", b" ", head[2:])  # comments may sit anywhere in the header
     fields = text.split()
@@ -301,10 +318,20 @@ def read_pfm(path: PathLike) -> np.ndarray:
     # the sign of the scale gives the byte order: negative = little-endian
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
     expected = width * height * channels * 4
-    payload = raw[m.end():]
+    start = m.end()
+    if len(raw) - start == expected - 1 and raw[start - 2:start] == b"\r\n" and raw[2:4] != b"\r\n":
+        # a header of CR-ended lines whose first data byte happens to be 0x0A: that byte is data
+        start -= 1
+    payload = raw[start:]
     if len(payload) < expected:
         raise DataFormatError(f"{path}: truncated PFM ({len(payload)} of {expected} data bytes)")
-    data = np.frombuffer(payload[:expected], dtype=dtype).astype(np.float32)
+    if len(payload) > expected:
+        # a header misread (a fourth number on the size line, text after the scale) shifts the
+        # data and leaves bytes over: a reader that ignored them would return shifted values
+        raise DataFormatError(f"{path}: malformed PFM: {len(payload)} data bytes after the header, but "
+                              f"{width}x{height}x{channels} float32 need {expected} (extra header fields, or "
+                              "trailing bytes)")
+    data = np.frombuffer(payload, dtype=dtype).astype(np.float32)
     shape = (height, width, 3) if channels == 3 else (height, width)
     # PFM stores rows bottom-up
     return np.ascontiguousarray(data.reshape(shape)[::-1])
@@ -315,8 +342,8 @@ def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> 
     arr = np.asarray(array, dtype=np.float32)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
-    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3):
-        raise ValueError(f"write_pfm({path}): expected H×W or H×W×3, got shape {arr.shape}")
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3) or arr.size == 0:
+        raise ValueError(f"write_pfm({path}): expected a non-empty H×W or H×W×3, got shape {arr.shape}")
     magic = "PF" if arr.ndim == 3 else "Pf"
     h, w = arr.shape[:2]
     header = f"{magic}\n{w} {h}\n{-1.0 if little_endian else 1.0}\n".encode("ascii")
@@ -329,25 +356,64 @@ def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> 
 # TIFF / NPY
 
 
-def _read_tiff_array(path: PathLike) -> np.ndarray:
+def _read_tiff_array(path: PathLike, as_image: bool = False) -> np.ndarray:
+    """The first image of a TIFF as H×W or H×W×C; ``as_image`` also applies its colour
+    interpretation (palette colours, inverted grey) for use as a picture."""
     import tifffile
 
     raw = _read_bytes(path)  # existence check with our message
     try:
-        arr = tifffile.imread(str(path))
+        with tifffile.TiffFile(str(path)) as tif:
+            page = tif.pages[0]
+            if tif.is_shaped:  # tifffile's own shape metadata: the array as it was written
+                arr = tif.series[0].asarray()
+            else:
+                arr = page.asarray()
+                if arr.ndim == 3 and page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and \
+                        arr.shape[0] == page.samplesperpixel:
+                    arr = np.moveaxis(arr, 0, -1)  # planar (one plane per channel) -> H×W×C
+            if as_image:
+                arr = _tiff_colours(arr, page, path)
+    except DataFormatError:
+        raise
     except Exception as e:  # tifffile raises many types for corrupt input
         if "imagecodecs" not in str(e):
             raise DataFormatError(f"{path}: not a readable TIFF ({type(e).__name__}: {e})") from None
-        # a compression tifffile decodes only with the optional imagecodecs (LZW, as OpenCV and
-        # many cameras write): OpenCV's libtiff reads it
-        arr = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-        if arr is None:
-            raise DataFormatError(f"{path}: not a readable TIFF ({type(e).__name__}: {e})") from None
-        if arr.ndim == 3 and arr.shape[2] in (3, 4):
-            arr = arr[..., [2, 1, 0, *range(3, arr.shape[2])]]  # OpenCV's BGR(A) -> the file's RGB(A)
+        arr = _decode_tiff_with_opencv(raw, path, e)
     arr = np.asarray(arr)
     if arr.ndim not in (2, 3) or arr.size == 0:
         raise DataFormatError(f"{path}: expected a 2-D or H×W×C TIFF, got shape {arr.shape}")
+    return arr
+
+
+def _tiff_colours(arr: np.ndarray, page: object, path: PathLike) -> np.ndarray:
+    import tifffile
+
+    photometric = getattr(page, "photometric", None)
+    if photometric == tifffile.PHOTOMETRIC.PALETTE:
+        colormap = getattr(page, "colormap", None)
+        if colormap is None or not np.issubdtype(arr.dtype, np.integer) or arr.ndim != 2:
+            raise DataFormatError(f"{path}: palette TIFF without a usable colour map")
+        return np.ascontiguousarray(np.asarray(colormap, dtype=np.uint16).T[arr])  # 16-bit RGB
+    if photometric == tifffile.PHOTOMETRIC.MINISWHITE:
+        if arr.dtype == bool:
+            return ~arr
+        if not np.issubdtype(arr.dtype, np.unsignedinteger):
+            raise DataFormatError(f"{path}: white-is-zero TIFF of {arr.dtype} samples is not supported")
+        return np.iinfo(arr.dtype).max - arr  # stored with 0 as white
+    return arr
+
+
+def _decode_tiff_with_opencv(raw: bytes, path: PathLike, cause: Exception) -> np.ndarray:
+    """A compression tifffile decodes only with the optional imagecodecs (LZW, as OpenCV and many
+    cameras write): OpenCV's libtiff reads it, and what libtiff reports decides whether it is whole."""
+    with _decoder_messages() as messages:
+        arr = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    _check_tiff_messages(messages, path)
+    if arr is None:
+        raise DataFormatError(f"{path}: not a readable TIFF ({type(cause).__name__}: {cause})") from None
+    if arr.ndim == 3 and arr.shape[2] in (3, 4):
+        arr = arr[..., [2, 1, 0, *range(3, arr.shape[2])]]  # OpenCV's BGR(A) -> the file's RGB(A)
     return arr
 
 
@@ -357,14 +423,19 @@ def read_tiff(path: PathLike) -> np.ndarray:
 
 
 def write_tiff(path: PathLike, array: np.ndarray) -> None:
-    """Write an array losslessly as a zlib-compressed TIFF (float maps: depth, point maps)."""
+    """Write an array losslessly as a zlib-compressed single-page TIFF (float maps: depth, point
+    maps): H×W grey, H×W×3 RGB-ordered samples, other H×W×C as C samples per pixel."""
     import tifffile
 
     arr = np.asarray(array)
-    if arr.ndim not in (2, 3):
-        raise ValueError(f"write_tiff({path}): expected H×W or H×W×C, got shape {arr.shape}")
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        raise ValueError(f"write_tiff({path}): expected a non-empty H×W or H×W×C, got shape {arr.shape}")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tifffile.imwrite(str(path), arr, compression="zlib", photometric="minisblack")
+    # one page with C interleaved samples, as other readers (OpenCV, libtiff) expect; tifffile's
+    # default for H×W×C grey would be H pages of W×C, readable only through its own metadata
+    photometric = "rgb" if arr.ndim == 3 and arr.shape[2] == 3 else "minisblack"
+    tifffile.imwrite(str(path), arr, compression="zlib", photometric=photometric,
+                     planarconfig="contig" if arr.ndim == 3 else None, metadata=None)
 
 
 def _read_npy(path: PathLike) -> np.ndarray:
@@ -437,6 +508,10 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
             raise DataFormatError(f"{path}: integer disparity PNG must be 8- or 16-bit, got {raw.dtype}")
         if isinstance(kind, str) and kind in ("kitti", "scared") and raw.dtype != np.uint16:
             raise DataFormatError(f"{path}: {kind} disparity must be a 16-bit PNG, got {raw.dtype}")
+        if isinstance(kind, str) and kind.startswith("middlebury") and raw.dtype != np.uint8:
+            # a KITTI-style x256 file read as Middlebury would give 2560 px for 10 px
+            raise DataFormatError(f"{path}: {kind} disparity must be an 8-bit PNG/PGM, got {raw.dtype} "
+                                  "(a 16-bit file needs its own scale: pass it as the kind)")
         if raw.dtype == np.uint8 and scale > 16:
             # 8 bits at scale 256 would cap disparities at 1 px: the scale belongs to a 16-bit file
             raise DataFormatError(f"{path}: an 8-bit PNG cannot hold disparities x{scale:g} (the largest would be "
@@ -447,9 +522,9 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
 
 
 def _png_scale(kind: str | float, path: PathLike) -> float:
-    if isinstance(kind, (int, float)) and not isinstance(kind, bool):
-        if kind <= 0:
-            raise ValueError(f"read_disparity({path}): scale must be positive, got {kind}")
+    if isinstance(kind, numbers.Real) and not isinstance(kind, (bool, np.bool_)):
+        if not (np.isfinite(float(kind)) and kind > 0):
+            raise ValueError(f"read_disparity({path}): scale must be a positive number, got {kind}")
         return float(kind)
     if kind not in PNG_SCALES:
         raise ValueError(f"read_disparity({path}): unknown kind {kind!r}; expected one of "
@@ -458,18 +533,21 @@ def _png_scale(kind: str | float, path: PathLike) -> float:
 
 
 def write_disparity_png(path: PathLike, disp: np.ndarray, scale: float) -> None:
-    """Write disparity as uint16 PNG of ``round(disp * scale)``; non-finite or <= 0 becomes 0 (invalid).
+    """Write disparity as uint16 PNG of ``round(disp * scale)``.
 
-    Raises if a value would not fit 16 bits rather than wrapping it silently.
+    Non-finite or <= 0 is "no disparity" (the package's convention for unmatched pixels) and
+    becomes 0, the format's invalid code. A positive disparity below half a step is written as
+    the smallest code, 1, so that it stays valid (off by at most 1 / scale, the format's
+    resolution). Raises if a value would not fit 16 bits rather than wrapping it silently.
     """
     arr = np.asarray(disp, dtype=np.float64)
-    if arr.ndim != 2:
-        raise ValueError(f"write_disparity_png({path}): expected H×W, got shape {arr.shape}")
-    if scale <= 0:
-        raise ValueError(f"write_disparity_png({path}): scale must be positive, got {scale}")
+    if arr.ndim != 2 or arr.size == 0:
+        raise ValueError(f"write_disparity_png({path}): expected a non-empty H×W array, got shape {arr.shape}")
+    if not (isinstance(scale, numbers.Real) and np.isfinite(float(scale)) and scale > 0):
+        raise ValueError(f"write_disparity_png({path}): scale must be a positive number, got {scale}")
     valid = np.isfinite(arr) & (arr > 0)
     coded = np.zeros(arr.shape, dtype=np.float64)
-    coded[valid] = np.rint(arr[valid] * scale)
+    coded[valid] = np.maximum(np.rint(arr[valid] * scale), 1.0)
     if coded.max(initial=0) > 65535:
         raise ValueError(f"write_disparity_png({path}): disparity {arr[valid].max():.2f} exceeds "
                          f"{65535 / scale:.2f}, the largest that scale {scale} can store in 16 bits")
@@ -482,6 +560,9 @@ def write_disparity(path: PathLike, disp: np.ndarray, scale: float | None = None
     """Lossless write chosen by suffix: ``.pfm``, ``.npy``, or ``.png`` (needs ``scale``)."""
     suffix = Path(path).suffix.lower()
     arr = np.asarray(disp, dtype=np.float32)
+    if arr.ndim != 2 or arr.size == 0:
+        # what read_disparity reads back: one channel
+        raise ValueError(f"write_disparity({path}): expected a non-empty H×W disparity, got shape {arr.shape}")
     if suffix == ".pfm":
         write_pfm(path, arr)
     elif suffix == ".npy":

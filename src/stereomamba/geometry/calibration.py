@@ -98,14 +98,17 @@ class StereoCalibration:
         mats = {"P1": P1, "P2": P2, **{k: np.asarray(v, np.float64) for k, v in matrices.items()}}
         if Q is not None:
             mats["Q"] = np.asarray(Q, np.float64).reshape(4, 4)
+        # validated: a NaN fx or baseline passes every comparison above
         return cls(fx=float(fx), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
                    baseline=float(baseline), doffs=float(P2[0, 2] - P1[0, 2]), units=units, source=source,
-                   matrices=mats)
+                   matrices=mats).validated()
 
     @classmethod
     def load(cls, path: str | Path) -> StereoCalibration:
         """Pick the loader by name/suffix: ``.json``, ``.yaml``/``.yml``/``.xml``, ``calib.txt``, ``.ini``."""
         p = Path(path)
+        if p.is_dir():
+            raise IsADirectoryError(f"{p}: is a folder, expected a calibration file")
         if not p.is_file():
             raise FileNotFoundError(f"{p}: no such calibration file")
         suffix = p.suffix.lower()
@@ -129,6 +132,16 @@ class StereoCalibration:
         for key in ("fx", "fy", "baseline"):
             if numbers[key] <= 0:
                 raise CalibrationError(f"{where}: {key} must be positive, got {numbers[key]}")
+        for key in ("K1", "K2", "P1", "P2"):  # each camera's own focal lengths, where given
+            if key in self.matrices:
+                m = np.asarray(self.matrices[key], dtype=np.float64)
+                if m.ndim == 2 and m.shape[0] >= 2 and m.shape[1] >= 2 and not (m[0, 0] > 0 and m[1, 1] > 0):
+                    raise CalibrationError(f"{where}: {key} must have positive focal lengths, got "
+                                           f"{m[0, 0]:g}, {m[1, 1]:g}")
+        for key in ("width", "height"):
+            value = getattr(self, key)
+            if value is not None and not (isinstance(value, (int, np.integer)) and value > 0):
+                raise CalibrationError(f"{where}: {key} must be a positive whole number of pixels, got {value!r}")
         return self
 
 
@@ -204,7 +217,7 @@ def load_opencv_json(path: str | Path) -> StereoCalibration:
     if not isinstance(data, dict):
         raise CalibrationError(f"{p}: expected a JSON object of OpenCV matrices")
     mats = {k: _matrix_from_json(data[k], k, p) for k in MATRIX_KEYS if k in data}
-    return _with_image_size(_from_matrices(mats, p), data, p)
+    return _with_image_size(_from_matrices(mats, p), data, p).validated()
 
 
 def _with_image_size(calib: StereoCalibration, data: dict[str, Any], path: Path) -> StereoCalibration:
@@ -249,8 +262,9 @@ def load_opencv_yaml(path: str | Path) -> StereoCalibration:
                 "truncated, or not OpenCV XML")
             raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({reason})") from None
     else:
-        mats = _read_opencv_yaml(raw, p)
-    return _from_matrices(mats, p)
+        mats, data = _read_opencv_yaml(raw, p)
+        return _with_image_size(_from_matrices(mats, p), data, p).validated()
+    return _from_matrices(mats, p).validated()
 
 
 class _OpenCVYamlLoader(yaml.SafeLoader):
@@ -267,7 +281,7 @@ _OpenCVYamlLoader.add_constructor("tag:yaml.org,2002:opencv-matrix", _construct_
 _ALIASES = {"K1": ("K1", "M1"), "K2": ("K2", "M2")}  # SCARED releases name the intrinsics either way
 
 
-def _read_opencv_yaml(raw: bytes, p: Path) -> dict[str, np.ndarray]:
+def _read_opencv_yaml(raw: bytes, p: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     try:
         text = raw.decode("utf-8-sig")
         # OpenCV writes a "%YAML:1.0" / "%YAML 1.2" directive that PyYAML does not accept; the
@@ -288,7 +302,7 @@ def _read_opencv_yaml(raw: bytes, p: Path) -> dict[str, np.ndarray]:
             if name in data:
                 mats[key] = _matrix_from_json(data[name], name, p)
                 break
-    return mats
+    return mats, data
 
 
 def _read_filestorage(p: Path) -> dict[str, np.ndarray]:
@@ -355,7 +369,7 @@ def _from_matrices(mats: dict[str, np.ndarray], path: Path) -> StereoCalibration
     # unrectified: describe the left camera; the stereo geometry comes from rectification
     K1 = mats["K1"]
     return StereoCalibration(fx=float(K1[0, 0]), fy=float(K1[1, 1]), cx=float(K1[0, 2]), cy=float(K1[1, 2]),
-                             baseline=float(np.linalg.norm(mats["T"])), source=str(path), matrices=mats)
+                             baseline=float(np.linalg.norm(mats["T"])), source=str(path), matrices=mats).validated()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -395,12 +409,19 @@ def load_middlebury_calib(path: str | Path) -> StereoCalibration:
         extra = {k: float(values[k]) for k in ("ndisp", "vmin", "vmax") if k in values}
     except ValueError as e:
         raise CalibrationError(f"{p}: malformed number ({e})") from None
+    # doffs is the principal points' horizontal offset: a file where the two disagree gives two
+    # different depths for one disparity (allowing for values rounded to the file's decimals)
+    if np.isfinite(doffs) and abs(doffs - (cam1[0, 2] - cam0[0, 2])) > 0.5:
+        raise CalibrationError(f"{p}: doffs = {doffs:g} but cam1's cx - cam0's cx = {cam1[0, 2] - cam0[0, 2]:g}; "
+                               "in a rectified calib.txt they are the same offset")
+    if extra.get("ndisp", 1.0) <= 0:
+        raise CalibrationError(f"{p}: ndisp must be positive, got {extra['ndisp']:g}")
     mats = {"K1": cam0, "K2": cam1}
     for k, v in extra.items():
         mats[k] = np.array([[v]])
     return StereoCalibration(fx=float(cam0[0, 0]), fy=float(cam0[1, 1]), cx=float(cam0[0, 2]), cy=float(cam0[1, 2]),
                              baseline=baseline, doffs=doffs, width=width, height=height, units="mm",
-                             source=str(p), matrices=mats)
+                             source=str(p), matrices=mats).validated()
 
 
 def _text_matrix(text: str, key: str, path: Path) -> np.ndarray:
@@ -411,7 +432,12 @@ def _text_matrix(text: str, key: str, path: Path) -> np.ndarray:
         rows = None
     if rows is None or len(rows) != 3 or any(len(r) != 3 for r in rows):
         raise CalibrationError(f"{path}: {key} must look like [f 0 cx; 0 f cy; 0 0 1], got {text!r}")
-    return np.asarray(rows, dtype=np.float64)
+    K = np.asarray(rows, dtype=np.float64)
+    # a rectified camera matrix: no skew, and [0 0 1] below (anything else is another model)
+    if K[0, 1] != 0 or K[1, 0] != 0 or list(K[2]) != [0.0, 0.0, 1.0]:
+        raise CalibrationError(f"{path}: {key} must be a pinhole matrix [f 0 cx; 0 f cy; 0 0 1] (no skew, last row "
+                               f"0 0 1), got {text!r}")
+    return K
 
 
 # ---------------------------------------------------------------------------------------------
@@ -447,7 +473,7 @@ def load_kitti_calib(path: str | Path, left: str = "P_rect_02", right: str = "P_
         if len(rows.get(key, [])) != 12:
             raise CalibrationError(f"{p}: expected a 3×4 projection '{key}' (12 numbers)")
     return StereoCalibration.from_rectified(np.reshape(rows[left], (3, 4)), np.reshape(rows[right], (3, 4)),
-                                            source=str(p), units="m")
+                                            source=str(p), units="m")  # validated there
 
 
 # ---------------------------------------------------------------------------------------------
@@ -493,17 +519,22 @@ def load_stereomis_ini(path: str | Path) -> StereoCalibration:
     R = np.array([get("StereoRight", f"R_{i}") for i in range(9)]).reshape(3, 3)
     check_rotation(R, f"{p}: [StereoRight] R_0..R_8")
     T = np.array([get("StereoRight", f"T_{i}") for i in range(3)]).reshape(3, 1)
-    width = height = None
-    for section in ("StereoRight", "StereoLeft"):
+    sizes = {}
+    for section in ("StereoLeft", "StereoRight"):
         if "res_x" in parser[section] and "res_y" in parser[section]:
             res = get(section, "res_x"), get(section, "res_y")
             if not all(v.is_integer() and v > 0 for v in res):
                 raise CalibrationError(f"{p}: [{section}] res_x, res_y must be whole pixels, got {res[0]:g}, {res[1]:g}")
-            width, height = int(res[0]), int(res[1])
-            break
+            sizes[section] = int(res[0]), int(res[1])
+    if len(set(sizes.values())) > 1:
+        # one rectification for two image sizes: the intrinsics of one camera would be off
+        raise CalibrationError(f"{p}: [StereoLeft] and [StereoRight] give different resolutions "
+                               f"({sizes['StereoLeft'][0]}x{sizes['StereoLeft'][1]} vs "
+                               f"{sizes['StereoRight'][0]}x{sizes['StereoRight'][1]})")
+    width, height = next(iter(sizes.values()), (None, None))
     return StereoCalibration(fx=float(K1[0, 0]), fy=float(K1[1, 1]), cx=float(K1[0, 2]), cy=float(K1[1, 2]),
                              baseline=float(np.linalg.norm(T)), width=width, height=height, source=str(p),
-                             matrices={"K1": K1, "D1": D1, "K2": K2, "D2": D2, "R": R, "T": T})
+                             matrices={"K1": K1, "D1": D1, "K2": K2, "D2": D2, "R": R, "T": T}).validated()
 
 
 # ---------------------------------------------------------------------------------------------
