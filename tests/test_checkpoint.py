@@ -55,6 +55,7 @@ def test_a_wrapper_prefix_is_pointed_out(tiny):
     ("[1, 2]", "expected a JSON object with a 'model' mapping"),
     ('{"model": {"max_disp": 96}}', "no integer format_version"),
     ('{"format_version": 99, "model": {}}', "format_version 99 is newer"),
+    ('{"format_version": 0, "model": {}}', "format_version 0 is not one stereomamba ever wrote"),
     ('{"format_version": 1, "model": {"max_disp": "x"}}', "model.max_disp|max_disp"),
     ("{not json", "not a JSON file"),
 ])
@@ -69,3 +70,13 @@ def test_non_utf8_config_json(tmp_path):
     (tmp_path / "config.json").write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(CheckpointError, match="config.json: not a JSON file"):
         read_config(tmp_path)
+
+
+def test_a_config_json_missing_fields_is_refused_not_filled_with_defaults(tmp_path, tiny):
+    save_model(tiny, tmp_path / "m")
+    meta = json.loads((tmp_path / "m" / "config.json").read_text())
+    for key in ("max_disp", "mean", "std"):
+        del meta["model"][key]  # defaults would be 192 and other statistics than the weights'
+    (tmp_path / "m" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="config.json: the 'model' config lacks max_disp, mean, std"):
+        load_model(tmp_path / "m")

@@ -21,6 +21,15 @@ def test_model_name_takes_the_entry_defaults_and_applies_the_model_section() -> 
     assert ExperimentConfig().model.dims != tiny.dims
 
 
+def test_an_emptied_model_section_keeps_the_named_models_config(tmp_path: Path) -> None:
+    # every line of `model:` commented out: YAML gives None, which must not mean the paper model
+    (tmp_path / "exp.yaml").write_text("model_name: stereomamba-tiny\nmodel:\n  # max_disp: 64\ndata:\n")
+    cfg = load_experiment(tmp_path / "exp.yaml")
+    tiny = get_entry("stereomamba-tiny").default_config
+    assert (cfg.model.dims, cfg.model.depths, cfg.model.max_disp) == (tiny.dims, tiny.depths, tiny.max_disp)
+    assert cfg.data == ExperimentConfig().data
+
+
 def test_overrides_apply_after_the_file_and_unknown_keys_fail_by_name() -> None:
     cfg = resolve_experiment({"model_name": "stereomamba-tiny", "optim": {"lr": 0.1}},
                              ["optim.lr=0.5", "model.agg_channels=4"])

@@ -7,6 +7,7 @@ Loading is strict: every missing, unexpected or mis-shaped tensor is reported at
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -22,6 +23,10 @@ from .config import ConfigError, ModelConfig, from_dict, to_dict
 WEIGHTS_NAME = "weights.safetensors"
 CONFIG_NAME = "config.json"
 FORMAT_VERSION = 1
+# ModelConfig fields added after files of format 1 were written (the bundled weights among them):
+# such files may lack them and get the defaults, which the networks' weights do not depend on
+# (they configure the OpenCV baseline); every other field must be present
+FIELDS_ADDED_SINCE_FORMAT_1 = ("sgbm_fill", "sgbm_color")
 
 
 class CheckpointError(RuntimeError):
@@ -138,10 +143,19 @@ def read_config(directory: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     if version > FORMAT_VERSION:
         raise CheckpointError(f"{path}: format_version {version} is newer than this stereomamba reads "
                               f"({FORMAT_VERSION}): upgrade stereomamba")
+    if version < 1:
+        raise CheckpointError(f"{path}: format_version {version} is not one stereomamba ever wrote (1..{FORMAT_VERSION})")
     try:
         cfg = from_dict(ModelConfig, meta["model"])
     except ConfigError as e:
         raise CheckpointError(f"{path}: not a valid stereomamba config ({e})") from None
+    # save_model writes every field: one that is missing would silently take a default that the
+    # weights were not trained with (max_disp, the normalisation, a layout quirk)
+    missing = [f.name for f in dataclasses.fields(ModelConfig)
+               if f.name not in meta["model"] and f.name not in FIELDS_ADDED_SINCE_FORMAT_1]
+    if missing:
+        raise CheckpointError(f"{path}: the 'model' config lacks {', '.join(missing)}; a config.json written by "
+                              "save_model has every field (edited by hand, or written by another tool?)")
     return cfg, meta
 
 

@@ -45,6 +45,10 @@ def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
     for k, v in top.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = _deep_merge(out[k], v)
+        elif v is None and isinstance(out.get(k), dict):
+            # a section whose every line is commented out keeps what it merges onto (the named
+            # model's own config), not the bare dataclass defaults
+            continue
         else:
             out[k] = v
     return out
