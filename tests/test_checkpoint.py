@@ -80,3 +80,13 @@ def test_a_config_json_missing_fields_is_refused_not_filled_with_defaults(tmp_pa
     (tmp_path / "m" / "config.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="config.json: the 'model' config lacks max_disp, mean, std"):
         load_model(tmp_path / "m")
+
+
+def test_normalisation_and_quirk_of_loaded_weights_cannot_be_overridden(tmp_path, tiny):
+    save_model(tiny, tmp_path / "m")
+    for key, value in (("mean", (0.0, 0.0, 0.0)), ("std", (1.0, 1.0, 1.0)), ("right_view_skips_conv", True)):
+        with pytest.raises(CheckpointError, match=f"{key} belong to these weights"):
+            load_model(tmp_path / "m", overrides={key: value})
+    assert load_model(tmp_path / "m", overrides={"max_disp": 48}).config.max_disp == 48
+    with pytest.raises(CheckpointError, match="mean belong"):
+        sm.create_model("default", pretrained=True, mean=(0.0, 0.0, 0.0))

@@ -26,6 +26,9 @@ FORMAT_VERSION = 1
 # ModelConfig fields added after files of format 1 were written (the bundled weights among them):
 # such files may lack them and get the defaults, which the networks' weights do not depend on
 # (they configure the OpenCV baseline); every other field must be present
+# fields that change what the weights compute without changing any tensor's shape: the strict
+# load cannot catch an override of them, so load_model refuses it
+WEIGHT_BOUND_FIELDS = ("mean", "std", "right_view_skips_conv")
 FIELDS_ADDED_SINCE_FORMAT_1 = ("sgbm_fill", "sgbm_color")
 
 
@@ -177,7 +180,8 @@ def load_model(directory: str | Path, map_location: str | torch.device = "cpu",
     """Rebuild a model saved by :func:`save_model` and load its weights strictly.
 
     ``overrides`` change config fields the weights do not depend on (``max_disp``, ``pad_mode``);
-    one that changes a tensor's shape fails the strict load, naming it.
+    one that changes a tensor's shape fails the strict load, naming it, and one of
+    :data:`WEIGHT_BOUND_FIELDS` (the normalisation, the authors' right-view quirk) is refused.
     """
     from .config import apply_overrides
     from .registry import build_from_config
@@ -185,6 +189,10 @@ def load_model(directory: str | Path, map_location: str | torch.device = "cpu",
     directory = Path(directory)
     cfg, _ = read_config(directory)
     if overrides:
+        bound = sorted(set(overrides) & set(WEIGHT_BOUND_FIELDS))
+        if bound:
+            raise CheckpointError(f"{directory}: {', '.join(bound)} belong to these weights (they were trained or "
+                                  "converted with them) and cannot be overridden when loading them")
         cfg = apply_overrides(cfg, dict(overrides))
     model = build_from_config(cfg)
     state = read_weights(directory / WEIGHTS_NAME)
