@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -67,6 +69,14 @@ def test_corrupt_or_missing_files(tmp_path, tiny_onnx):
     lonely.write_bytes(path.read_bytes())
     with pytest.raises(FileNotFoundError, match="sidecar|missing"):
         OnnxStereoModel(lonely)
+    # sidecars that are not JSON, lack the size, or describe another export: named, not raw errors
+    meta = json.loads(path.with_suffix(".onnx.json").read_text())
+    for text, message in (("{not json", "lonely.onnx.json: not a JSON file"),
+                          (json.dumps({k: v for k, v in meta.items() if k != "height"}), "lacks height"),
+                          (json.dumps({**meta, "width": meta["width"] + 32}), "the sidecar belongs to another")):
+        (tmp_path / "lonely.onnx.json").write_text(text)
+        with pytest.raises(RuntimeError, match=message):
+            OnnxStereoModel(lonely)
 
 
 def test_sgbm_cannot_be_exported(tmp_path):
@@ -106,10 +116,29 @@ def test_predict_and_benchmark_run_the_onnx_file(tmp_path, tiny_onnx, capsys):
     disp = np.load(next(out.glob("*_disp.npy")))
     assert disp.shape == (50, 80) and np.isfinite(disp).all()
     capsys.readouterr()
-    assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--runs", "2", "--warmup", "0"]) == 0
+    assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--runs", "2", "--warmup", "0",
+                 "--threads", "1"]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| tiny.onnx"))
-    # the PyTorch model's parameter count, recorded at export (the graph has no torch parameters)
-    assert f"| {sum(p.numel() for p in model.parameters()):,} |" in row
+    # the PyTorch model's parameter count, recorded at export (the graph has no torch parameters),
+    # and onnxruntime's own thread count, which --threads sets
+    assert f"| {sum(p.numel() for p in model.parameters()):,} |" in row and "| 1 (onnxruntime) |" in row
+    # a size the graph was not exported at is a failed row, not a silent omission; --max-disp refused
+    out = tmp_path / "b.json"
+    assert main(["benchmark", "--onnx", str(path), "--size", "64x128", "--runs", "1", "--warmup", "0",
+                 "--json", str(out)]) == 1
+    assert [r.get("error") for r in json.loads(out.read_text())] == ["exported at 64x96 only"]
+    capsys.readouterr()
+    assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--max-disp", "48"]) == 1
+    assert "--max-disp cannot change an exported graph" in capsys.readouterr().err
+
+
+def test_onnx_session_threads_and_memory_arena(tiny_onnx):
+    _, path = tiny_onnx
+    model = OnnxStereoModel(path, threads=1, memory_arena=False)
+    assert model.threads == 1 and model.session.get_session_options().intra_op_num_threads == 1
+    assert model.session.get_session_options().enable_cpu_mem_arena is False
+    with pytest.raises(ValueError, match="batches differ"):
+        model(torch.zeros(2, 3, 64, 96), torch.zeros(1, 3, 64, 96))
 
 
 def test_onnx_sidecar_without_a_parameter_count_is_reported_unknown(tmp_path, tiny_onnx):
@@ -196,3 +225,14 @@ def test_evaluate_runs_an_onnx_file_like_its_pytorch_model(tmp_path, tiny_onnx):
     dataset = build_dataset("synthetic", None, height=64, width=96, length=2, max_disp=20)
     _, reference = evaluate(Predictor(model, device="cpu"), dataset, EvalOptions("disparity"), progress=False)
     assert summary["overall"]["epe"] == pytest.approx(reference["overall"]["epe"], abs=1e-3)
+
+
+def test_evaluate_refuses_flags_an_onnx_graph_cannot_honour_before_any_model_runs(tmp_path, tiny_onnx, capsys):
+    _, path = tiny_onnx
+    out = tmp_path / "eval"
+    # the PyTorch model named first would be evaluated completely before the ONNX target failed
+    assert main(["evaluate", "--model", "sgbm", "--onnx", str(path), "--max-disp", "16", "--dataset", "synthetic",
+                 "--dataset-option", "length=1", "--dataset-option", "height=64", "--dataset-option", "width=96",
+                 "--out", str(out)]) == 1
+    assert "--max-disp cannot change an exported graph" in capsys.readouterr().err
+    assert not out.exists()

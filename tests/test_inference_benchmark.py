@@ -37,7 +37,7 @@ def test_time_model_measures_the_call_and_counts_warmup_and_runs():
     assert r.fps == pytest.approx(1000.0 / r.median_ms)
     assert r.parameters == 7 and (r.height, r.width) == (8, 16) and not r.io_included
     table = markdown_table([r])
-    assert "| sleeper | 7 | 8x16 | 2 + 5 |" in table and "I/O not included" in table
+    assert f"| sleeper | 7 | 8x16 | {torch.get_num_threads()} (torch) | 2 + 5 |" in table and "I/O not included" in table
     assert "Below the speed protocol's minimum (10 warm-up, 30 timed runs), so a rough figure: sleeper 8x16" in table
     r.warmup, r.runs = 10, 30
     assert "Below" not in markdown_table([r])
@@ -58,7 +58,12 @@ def test_benchmark_cli_writes_json_for_each_model_and_size(tmp_path, capsys):
     rows = json.loads(out.read_text())
     assert [(r["model"], r["height"], r["width"]) for r in rows] == [("sgbm", 32, 96), ("sgbm", 48, 128)]
     assert all(r["runs"] == 3 and r["median_ms"] > 0 for r in rows)
-    assert "| sgbm | 0 | 48x128 | 1 + 3 |" in capsys.readouterr().out
+    import cv2
+
+    # SGBM runs on OpenCV's pool, given torch's thread count: the row records that pool
+    assert f"| sgbm | 0 | 48x128 | {torch.get_num_threads()} (OpenCV) | 1 + 3 |" in capsys.readouterr().out
+    assert cv2.getNumThreads() == torch.get_num_threads()
+    assert all(r["thread_pool"] == "OpenCV" for r in rows)
     assert main(["benchmark", "--model", "no-such-model", "--size", "32x96"]) == 1
 
 

@@ -22,7 +22,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tf32", default="default", choices=["default", "on", "off"],
                         help="CUDA float32: let matmuls and cuDNN convolutions use TF32 (default: torch's "
                         "setting, matmul off / conv on); the table states which")
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="intra-op threads of torch, OpenCV (sgbm) and onnxruntime alike (default: torch's "
+                        "count, applied to the other two)")
     parser.add_argument("--max-disp", type=int, default=None, help="override the models' disparity range")
     parser.add_argument("--json", help="write the results as JSON here")
 
@@ -40,9 +42,11 @@ def run(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
-        import cv2
+    import cv2
 
-        cv2.setNumThreads(args.threads)  # SGBM runs on OpenCV's pool: compare on equal terms
+    # SGBM runs on OpenCV's pool and an ONNX graph on onnxruntime's: one count for all three, so
+    # that the rows compare on equal terms (each row records its own)
+    cv2.setNumThreads(torch.get_num_threads())
     if not (args.model or args.weights or args.onnx):
         raise ValueError("name at least one --model, --weights or --onnx to benchmark")
     # what can be known to fail is refused before minutes of timing
@@ -58,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
     results = []
     if args.onnx and dtype != torch.float32:
         raise ValueError(f"--dtype {args.dtype} cannot change an exported graph's precision (fixed at export)")
+    if args.onnx and args.max_disp is not None:
+        raise ValueError("--max-disp cannot change an exported graph's disparity range (fixed at export; "
+                         "`stereomamba export --max-disp` rebuilds it)")
     failed: list[dict[str, object]] = []
     try:
         _measure_all(targets, sizes, args, device, dtype, results, failed)
@@ -94,8 +101,9 @@ def _measure_all(targets, sizes, args, device, dtype, results, failed) -> None: 
             continue
         for size in sizes:
             if getattr(model, "fixed_input_size", size) != size:
-                print(f"{label}: skipped at {size[0]}x{size[1]} (exported at "
-                      f"{model.fixed_input_size[0]}x{model.fixed_input_size[1]})", flush=True)
+                error = f"exported at {model.fixed_input_size[0]}x{model.fixed_input_size[1]} only"
+                print(f"{label} {size[0]}x{size[1]}: not measured ({error})", flush=True)
+                failed.append({"model": label, "height": size[0], "width": size[1], "error": error})
                 continue
             try:
                 result = time_model(model, label, size, run_device, dtype, args.dtype, runs=args.runs,
@@ -120,6 +128,8 @@ def _load_target(label: str, source: dict, args: argparse.Namespace, device):  #
         return label, load_model_for_inference(max_disp=args.max_disp, **source), device
     from stereomamba.export import OnnxStereoModel, providers_for
 
-    model = OnnxStereoModel(source["onnx"], providers=providers_for(args.device))
+    # without the arena each run allocates its own buffers, so peak memory is one forward's
+    model = OnnxStereoModel(source["onnx"], providers=providers_for(args.device), threads=torch.get_num_threads(),
+                            memory_arena=False)
     label = f"{Path(source['onnx']).name} (onnxruntime {model.providers[0]})"
     return label, model, torch.device("cpu")  # the graph takes CPU arrays whichever provider runs it

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .predict import add_model_arguments, build_predictor
+from .predict import add_model_arguments, build_predictor, check_onnx_flags
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -56,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out} is a file; it must be a folder (for per_image.csv, summary.json, summary.md)")
     if args.quantize_even and args.protocol != "photometric-paper":
         raise ValueError("--quantize-even belongs to the photometric-paper protocol only")
+    if args.onnx:  # before the first model's whole evaluation, not after it
+        check_onnx_flags(args)
     options = dict(parse_override(item) for item in args.dataset_option)
     dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
     summaries = {}

@@ -52,18 +52,23 @@ def build_predictor(args: argparse.Namespace, model_name: str | None = None,
     return Predictor(model, device=args.device, dtype=args.dtype, scale=args.scale)
 
 
-def _onnx_predictor(args: argparse.Namespace, path: str):  # type: ignore[no-untyped-def]
+def check_onnx_flags(args: argparse.Namespace) -> None:
     """An exported graph fixes size, disparity range and precision: the flags that would change
-    them are refused rather than ignored; --device picks onnxruntime's provider."""
-    from stereomamba.export import OnnxStereoModel, providers_for
-    from stereomamba.inference.predictor import Predictor
-
+    them are refused rather than ignored (evaluate checks before its first model runs)."""
     fixed = {"--max-disp": args.max_disp is not None, "--model-set": bool(args.model_set),
              "--dtype": args.dtype not in ("float32", "fp32")}
     refused = [flag for flag, given in fixed.items() if given]
     if refused:
         raise ValueError(f"{', '.join(refused)} cannot change an exported graph (its size, disparity range and "
                          "precision were fixed at export): export again with the settings you want")
+
+
+def _onnx_predictor(args: argparse.Namespace, path: str):  # type: ignore[no-untyped-def]
+    """The Predictor of an exported graph; --device picks onnxruntime's provider."""
+    from stereomamba.export import OnnxStereoModel, providers_for
+    from stereomamba.inference.predictor import Predictor
+
+    check_onnx_flags(args)
     model = OnnxStereoModel(path, providers=providers_for(args.device))
     # the graph takes and returns CPU arrays whichever provider runs it
     return Predictor(model, device="cpu", dtype="float32", scale=args.scale)

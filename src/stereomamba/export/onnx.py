@@ -18,7 +18,7 @@ from typing import Any
 import torch
 import torch.nn as nn
 
-from ..config import ModelConfig, from_dict, to_dict
+from ..config import ConfigError, ModelConfig, from_dict, to_dict
 
 DEFAULT_OPSET = 17
 # the graph uses tril (opset 14) and einsum (12); older opsets fail only after minutes of tracing
@@ -135,10 +135,38 @@ def providers_for(device: str) -> list[Any]:
     return [("CUDAExecutionProvider", {"device_id": chosen.index or 0}), "CPUExecutionProvider"]
 
 
+def _read_sidecar(path: Path) -> dict[str, Any]:
+    """The export's ``.onnx.json``: model config, exported size and parameter count, each checked."""
+    side = _sidecar(path)
+    if not side.is_file():
+        raise FileNotFoundError(f"{side}: missing; it is written by `stereomamba export` beside the .onnx file")
+    try:
+        meta = json.loads(side.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RuntimeError(f"{side}: not a JSON file ({e})") from None
+    missing = [k for k in ("model", "height", "width") if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise RuntimeError(f"{side}: lacks {', '.join(missing)}; not written by `stereomamba export`")
+    try:
+        config = from_dict(ModelConfig, meta["model"])
+        height, width = int(meta["height"]), int(meta["width"])
+        count = meta.get("parameters")
+        parameters = int(count) if count is not None else None
+    except (ConfigError, TypeError, ValueError) as e:
+        raise RuntimeError(f"{side}: malformed ({e})") from None
+    if height < 1 or width < 1:
+        raise RuntimeError(f"{side}: size {height}x{width} is not positive")
+    return {"config": config, "height": height, "width": width, "parameters": parameters}
+
+
 class OnnxStereoModel(nn.Module):
     """An exported model run by onnxruntime, usable wherever a model is (eval mode only)."""
 
-    def __init__(self, path: str | Path, providers: list[str] | None = None) -> None:
+    def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None,
+                 memory_arena: bool = True) -> None:
+        """``threads``: onnxruntime's intra-op threads (default: torch's count, so that one setting
+        governs both); ``memory_arena=False`` returns each run's buffers (what a benchmark of one
+        forward's working memory needs; the arena would keep them after the first run)."""
         super().__init__()
         try:
             import onnxruntime as ort
@@ -147,20 +175,26 @@ class OnnxStereoModel(nn.Module):
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"ONNX file not found: {self.path}")
-        side = _sidecar(self.path)
-        if not side.is_file():
-            raise FileNotFoundError(f"{side}: missing; it is written by `stereomamba export` beside the .onnx file")
-        meta: dict[str, Any] = json.loads(side.read_text())
-        self.config = from_dict(ModelConfig, meta["model"])
-        self.height, self.width = int(meta["height"]), int(meta["width"])
+        meta = _read_sidecar(self.path)
+        self.config = meta["config"]
+        self.height, self.width = meta["height"], meta["width"]
         # the PyTorch model's count, recorded at export (constant folding changes the graph's
         # initializers, so they cannot be counted instead); None for sidecars written before
-        count = meta.get("parameters")
-        self.num_parameters: int | None = int(count) if count is not None else None
+        self.num_parameters: int | None = meta["parameters"]
+        options = ort.SessionOptions()
+        self.threads = int(threads if threads is not None else torch.get_num_threads())
+        options.intra_op_num_threads = self.threads
+        options.enable_cpu_mem_arena = memory_arena
         try:
-            self.session = ort.InferenceSession(str(self.path), providers=providers or ["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(self.path), sess_options=options,
+                                                providers=providers or ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for corrupt files
             raise RuntimeError(f"{self.path}: onnxruntime cannot load it ({e})") from None
+        graph_size = tuple(self.session.get_inputs()[0].shape[2:])
+        if all(isinstance(v, int) for v in graph_size) and graph_size != (self.height, self.width):
+            raise RuntimeError(f"{_sidecar(self.path)} says {self.height}x{self.width} but the graph in "
+                               f"{self.path.name} takes {graph_size[0]}x{graph_size[1]}: the sidecar belongs to "
+                               "another export")
         self.providers: list[str] = list(self.session.get_providers())
         self.eval()
 
@@ -178,7 +212,10 @@ class OnnxStereoModel(nn.Module):
         for name, t in (("left", left), ("right", right)):
             if t.dim() != 4 or t.shape[1] != 3 or tuple(t.shape[2:]) != (self.height, self.width):
                 raise ValueError(f"{name} must be Bx3x{self.height}x{self.width} (the size {self.path.name} was "
-                                 f"exported at), got {tuple(t.shape)}; re-export with --size or use --scale")
+                                 f"exported at), got {tuple(t.shape)}; `stereomamba predict/evaluate --onnx` "
+                                 "resize to it, or re-export with --size")
+        if left.shape[0] != right.shape[0]:
+            raise ValueError(f"left and right batches differ: {left.shape[0]} vs {right.shape[0]}")
         out = self.session.run(["disparity"], {"left": left.detach().float().cpu().numpy(),
                                                "right": right.detach().float().cpu().numpy()})[0]
         return torch.from_numpy(out).to(left.device)

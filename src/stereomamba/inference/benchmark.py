@@ -31,7 +31,7 @@ class BenchResult:
     width: int
     device: str
     dtype: str
-    threads: int
+    threads: int  # of the pool that ran it (thread_pool)
     parameters: int | None  # None: not known (an ONNX file exported without the count)
     warmup: int
     runs: int
@@ -44,6 +44,7 @@ class BenchResult:
     memory_kind: str
     io_included: bool = False
     tf32: str = "n/a (CPU)"
+    thread_pool: str = "torch"  # torch, OpenCV (sgbm) or onnxruntime
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -176,6 +177,20 @@ def count_parameters(model: nn.Module) -> int | None:
     return sum(p.numel() for p in model.parameters())
 
 
+def thread_pool(model: nn.Module) -> tuple[str, int]:
+    """(pool, threads) that run ``model``'s forward: SGBM runs on OpenCV's pool and an exported
+    graph on onnxruntime's, each with its own thread count, whatever torch's is."""
+    if hasattr(model, "session"):  # OnnxStereoModel
+        return "onnxruntime", int(model.threads)  # type: ignore[arg-type]
+    from ..models.sgbm import SGBM
+
+    if isinstance(model, SGBM):
+        import cv2
+
+        return "OpenCV", int(cv2.getNumThreads())
+    return "torch", torch.get_num_threads()
+
+
 def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch.device, dtype: torch.dtype,
                dtype_name: str, runs: int = 30, warmup: int = 10, progress: bool = True) -> BenchResult:
     """Benchmark one model at one size (see the module docstring for the protocol)."""
@@ -216,9 +231,10 @@ def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch
         kind = "RSS peak (VmHWM) - RSS before" if rss.exact else "RSS peak (sampled) - RSS before"
     ms = np.array(times) * 1000.0
     q1, q3 = np.percentile(ms, [25, 75])
+    pool, threads = thread_pool(model)
     return BenchResult(
         model=name, height=h, width=w, device=device_name(device), dtype=dtype_name,
-        threads=torch.get_num_threads(), parameters=count_parameters(model),
+        threads=threads, thread_pool=pool, parameters=count_parameters(model),
         warmup=warmup, runs=runs, median_ms=float(np.median(ms)), min_ms=float(ms.min()), max_ms=float(ms.max()),
         iqr_ms=float(q3 - q1), fps=float(1000.0 / np.median(ms)), peak_memory_mb=peak / 2**20, memory_kind=kind,
         tf32=tf32_state(device))
@@ -230,16 +246,16 @@ def markdown_table(results: list[BenchResult]) -> str:
         return "(no results)\n"
     first = results[0]
     tf32 = "" if first.tf32.startswith("n/a") else f"TF32 {first.tf32}; "
-    lines = [f"Device: {first.device}; dtype {first.dtype}; {tf32}{first.threads} torch thread(s); batch 1; "
+    lines = [f"Device: {first.device}; dtype {first.dtype}; {tf32}batch 1; "
              f"device-synchronised; I/O not included; memory = {first.memory_kind}.", "",
-             "| model | parameters | input HxW | warm-up + timed runs | median ms | min–max ms | IQR ms | FPS "
-             "| peak memory MB |",
-             "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
+             "| model | parameters | input HxW | threads | warm-up + timed runs | median ms | min–max ms | IQR ms "
+             "| FPS | peak memory MB |",
+             "|---|---:|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         params = "n/a" if r.parameters is None else f"{r.parameters:,}"
-        lines.append(f"| {r.model} | {params} | {r.height}x{r.width} | {r.warmup} + {r.runs} | "
-                     f"{r.median_ms:.1f} | {r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | {r.fps:.3g} | "
-                     f"{r.peak_memory_mb:.0f} |")
+        lines.append(f"| {r.model} | {params} | {r.height}x{r.width} | {r.threads} ({r.thread_pool}) | "
+                     f"{r.warmup} + {r.runs} | {r.median_ms:.1f} | {r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | "
+                     f"{r.fps:.3g} | {r.peak_memory_mb:.0f} |")
     short = [f"{r.model} {r.height}x{r.width}" for r in results if r.warmup < PROTOCOL_WARMUP or r.runs < PROTOCOL_RUNS]
     if short:
         lines += ["", f"Below the speed protocol's minimum ({PROTOCOL_WARMUP} warm-up, {PROTOCOL_RUNS} timed runs), "
