@@ -206,7 +206,9 @@ def test_predict_bad_inputs_fail_with_one_clear_line(tmp_path, capsys):
     (tmp_path / "bad.mp4").write_bytes(b"no video here")
     assert "cannot open" in error_of(["--video", str(tmp_path / "bad.mp4")])
     # output settings that cannot work fail before the model is built or --out is created
-    for bad, message in ((["--png-scale", "0"], "--png-scale must be positive"), (["--vmax", "0"], "--vmax must"),
+    for bad, message in ((["--png-scale", "0"], "--png-scale must be a positive"), (["--vmax", "0"], "--vmax must"),
+                         (["--png-scale", "nan"], "--png-scale must be a positive"), (["--vmax", "inf"], "--vmax must"),
+                         (["--fx", "inf", "--baseline", "4"], "must be finite"),
                          (["--colormap", "rainbowish"], "--colormap must be one of"),
                          (["--max-frames", "0"], "--max-frames must be >= 1")):
         assert message in error_of([str(lp), str(rp), *bad])
@@ -223,6 +225,15 @@ def test_predict_bad_inputs_fail_with_one_clear_line(tmp_path, capsys):
                                         "doffs=0\nbaseline=100\nwidth=2000\nheight=1600\n")
     err = error_of([str(lp), str(rp), "--calib", str(tmp_path / "calib.txt")])
     assert f"image is {W}x{H} but the calibration" in err and "2000x1600" in err
+    # ... found before the network runs or any of the pair's files is written
+    out = tmp_path / "o2"
+    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--out", str(out), "--calib",
+                 str(tmp_path / "calib.txt")]) == 1
+    assert sorted(f.name for f in out.iterdir()) == ["predict.json"]
+    # without a stated size, a principal point far outside the image tells the same
+    (tmp_path / "far.txt").write_text("cam0=[500 0 640; 0 500 512; 0 0 1]\ncam1=[500 0 640; 0 500 512; 0 0 1]\n"
+                                      "doffs=0\nbaseline=100\n")
+    assert "far outside this" in error_of([str(lp), str(rp), "--calib", str(tmp_path / "far.txt")])
     # an unrectified rig's calibration (what SCARED ships) is not a rectified pair's
     mat = {"type_id": "opencv-matrix", "dt": "d"}
     raw = {"K1": {**mat, "rows": 3, "cols": 3, "data": [500, 0, 128, 0, 500, 20, 0, 0, 1]},
@@ -372,3 +383,67 @@ def test_an_image_given_as_a_video_is_refused(tmp_path):
                  lambda: TwoVideoSource(tmp_path / "frame.png", tmp_path / "frame.png")):
         with pytest.raises(ValueError, match="frame.png: an image, not a video"):
             make()
+
+
+def test_an_input_without_a_readable_frame_is_a_failed_run(tmp_path, capsys):
+    writer = cv2.VideoWriter(str(tmp_path / "empty.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (W, 2 * H))
+    writer.release()  # a valid container with no frame in it
+    out = tmp_path / "o"
+    assert main(["predict", "--video", str(tmp_path / "empty.avi"), "--model", "sgbm", "--max-disp", "32",
+                 "--device", "cpu", "--out", str(out)]) == 1
+    assert "no frame could be read" in capsys.readouterr().err
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["completed"] is False and summary["frames"] == 0 and "no frame" in summary["error"]
+
+
+def test_a_short_video_is_recorded_even_under_max_frames(tmp_path):
+    left, right = make_shifted_pair(H, W, SHIFT)
+    _write_video(tmp_path / "v.avi", [np.concatenate([left, right], axis=0)] * 5)
+    data = (tmp_path / "v.avi").read_bytes()
+    (tmp_path / "cut.avi").write_bytes(data[: int(len(data) * 0.5)])  # the header still says 5 frames
+    out = tmp_path / "o"
+    with pytest.warns(UserWarning, match=r"announced 5 frames but only [1-3] could be read"):
+        assert main(["predict", "--video", str(tmp_path / "cut.avi"), "--model", "sgbm", "--max-disp", "32",
+                     "--device", "cpu", "--out", str(out), "--max-frames", "4"]) == 0
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["frames_announced"] == 5 and summary["frames_missing"] == 4 - summary["frames"] > 0
+
+
+def test_colour_video_of_odd_sized_pairs_keeps_every_pixel(tmp_path):
+    h, w = 41, 255
+    lp, rp = _write_pair(tmp_path / "in", h=h, w=w)
+    out = tmp_path / "o"
+    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--max-disp", "32", "--device", "cpu",
+                 "--out", str(out), "--save-video"]) == 0
+    cap = cv2.VideoCapture(str(out / "disparity_color.mp4"))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and frame.shape[:2] == (h + 1, w + 1)  # padded to even with black, not cropped
+    # the padding is black (mp4 blurs a little colour into it)
+    assert frame[-1].mean() < 0.5 * frame[h // 2].mean() and frame[:, -1].mean() < 0.5 * frame[:, w // 2].mean()
+
+
+def test_depth_calibration_numbers_and_units():
+    from stereomamba.inference.calibration import from_stereo_calibration
+    from stereomamba.inference.outputs import DepthCalibration
+
+    for bad in ({"fx": float("nan"), "baseline": 4}, {"fx": 100, "baseline": float("inf")},
+                {"fx": 100, "baseline": 4, "cx": float("nan")}):
+        with pytest.raises(ValueError, match="finite|fx > 0"):
+            DepthCalibration(**bad)
+    # a negative doffs moves the 1 px disparity farther: the depth PNG scale must hold it
+    calib = DepthCalibration(2000.0, 4.0, doffs=-0.5)
+    assert calib.farthest_depth() == pytest.approx(2000 * 4 / 0.5)
+    kitti = from_stereo_calibration({"fx": 700.0, "baseline": 0.54, "units": "m"})
+    assert kitti.units == "m"
+
+
+def test_a_frame_the_png_cannot_hold_writes_none_of_its_files(tmp_path):
+    from stereomamba.inference.outputs import OutputOptions, write_frame_outputs
+
+    # e.g. a wider pair through an exported graph, whose range grows with the width
+    opts = OutputOptions(tmp_path, png_scale=256.0, vmax=64.0)
+    disp = np.full((4, 6), 300.0, np.float32)  # 300 * 256 > 65535
+    with pytest.raises(ValueError, match="frame 'b'.*exceeds.*smaller --png-scale"):
+        write_frame_outputs(opts, "b", disp, np.zeros((4, 6, 3), np.float32))
+    assert list(tmp_path.iterdir()) == []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 import warnings
 from pathlib import Path
@@ -114,10 +115,10 @@ def _check_output_arguments(args: argparse.Namespace) -> None:
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
     for flag, value in (("--png-scale", args.png_scale), ("--depth-png-scale", args.depth_png_scale)):
-        if value is not None and value <= 0:
-            raise ValueError(f"{flag} must be positive, got {value}")
-    if args.vmax is not None and args.vmax <= 0:
-        raise ValueError(f"--vmax must be positive (the top of the colour range in px), got {args.vmax}")
+        if value is not None and not (math.isfinite(value) and value > 0):  # NaN passes "<= 0"
+            raise ValueError(f"{flag} must be a positive number, got {value}")
+    if args.vmax is not None and not (math.isfinite(args.vmax) and args.vmax > 0):
+        raise ValueError(f"--vmax must be a positive number (the top of the colour range in px), got {args.vmax}")
     if args.colormap not in COLORMAPS:
         raise ValueError(f"--colormap must be one of {', '.join(COLORMAPS)}, got {args.colormap!r}")
 
@@ -199,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
     # some video streams do not report their frame count (0): then the bar has no total
     known = len(source) or None
     total = args.max_frames if known is None else min(known, args.max_frames or known)
+    expected = None if known is None else total  # what a whole input gives
     times: list[float] = []
     failure: str | None = None
     bar = tqdm(total=total, desc="predict", unit="pair")
@@ -211,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
                 opts = _output_options(args, predictor, calib, out, width)
                 if args.save_video:
                     video = ColorVideoWriter(out / "disparity_color.mp4", source.fps, opts.vmax, args.colormap)
+            if calib is not None:  # before the network runs and before any of the frame's files
+                calib.check_image(frame.left.shape[1], frame.left.shape[0], f"pair {frame.name!r}")
             start = time.perf_counter()
             try:
                 disp = predictor(frame.left, frame.right)
@@ -224,6 +228,8 @@ def run(args: argparse.Namespace) -> int:
                 video.add(disp)
             bar.update(1)
             bar.set_postfix(fps=f"{len(times) / sum(times):.2f}")
+        if not times:
+            raise ValueError(f"{_input_name(args)}: no frame could be read (an empty, truncated or undecodable input)")
     except BaseException as e:
         failure = "interrupted" if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}"
         raise
@@ -232,8 +238,8 @@ def run(args: argparse.Namespace) -> int:
         if video is not None:
             video.close()
         # also after a failure: predict.json says how far the run got and why it stopped
-        _write_summary(args, predictor, opts, out, width, times, failure)
-    if known is not None and args.max_frames is None and len(times) < known:
+        _write_summary(args, predictor, opts, out, width, times, failure, known, expected)
+    if expected is not None and len(times) < expected:
         # a truncated or damaged video decodes fewer frames than its header announces
         warnings.warn(f"the input announced {known} frames but only {len(times)} could be read: the outputs "
                       "stop there (a truncated or damaged file?)", stacklevel=2)
@@ -243,8 +249,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _input_name(args: argparse.Namespace) -> str:
+    if args.video:
+        return args.video
+    if args.left_video:
+        return f"{args.left_video} / {args.right_video}"
+    if args.left_dir:
+        return f"{args.left_dir} / {args.right_dir}"
+    return f"{args.left} / {args.right}"
+
+
 def _write_summary(args, predictor, opts, out: Path, width: int | None,  # type: ignore[no-untyped-def]
-                   times: list[float], failure: str | None) -> None:
+                   times: list[float], failure: str | None, announced: int | None = None,
+                   expected: int | None = None) -> None:
     import torch
 
     calib = None if opts is None else opts.calib
@@ -261,10 +278,14 @@ def _write_summary(args, predictor, opts, out: Path, width: int | None,  # type:
             "vmin": 0.0, "vmax": opts.vmax, "colormap": opts.colormap, "invalid": "black"},
         "depth": None if calib is None else {
             "fx": calib.fx, "baseline": calib.baseline, "doffs": calib.doffs,
-            "unit": "the baseline's unit (mm for stereo_calib.json / calib.txt)",
+            "unit": calib.units or "the baseline's unit (mm for stereo_calib.json / calib.txt)",
             "png": {"scale": opts.depth_scale,
                     "meaning": "depth = value / scale in that unit; 0 = none or beyond 65535 / scale"}},
         "frames": len(times),
+        # what the input's header announced (None where it does not say), and the frames that
+        # should have been read but could not (a truncated or damaged video)
+        "frames_announced": announced,
+        "frames_missing": max(expected - len(times), 0) if expected is not None and failure is None else None,
         "network_seconds_per_frame": (sum(times) / len(times)) if times else None,
         "fps_network_only": (len(times) / sum(times)) if times else None,
     }

@@ -533,7 +533,15 @@ def _png_scale(kind: str | float, path: PathLike) -> float:
 
 
 def write_disparity_png(path: PathLike, disp: np.ndarray, scale: float) -> None:
-    """Write disparity as uint16 PNG of ``round(disp * scale)``.
+    """Write disparity as uint16 PNG of ``round(disp * scale)`` (see :func:`encode_disparity_png`)."""
+    coded = encode_disparity_png(disp, scale, where=f"write_disparity_png({path})")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), coded):
+        raise ValueError(f"{path}: OpenCV could not write a PNG here")
+
+
+def encode_disparity_png(disp: np.ndarray, scale: float, where: str = "disparity PNG") -> np.ndarray:
+    """The uint16 array of ``round(disp * scale)`` that a disparity PNG stores.
 
     Non-finite or <= 0 is "no disparity" (the package's convention for unmatched pixels) and
     becomes 0, the format's invalid code. A positive disparity below half a step is written as
@@ -542,18 +550,16 @@ def write_disparity_png(path: PathLike, disp: np.ndarray, scale: float) -> None:
     """
     arr = np.asarray(disp, dtype=np.float64)
     if arr.ndim != 2 or arr.size == 0:
-        raise ValueError(f"write_disparity_png({path}): expected a non-empty H×W array, got shape {arr.shape}")
+        raise ValueError(f"{where}: expected a non-empty H×W array, got shape {arr.shape}")
     if not (isinstance(scale, numbers.Real) and np.isfinite(float(scale)) and scale > 0):
-        raise ValueError(f"write_disparity_png({path}): scale must be a positive number, got {scale}")
+        raise ValueError(f"{where}: scale must be a positive number, got {scale}")
     valid = np.isfinite(arr) & (arr > 0)
     coded = np.zeros(arr.shape, dtype=np.float64)
     coded[valid] = np.maximum(np.rint(arr[valid] * scale), 1.0)
     if coded.max(initial=0) > 65535:
-        raise ValueError(f"write_disparity_png({path}): disparity {arr[valid].max():.2f} exceeds "
+        raise ValueError(f"{where}: disparity {arr[valid].max():.2f} exceeds "
                          f"{65535 / scale:.2f}, the largest that scale {scale} can store in 16 bits")
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), coded.astype(np.uint16)):
-        raise ValueError(f"{path}: OpenCV could not write a PNG here")
+    return coded.astype(np.uint16)
 
 
 def write_disparity(path: PathLike, disp: np.ndarray, scale: float | None = None) -> None:

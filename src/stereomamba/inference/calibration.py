@@ -31,7 +31,7 @@ def from_stereo_calibration(calib: Any) -> DepthCalibration:
     width, height = get("width"), get("height")
     return DepthCalibration(float(fx), abs(float(baseline)), get("cx"), get("cy"), float(get("doffs", 0.0) or 0.0),
                             get("fy"), (int(width), int(height)) if width and height else None,
-                            str(get("source") or ""))
+                            str(get("source") or ""), str(get("units") or ""))
 
 
 def load_depth_calibration(path: str | Path) -> DepthCalibration:

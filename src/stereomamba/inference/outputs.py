@@ -42,21 +42,35 @@ class DepthCalibration:
     fy: float | None = None  # None: fx (square pixels)
     size: tuple[int, int] | None = None  # (W, H) of the images it describes, where the file says
     source: str = ""
+    units: str = ""  # the baseline's (and so the depth's) unit, where the file says
 
     def __post_init__(self) -> None:
-        if not (self.fx > 0 and self.baseline > 0):
+        numbers = {"fx": self.fx, "baseline": self.baseline, "doffs": self.doffs, "cx": self.cx, "cy": self.cy,
+                   "fy": self.fy}
+        bad = [f"{k}={v}" for k, v in numbers.items() if v is not None and not np.isfinite(v)]
+        if bad:
+            raise ValueError(f"calibration numbers must be finite, got {', '.join(bad)}")
+        if not (self.fx > 0 and self.baseline > 0 and (self.fy is None or self.fy > 0)):
             raise ValueError(f"calibration needs fx > 0 and baseline > 0, got fx={self.fx}, baseline={self.baseline}")
 
     def farthest_depth(self) -> float:
-        """Depth at a 1 px disparity (with doffs): the farthest a stereo match can place a point."""
-        return self.fx * self.baseline / max(1.0 + self.doffs, 1.0)
+        """Depth at a 1 px disparity (with doffs): the farthest a stereo match can place a point.
+        A negative doffs moves it farther (d + doffs < 1); where d + doffs <= 0 there is no depth."""
+        denominator = 1.0 + self.doffs
+        return self.fx * self.baseline / (denominator if denominator > 0 else 1.0)
 
     def check_image(self, width: int, height: int, name: str) -> None:
         """Refuse images of another size than the calibration's: focal length and principal point
-        would be wrong by that ratio, and so would every depth."""
-        from ..geometry.calibration import check_image_size
+        would be wrong by that ratio, and so would every depth. Where the file states no size, a
+        principal point far outside the image tells the same."""
+        from ..geometry.calibration import CalibrationError, check_image_size
 
         check_image_size(self.size, width, height, name, self.source)
+        for axis, centre, side in (("cx", self.cx, width), ("cy", self.cy, height)):
+            if self.size is None and centre is not None and not -0.5 * side <= centre <= 1.5 * side:
+                raise CalibrationError(f"{name}: the calibration {self.source} puts the principal point at {axis} = "
+                                       f"{centre:g}, far outside this {width}x{height} image: it describes images of "
+                                       "another size (resize the calibration or the images)")
 
 
 def colorize_disparity(disp: np.ndarray, vmax: float, vmin: float = 0.0, colormap: str = "turbo") -> np.ndarray:
@@ -116,29 +130,36 @@ class OutputOptions:
 
 
 def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_rgb: np.ndarray) -> dict[str, Path]:
-    """Write every requested file for one frame; returns {kind: path}."""
-    from ..data.io import write_disparity_png, write_pfm
+    """Write every requested file for one frame; returns {kind: path}. What can fail (a
+    calibration for other images, a disparity the PNG cannot hold) fails before the first file."""
+    from ..data.io import encode_disparity_png, write_pfm
 
+    if opts.ply and opts.calib is None:
+        raise ValueError("--ply needs a calibration (--calib FILE or --fx F --baseline B)")
+    if opts.calib is not None:
+        opts.calib.check_image(disp.shape[1], disp.shape[0], name)
+    try:
+        disparity_png = encode_disparity_png(disp, opts.png_scale)
+    except ValueError as e:
+        raise ValueError(f"frame {name!r}: {e} (give a smaller --png-scale)") from None
     out = opts.out_dir
     written: dict[str, Path] = {}
     lossless = out / f"{name}_disp.{'npy' if opts.save_numpy else 'pfm'}"
     _write_float(lossless, disp, write_pfm)
     written["disparity"] = lossless
     written["disparity_png"] = out / f"{name}_disp16.png"
-    write_disparity_png(written["disparity_png"], disp, opts.png_scale)
+    _write_png(written["disparity_png"], disparity_png)
     written["color"] = out / f"{name}_color.png"
     _write_png(written["color"], colorize_disparity(disp, opts.vmax, colormap=opts.colormap))
     if opts.calib is not None:
-        opts.calib.check_image(disp.shape[1], disp.shape[0], name)
         depth = disparity_to_depth(disp, opts.calib.fx, opts.calib.baseline, opts.calib.doffs)
         written["depth"] = out / f"{name}_depth.{'npy' if opts.save_numpy else 'pfm'}"
         _write_float(written["depth"], depth.astype(np.float32), write_pfm)
         written["depth_png"] = out / f"{name}_depth16.png"
         _write_png(written["depth_png"], depth_png(depth, opts.depth_scale))
     if opts.ply:
-        if opts.calib is None:
-            raise ValueError("--ply needs a calibration (--calib FILE or --fx F --baseline B)")
         c = opts.calib
+        assert c is not None  # checked above
         h, w = disp.shape
         points, _ = disparity_to_points(disp, fx=c.fx, fy=c.fy, cx=(w - 1) / 2 if c.cx is None else c.cx,
                                         cy=(h - 1) / 2 if c.cy is None else c.cy, baseline=c.baseline, doffs=c.doffs)
@@ -165,6 +186,9 @@ class ColorVideoWriter:
 
     def add(self, disp: np.ndarray) -> None:
         frame = colorize_disparity(disp, self.vmax, colormap=self.colormap)
+        # the mp4 encoder takes even sizes only and would crop an odd one silently: pad it with
+        # the colour of "no disparity" (black) instead, so every pixel of the frame is in the video
+        frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)))
         h, w = frame.shape[:2]
         if self._writer is not None and (w, h) != self._size:
             # OpenCV drops frames of another size without a word: the video would be short
