@@ -88,5 +88,12 @@ def test_normalisation_and_quirk_of_loaded_weights_cannot_be_overridden(tmp_path
         with pytest.raises(CheckpointError, match=f"{key} belong to these weights"):
             load_model(tmp_path / "m", overrides={key: value})
     assert load_model(tmp_path / "m", overrides={"max_disp": 48}).config.max_disp == 48
+    assert load_model(tmp_path / "m", overrides={"mean": tiny.config.mean}) is not None  # the stored value
     with pytest.raises(CheckpointError, match="mean belong"):
         sm.create_model("default", pretrained=True, mean=(0.0, 0.0, 0.0))
+    # predict / evaluate / benchmark load --weights and --model default through the same check
+    from stereomamba.inference.predictor import load_model_for_inference
+
+    for source in ({"weights": tmp_path / "m"}, {"model_name": "default"}):
+        with pytest.raises(CheckpointError, match="std belong"):
+            load_model_for_inference(**source, overrides={"std": (0.2, 0.2, 0.2)})

@@ -277,6 +277,18 @@ def test_corrupt_lzw_tiff_is_refused_not_half_decoded(tmp_path):
     assert io.read_image(good).shape == (64, 64, 3)
     with pytest.raises(io.DataFormatError, match="y.tif: corrupt TIFF"):
         io.read_image(bad)
+    # also when the user silenced OpenCV's log, through which libtiff's errors come
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        with pytest.raises(io.DataFormatError, match="corrupt TIFF"):
+            io.read_image(bad)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+    # libtiff's warnings are not errors: OpenCV's own BGRA TIFF (no ExtraSamples tag) reads
+    cv2.imwrite(str(tmp_path / "bgra.tif"), np.full((8, 8, 4), 200, np.uint8))
+    with pytest.warns(UserWarning, match="bgra.tif: the TIFF decoder said"):
+        assert io.read_image(tmp_path / "bgra.tif").shape == (8, 8, 3)
 
 
 def test_tiff_writer_stores_one_interleaved_page_that_other_readers_see(tmp_path):
@@ -305,9 +317,12 @@ def test_tiff_planar_palette_and_white_is_zero_images(tmp_path):
     np.testing.assert_allclose(io.read_image(tmp_path / "white.tif")[..., 0], [[1.0, 0.0]])
 
 
-def test_ascii_pgm_with_a_12_bit_maxval(tmp_path):
+def test_ascii_pgm_maxvals(tmp_path):
     (tmp_path / "a.pgm").write_bytes(b"P2\n2 1\n4095\n0 4095\n")
     np.testing.assert_allclose(io.read_image(tmp_path / "a.pgm")[..., 0], [[0.0, 1.0]])
+    # below 256 OpenCV already stretches ASCII samples to 0..255: not divided a second time
+    (tmp_path / "b.pgm").write_bytes(b"P2\n3 1\n100\n0 50 100\n")
+    np.testing.assert_allclose(io.read_image(tmp_path / "b.pgm")[..., 0], [[0.0, 127 / 255, 1.0]])
 
 
 def test_middlebury_disparity_must_be_8_bit(tmp_path):
@@ -327,6 +342,14 @@ def test_disparity_png_keeps_tiny_positive_disparities_valid_and_refuses_bad_sca
             io.write_disparity_png(path, np.ones((2, 2)), scale)
 
 
+def test_multi_page_tiff_without_metadata_is_read_whole(tmp_path):
+    import tifffile
+
+    stack = np.random.default_rng(4).random((3, 6, 8)).astype(np.float32)
+    tifffile.imwrite(tmp_path / "s.tif", stack, photometric="minisblack", metadata=None)  # 3 pages
+    np.testing.assert_array_equal(io.read_tiff(tmp_path / "s.tif"), stack)
+
+
 def test_writers_refuse_what_the_readers_would_refuse(tmp_path):
     with pytest.raises(ValueError, match="non-empty"):
         io.write_pfm(tmp_path / "e.pfm", np.zeros((0, 4), np.float32))
@@ -335,7 +358,7 @@ def test_writers_refuse_what_the_readers_would_refuse(tmp_path):
             io.write_disparity(tmp_path / f"c{suffix}", np.zeros((4, 5, 3), np.float32))
 
 
-def test_jpeg_exif_orientation_is_applied(tmp_path):
+def test_jpeg_exif_orientation_is_not_applied(tmp_path):
     img = np.zeros((2, 6, 3), np.uint8)
     img[:, :3] = 255
     ok, buf = cv2.imencode(".jpg", img)
@@ -345,7 +368,9 @@ def test_jpeg_exif_orientation_is_applied(tmp_path):
     app1 = b"Exif\x00\x00" + tiff
     jpeg = raw[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + raw[2:]
     (tmp_path / "r.jpg").write_bytes(jpeg)
-    assert io.read_image(tmp_path / "r.jpg").shape == cv2.imread(str(tmp_path / "r.jpg")).shape == (6, 2, 3)
+    assert cv2.imread(str(tmp_path / "r.jpg")).shape == (6, 2, 3)  # a viewer turns it
+    # the sensor's grid, which calibrations and epipolar lines describe, as for PNG and TIFF
+    assert io.read_image(tmp_path / "r.jpg").shape == (2, 6, 3)
 
 
 def test_a_folder_given_as_a_file_is_named_as_a_folder(tmp_path):

@@ -434,8 +434,22 @@ def test_depth_calibration_numbers_and_units():
     # a negative doffs moves the 1 px disparity farther: the depth PNG scale must hold it
     calib = DepthCalibration(2000.0, 4.0, doffs=-0.5)
     assert calib.farthest_depth() == pytest.approx(2000 * 4 / 0.5)
-    kitti = from_stereo_calibration({"fx": 700.0, "baseline": 0.54, "units": "m"})
+    kitti = from_stereo_calibration({"fx": 700.0, "baseline": 0.54, "units": "m", "source": "calib/000000.txt"})
     assert kitti.units == "m"
+    # an OpenCV file states no unit: none is claimed (its baseline may be in metres)
+    assert from_stereo_calibration({"fx": 700.0, "baseline": 0.12, "units": "mm", "source": "s.json"}).units == ""
+    with pytest.raises(ValueError, match="fy=-1"):
+        DepthCalibration(100.0, 4.0, fy=-1.0)
+
+
+def test_colour_video_refuses_pairs_that_differ_only_by_the_odd_pixel(tmp_path):
+    from stereomamba.inference.outputs import ColorVideoWriter
+
+    video = ColorVideoWriter(tmp_path / "v.mp4", 10.0, 64.0)
+    video.add(np.full((375, 1242), 10.0, np.float32))  # both KITTI sizes pad to 376x1242
+    with pytest.raises(ValueError, match="1241x376 but the video is 1242x375"):
+        video.add(np.full((376, 1241), 10.0, np.float32))
+    video.close()
 
 
 def test_a_frame_the_png_cannot_hold_writes_none_of_its_files(tmp_path):

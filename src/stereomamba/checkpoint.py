@@ -23,12 +23,12 @@ from .config import ConfigError, ModelConfig, from_dict, to_dict
 WEIGHTS_NAME = "weights.safetensors"
 CONFIG_NAME = "config.json"
 FORMAT_VERSION = 1
+# fields that change what the weights compute without changing any tensor's shape: the strict
+# load cannot catch an override of them, so load_model refuses one that changes them
+WEIGHT_BOUND_FIELDS = ("mean", "std", "right_view_skips_conv")
 # ModelConfig fields added after files of format 1 were written (the bundled weights among them):
 # such files may lack them and get the defaults, which the networks' weights do not depend on
 # (they configure the OpenCV baseline); every other field must be present
-# fields that change what the weights compute without changing any tensor's shape: the strict
-# load cannot catch an override of them, so load_model refuses it
-WEIGHT_BOUND_FIELDS = ("mean", "std", "right_view_skips_conv")
 FIELDS_ADDED_SINCE_FORMAT_1 = ("sgbm_fill", "sgbm_color")
 
 
@@ -189,11 +189,12 @@ def load_model(directory: str | Path, map_location: str | torch.device = "cpu",
     directory = Path(directory)
     cfg, _ = read_config(directory)
     if overrides:
-        bound = sorted(set(overrides) & set(WEIGHT_BOUND_FIELDS))
+        changed = apply_overrides(cfg, dict(overrides))
+        bound = [k for k in WEIGHT_BOUND_FIELDS if getattr(changed, k) != getattr(cfg, k)]
         if bound:
             raise CheckpointError(f"{directory}: {', '.join(bound)} belong to these weights (they were trained or "
-                                  "converted with them) and cannot be overridden when loading them")
-        cfg = apply_overrides(cfg, dict(overrides))
+                                  "converted with them) and cannot be changed when loading them")
+        cfg = changed
     model = build_from_config(cfg)
     state = read_weights(directory / WEIGHTS_NAME)
     load_state_dict_strict(model, state, source=str(directory / WEIGHTS_NAME))

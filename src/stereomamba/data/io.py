@@ -134,10 +134,9 @@ def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
         raise DataFormatError(f"{path}: empty file")
     _check_complete(raw, path)
     is_jpeg = raw.startswith(b"\xff\xd8")
-    if is_jpeg and flags == cv2.IMREAD_UNCHANGED:
-        # JPEGs are 8-bit grey or colour anyway; IMREAD_COLOR also applies the EXIF orientation
-        # (a camera's portrait shot), which IMREAD_UNCHANGED would silently ignore
-        flags = cv2.IMREAD_COLOR
+    # IMREAD_UNCHANGED also ignores a JPEG's EXIF orientation, deliberately: a calibration and the
+    # epipolar geometry describe the sensor's pixel grid, which a rotation for display would turn
+    # (epipolar lines vertical), and PNG / TIFF carry no such tag for the other view to match
     try:
         with _decoder_messages() if is_jpeg else nullcontext([]) as messages:
             img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), flags)
@@ -184,8 +183,22 @@ def _decoder_messages() -> Iterator[list[str]]:
         messages.extend(text.decode(errors="replace").splitlines())
 
 
+@contextmanager
+def _opencv_log_level(level: int) -> Iterator[None]:
+    """OpenCV's log at least this verbose during the block: libtiff's errors reach us only through
+    it, and OPENCV_LOG_LEVEL=SILENT (or ERROR) would hide them (or the warnings)."""
+    previous = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(max(previous, level))
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(previous)
+
+
 def _check_tiff_messages(messages: list[str], path: PathLike) -> None:
-    errors = [m.strip() for m in messages if "tiff_error" in m.lower() or "tiffreaddirectory" in m.lower()]
+    # libtiff's errors (a strip that does not decode, a directory that cannot be read) mean the
+    # image is incomplete; its warnings (unknown tags, extra samples) do not
+    errors = [m.strip() for m in messages if "tiff_error" in m.lower()]
     if errors:
         raise DataFormatError(f"{path}: corrupt TIFF: libtiff reported {errors[0]}")
     others = [m.strip() for m in messages if m.strip()]
@@ -223,6 +236,8 @@ def read_image(path: PathLike) -> np.ndarray:
         if img.ndim == 3:
             img = img[..., 2::-1] if img.shape[2] >= 3 else img  # BGR(A) -> RGB
         maxval = _netpbm_maxval(raw, path)
+        if maxval is not None and raw[:2] in (b"P2", b"P3") and maxval < 256:
+            maxval = None  # OpenCV already stretches an ASCII file's samples to 0..255
         if maxval is not None and maxval not in (255, 65535):
             # a 12-bit PGM (maxval 4095) is white at 4095, not at the 65535 of its uint16 samples
             return _to_rgb_float(img, path, scale=float(maxval))
@@ -365,13 +380,12 @@ def _read_tiff_array(path: PathLike, as_image: bool = False) -> np.ndarray:
     try:
         with tifffile.TiffFile(str(path)) as tif:
             page = tif.pages[0]
-            if tif.is_shaped:  # tifffile's own shape metadata: the array as it was written
-                arr = tif.series[0].asarray()
-            else:
-                arr = page.asarray()
-                if arr.ndim == 3 and page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and \
-                        arr.shape[0] == page.samplesperpixel:
-                    arr = np.moveaxis(arr, 0, -1)  # planar (one plane per channel) -> H×W×C
+            # the first series: the array as written (tifffile's shape metadata) or a page stack
+            arr = tif.series[0].asarray()
+            planar = page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and page.samplesperpixel > 1
+            if planar and arr.ndim == 3 and arr.shape[0] == page.samplesperpixel and \
+                    (as_image or not tif.is_shaped):
+                arr = np.moveaxis(arr, 0, -1)  # planar (one plane per channel) -> H×W×C
             if as_image:
                 arr = _tiff_colours(arr, page, path)
     except DataFormatError:
@@ -394,7 +408,10 @@ def _tiff_colours(arr: np.ndarray, page: object, path: PathLike) -> np.ndarray:
         colormap = getattr(page, "colormap", None)
         if colormap is None or not np.issubdtype(arr.dtype, np.integer) or arr.ndim != 2:
             raise DataFormatError(f"{path}: palette TIFF without a usable colour map")
-        return np.ascontiguousarray(np.asarray(colormap, dtype=np.uint16).T[arr])  # 16-bit RGB
+        colours = np.asarray(colormap, dtype=np.uint16)
+        if colours.max(initial=0) <= 255:  # some writers store 8-bit entries (libtiff checks alike)
+            colours = colours * np.uint16(257)
+        return np.ascontiguousarray(colours.T[arr])  # 16-bit RGB
     if photometric == tifffile.PHOTOMETRIC.MINISWHITE:
         if arr.dtype == bool:
             return ~arr
@@ -407,7 +424,7 @@ def _tiff_colours(arr: np.ndarray, page: object, path: PathLike) -> np.ndarray:
 def _decode_tiff_with_opencv(raw: bytes, path: PathLike, cause: Exception) -> np.ndarray:
     """A compression tifffile decodes only with the optional imagecodecs (LZW, as OpenCV and many
     cameras write): OpenCV's libtiff reads it, and what libtiff reports decides whether it is whole."""
-    with _decoder_messages() as messages:
+    with _opencv_log_level(cv2.utils.logging.LOG_LEVEL_WARNING), _decoder_messages() as messages:
         arr = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     _check_tiff_messages(messages, path)
     if arr is None:
@@ -480,8 +497,8 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
     explicit kind because their scale is not recorded in the file). ``factor`` divides the decoded
     values further (Middlebury 2005/06 half size: 2, third size: 3).
     """
-    if factor <= 0:
-        raise ValueError(f"read_disparity({path}): factor must be positive, got {factor}")
+    if not (np.isfinite(factor) and factor > 0):
+        raise ValueError(f"read_disparity({path}): factor must be a positive number, got {factor}")
     suffix = Path(path).suffix.lower()
     if kind == "auto":
         by_suffix = {".pfm": "pfm", ".npy": "npy", ".tif": "tiff", ".tiff": "tiff"}
@@ -551,7 +568,8 @@ def encode_disparity_png(disp: np.ndarray, scale: float, where: str = "disparity
     arr = np.asarray(disp, dtype=np.float64)
     if arr.ndim != 2 or arr.size == 0:
         raise ValueError(f"{where}: expected a non-empty H×W array, got shape {arr.shape}")
-    if not (isinstance(scale, numbers.Real) and np.isfinite(float(scale)) and scale > 0):
+    if isinstance(scale, (bool, np.bool_)) or not (isinstance(scale, numbers.Real) and np.isfinite(float(scale))
+                                                   and scale > 0):
         raise ValueError(f"{where}: scale must be a positive number, got {scale}")
     valid = np.isfinite(arr) & (arr > 0)
     coded = np.zeros(arr.shape, dtype=np.float64)
@@ -566,6 +584,8 @@ def write_disparity(path: PathLike, disp: np.ndarray, scale: float | None = None
     """Lossless write chosen by suffix: ``.pfm``, ``.npy``, or ``.png`` (needs ``scale``)."""
     suffix = Path(path).suffix.lower()
     arr = np.asarray(disp, dtype=np.float32)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
     if arr.ndim != 2 or arr.size == 0:
         # what read_disparity reads back: one channel
         raise ValueError(f"write_disparity({path}): expected a non-empty H×W disparity, got shape {arr.shape}")

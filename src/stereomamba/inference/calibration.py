@@ -29,9 +29,13 @@ def from_stereo_calibration(calib: Any) -> DepthCalibration:
                          "scared-prepare / stereomis-prepare write a rectified stereo_calib.json) or give --fx "
                          "and --baseline")
     width, height = get("width"), get("height")
+    # only KITTI's calibration (m) and calib.txt (mm) define their unit; an OpenCV / ini file's is
+    # whatever its baseline was measured in, so none is claimed for it
+    source = str(get("source") or "")
+    units = str(get("units") or "") if source.lower().endswith(".txt") else ""
     return DepthCalibration(float(fx), abs(float(baseline)), get("cx"), get("cy"), float(get("doffs", 0.0) or 0.0),
                             get("fy"), (int(width), int(height)) if width and height else None,
-                            str(get("source") or ""), str(get("units") or ""))
+                            source, units)
 
 
 def load_depth_calibration(path: str | Path) -> DepthCalibration:

@@ -51,7 +51,8 @@ class DepthCalibration:
         if bad:
             raise ValueError(f"calibration numbers must be finite, got {', '.join(bad)}")
         if not (self.fx > 0 and self.baseline > 0 and (self.fy is None or self.fy > 0)):
-            raise ValueError(f"calibration needs fx > 0 and baseline > 0, got fx={self.fx}, baseline={self.baseline}")
+            raise ValueError(f"calibration needs fx, fy > 0 and baseline > 0, got fx={self.fx}, fy={self.fy}, "
+                             f"baseline={self.baseline}")
 
     def farthest_depth(self) -> float:
         """Depth at a 1 px disparity (with doffs): the farthest a stereo match can place a point.
@@ -186,10 +187,7 @@ class ColorVideoWriter:
 
     def add(self, disp: np.ndarray) -> None:
         frame = colorize_disparity(disp, self.vmax, colormap=self.colormap)
-        # the mp4 encoder takes even sizes only and would crop an odd one silently: pad it with
-        # the colour of "no disparity" (black) instead, so every pixel of the frame is in the video
-        frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)))
-        h, w = frame.shape[:2]
+        h, w = frame.shape[:2]  # compared unpadded: 375x1242 and 376x1241 are two sizes
         if self._writer is not None and (w, h) != self._size:
             # OpenCV drops frames of another size without a word: the video would be short
             raise ValueError(f"{self.path}: this frame is {w}x{h} but the video is {self._size[0]}x{self._size[1]}; "
@@ -197,10 +195,13 @@ class ColorVideoWriter:
         if self._writer is None:
             self._size = (w, h)
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
+                                           (w + w % 2, h + h % 2))
             if not self._writer.isOpened():
                 raise RuntimeError(f"{self.path}: OpenCV cannot write an mp4 video here")
-        self._writer.write(frame)
+        # the mp4 encoder takes even sizes only and would crop an odd one silently: pad it with
+        # the colour of "no disparity" (black) instead, so every pixel of the frame is in the video
+        self._writer.write(np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0))))
 
     def close(self) -> None:
         if self._writer is not None:

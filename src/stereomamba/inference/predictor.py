@@ -51,10 +51,9 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
     ``max_disp`` rebuilds the model with another disparity range (the cost volume's depth); the
     weights do not depend on it. ``overrides`` are further :class:`ModelConfig` fields.
     """
-    from ..checkpoint import WEIGHTS_NAME, load_state_dict_strict, read_config, read_weights
-    from ..config import apply_overrides
+    from ..checkpoint import load_model
     from ..engine.state import resolve_model_dir
-    from ..registry import build_from_config, create_model, get_entry
+    from ..registry import create_model, get_entry
 
     if (model_name is None) == (weights is None):
         raise ValueError("give exactly one of --model NAME or --weights DIR")
@@ -67,10 +66,7 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
         directory = resolve_model_dir(weights)  # also a run's checkpoints/best or latest
         if not directory.is_dir():
             raise FileNotFoundError(f"--weights {directory}: not a directory (expected weights.safetensors + config.json)")
-        cfg, _ = read_config(directory)
-        cfg = apply_overrides(cfg, changes)
-        model = build_from_config(cfg)
-        load_state_dict_strict(model, read_weights(directory / WEIGHTS_NAME), source=str(directory / WEIGHTS_NAME))
+        model = load_model(directory, overrides=changes)  # strict, and the weights' own fields kept
     else:
         entry = get_entry(str(model_name))
         if entry.pretrained_dir is not None:
