@@ -41,3 +41,25 @@ def test_sceneflow_lists_command(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "train: 6 pairs (the paper has 35454)" in out and "test: 2 pairs" in out
     assert (tmp_path / "lists" / "sceneflow_cleanpass_test.txt").read_text().count("\n") == 2
+
+
+def test_synthetic_refuses_a_non_empty_folder_unless_forced_and_then_leaves_no_stale_pair(tmp_path, capsys):
+    out = tmp_path / "syn"
+    assert main(["data", "synthetic", str(out), "--count", "2", "--size", "32x48", "--max-disp", "12"]) == 0
+    capsys.readouterr()
+    assert main(["data", "synthetic", str(out), "--count", "1", "--size", "32x64", "--max-disp", "12"]) == 1
+    assert "is not empty" in capsys.readouterr().err
+    assert main(["data", "synthetic", str(out), "--count", "1", "--size", "32x64", "--max-disp", "12",
+                 "--force"]) == 0
+    assert sorted(p.name for p in (out / "left").iterdir()) == ["000000.png"]  # the old 000001 is gone
+    assert len(build_dataset("folder", out)) == 1
+    for bad, message in ((["--max-disp", "64"], "must be below the image width 48"), (["--seed", "-1"], "--seed")):
+        assert main(["data", "synthetic", str(tmp_path / "x"), "--size", "32x48", *bad]) == 1
+        assert message in capsys.readouterr().err
+
+
+def test_models_command_lists_constraints_and_fails_on_an_unknown_pattern(capsys):
+    assert main(["models", "sgbm"]) == 0
+    assert "width > 192" in capsys.readouterr().out
+    assert main(["models", "no-such-*"]) == 1
+    assert "no registered models match" in capsys.readouterr().err

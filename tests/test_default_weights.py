@@ -114,3 +114,13 @@ def test_demo_runs_the_classical_baseline_too(tmp_path, capsys):
     # SGBM needs images wider than its disparity range, the warm-up crop included
     assert main(["demo", "--model", "sgbm", "--out", str(tmp_path / "sgbm")]) == 0
     assert "Bad3" in capsys.readouterr().out and (tmp_path / "sgbm" / "demo_disp.pfm").is_file()
+
+
+def test_demo_fails_when_a_file_cannot_be_written(tmp_path, capsys):
+    out = tmp_path / "o"
+    (out / "demo_left.png").mkdir(parents=True)  # a folder in the way of one of its images
+    assert main(["demo", "--model", "sgbm", "--out", str(out)]) == 1
+    assert "demo_left.png: a folder of that name is in the way" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    assert main(["demo", "--out", str(tmp_path / "afile")]) == 1
+    assert "is a file" in capsys.readouterr().err

@@ -73,7 +73,7 @@ def test_unknown_missing_and_misshaped_keys_are_all_named(reference_io):
     state = _zeros_state(reference_io, "B")
     state["feature_fusion.extra_layer.weight"] = torch.zeros(3)
     state["CrossAttn.extra.bias"] = torch.zeros(3)
-    with pytest.raises(CheckpointError, match="2 official key.*extra_layer.weight.*CrossAttn.extra.bias"):
+    with pytest.raises(CheckpointError, match=r"2 of \d+ official key.*extra_layer.weight.*CrossAttn.extra.bias"):
         stereomamba.from_official_state_dict(state, "release")
 
     state = _zeros_state(reference_io, "B")
@@ -140,7 +140,7 @@ def test_cli_convert_errors_are_one_line(tmp_path, capsys, reference_io):
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a checkpoint")
     assert main(["convert", "--from-official", str(bad), "--layout", "paper", "-o", str(tmp_path / "x")]) == 1
-    assert "cannot be read" in capsys.readouterr().err
+    assert "not a torch checkpoint" in capsys.readouterr().err
     ckpt = tmp_path / "a.pth"
     torch.save(_zeros_state(reference_io, "A"), ckpt)
     assert main(["convert", "--from-official", str(ckpt), "--layout", "paper", "-o", str(tmp_path / "x"),
@@ -185,7 +185,7 @@ def test_cli_convert_reads_research_checkpoints_and_refuses_unknown_classes(tmp_
     torch.save({"model": state, "meter": Meter()}, ckpt2)
     assert main(["convert", "--from-official", str(ckpt2), "--layout", "paper", "-o", str(tmp_path / "b")]) == 1
     err = capsys.readouterr().err
-    assert "Unsupported global" in err and "Meter" in err and "--trust-checkpoint" in err and "\x1b[" not in err
+    assert "holds a" in err and "Meter object" in err and "--trust-checkpoint" in err and "\x1b[" not in err
     with pytest.warns(UserWarning, match="weights_only=False"):
         assert main(["convert", "--from-official", str(ckpt2), "--layout", "paper", "-o", str(tmp_path / "b"),
                      "--trust-checkpoint"]) == 0
@@ -211,3 +211,53 @@ def test_not_a_state_dict_says_what_it_found():
         unwrap_checkpoint([torch.ones(1)])
     # DataParallel around torch.compile (and the reverse) both come off
     assert list(strip_prefixes({"module._orig_mod.x": 1, "_orig_mod.module.y": 2})) == ["x", "y"]
+
+
+class _RunsACommand:
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("echo this must never run",))
+
+
+def test_cli_convert_refusals_name_the_danger_and_never_suggest_trust_for_it(tmp_path, capsys, reference_io):
+    import zipfile
+
+    import numpy as np
+
+    state = _zeros_state(reference_io, "A")
+    evil = tmp_path / "evil.pth"
+    torch.save({"model": state, "x": _RunsACommand()}, evil)
+    garbage = tmp_path / "garbage.pth"
+    garbage.write_bytes(b"\xf0 not a pickle")
+    int_keys = tmp_path / "intkeys.pth"
+    torch.save({0: torch.zeros(2)}, int_keys)
+    for path, message in ((evil, "would call posix.system|would call nt.system"), (garbage, "not a torch checkpoint"),
+                          (int_keys, "intkeys.pth: not a state dict: the key 0")):
+        assert main(["convert", "--from-official", str(path), "--layout", "paper", "-o", str(tmp_path / "o")]) == 1
+        err = capsys.readouterr().err
+        assert __import__("re").search(message, err), err
+        assert "--trust-checkpoint reads it" not in err
+    # numpy 1.x pickles name numpy.core.multiarray (numpy 2: numpy._core): both are harmless
+    np2 = tmp_path / "np2.pth"
+    torch.save({"model": state, "best": np.float64(0.5), "curve": np.arange(3.0)}, np2)
+    np1 = tmp_path / "np1.pth"
+    with zipfile.ZipFile(np2) as src, zipfile.ZipFile(np1, "w") as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename.endswith("data.pkl"):
+                data = data.replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+            dst.writestr(info, data)
+    assert main(["convert", "--from-official", str(np1), "--layout", "paper", "-o", str(tmp_path / "n1")]) == 0
+    # a wrapper's prefix on every key (Lightning's "model."): counted, ten shown, and pointed out
+    lightning = tmp_path / "lightning.pth"
+    torch.save({"model." + k: v for k, v in state.items()}, lightning)
+    assert main(["convert", "--from-official", str(lightning), "--layout", "paper", "-o", str(tmp_path / "l")]) == 1
+    err = capsys.readouterr().err
+    assert "every key starts with 'model.'" in err and len(err) < 3000
+    # the same for a layout checked key by key (gwcnet), counted with ten shown
+    from stereomamba.models.convert import strict_map
+
+    with pytest.raises(CheckpointError, match=r"12 of 12 official key\(s\).*and 2 more.*starts with 'net.'"):
+        strict_map({f"net.a{i}.weight": torch.zeros(1) for i in range(12)},
+                   lambda k: k if k.startswith("a") else None)

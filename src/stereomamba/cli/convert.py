@@ -32,31 +32,67 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _safe_globals() -> list:  # type: ignore[type-arg]
-    """Harmless classes research checkpoints carry beside the tensors (training args, numpy scalars)."""
+    """Harmless classes research checkpoints carry beside the tensors (training args, numpy
+    scalars and arrays), under numpy 2's module names and, where torch takes ``(object, name)``
+    pairs, under numpy 1's too (``numpy.core.multiarray``: checkpoints pickled before 2024)."""
     import argparse as _argparse
 
     import numpy as np
+    from numpy._core.multiarray import _reconstruct, scalar
 
-    allowed: list = [_argparse.Namespace, np.dtype, np.ndarray]  # type: ignore[type-arg]
+    allowed: list = [_argparse.Namespace, np.dtype, np.ndarray, scalar, _reconstruct]  # type: ignore[type-arg]
     allowed += [type(np.dtype(t)) for t in ("float64", "float32", "int64", "int32", "bool")]
-    try:  # numpy >= 1.25 / 2.x moved the pickled scalar constructor
-        from numpy._core.multiarray import scalar as np_scalar
-    except ImportError:  # pragma: no cover - older numpy
-        from numpy.core.multiarray import scalar as np_scalar  # type: ignore[no-redef]
-    allowed.append(np_scalar)
-    try:
-        from numpy._core.multiarray import _reconstruct
-    except ImportError:  # pragma: no cover - older numpy
-        from numpy.core.multiarray import _reconstruct  # type: ignore[no-redef]
-    allowed.append(_reconstruct)
+    if _safe_globals_take_names():
+        allowed += [(scalar, "numpy.core.multiarray.scalar"), (_reconstruct, "numpy.core.multiarray._reconstruct")]
     return allowed
+
+
+def _safe_globals_take_names() -> bool:
+    """Whether this torch's safe_globals take ``(object, "module.name")`` pairs (2.6 and later)."""
+    import inspect
+
+    import torch
+
+    return "tuple" in str(inspect.signature(torch.serialization.add_safe_globals)).lower()
+
+
+# what a pickle can call that no checkpoint needs: a file that does is not to be trusted
+_DANGEROUS_MODULES = ("os", "posix", "nt", "subprocess", "builtins", "sys", "shutil", "socket", "pty", "runpy",
+                      "importlib", "ctypes", "pickle", "marshal", "webbrowser", "code", "commands")
+
+
+def _refusal(path: Path, error: Exception) -> ValueError:
+    """Why the safe unpickler refused ``path``, and whether --trust-checkpoint could help."""
+    import zipfile
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))
+    raw = path.read_bytes()[:2]
+    if not zipfile.is_zipfile(path) and raw[:1] != b"\x80":
+        return ValueError(f"{path}: not a torch checkpoint (neither torch.save's zip archive nor a pickle; a "
+                          "safetensors file needs the .safetensors suffix)")
+    match = re.search(r"(?i)unsupported global:?\s*(?:GLOBAL\s+)?([\w.]+)", text)
+    if match is None:
+        detail = text.splitlines()[0] if text else type(error).__name__
+        return ValueError(f"{path}: cannot be read as a torch checkpoint ({type(error).__name__}: {detail})")
+    name = match.group(1)
+    if name.split(".")[0] in _DANGEROUS_MODULES:
+        return ValueError(f"{path}: refused: unpickling it would call {name}, which no checkpoint needs; the file may "
+                          "run code on your machine. Do not use --trust-checkpoint on it; ask its source for a "
+                          "plain state dict or safetensors")
+    return ValueError(f"{path}: holds a {name} object, which the safe unpickler (weights_only=True) does not "
+                      "create. If the file comes from a source you trust, --trust-checkpoint reads it with "
+                      "weights_only=False")
 
 
 def read_official(path: Path, trust: bool = False) -> dict:
     """The contents of an official checkpoint file: a torch pickle read with ``weights_only``
     (plus a few harmless classes) unless ``trust``, or a safetensors file."""
+    import warnings
+
     import torch
 
+    if path.is_dir():
+        raise IsADirectoryError(f"--from-official {path}: is a folder; give the checkpoint file")
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     if path.suffix == ".safetensors":
@@ -68,8 +104,6 @@ def read_official(path: Path, trust: bool = False) -> dict:
         except (SafetensorError, OSError, ValueError) as e:
             raise ValueError(f"{path}: not a readable safetensors file ({e})") from None
     if trust:
-        import warnings
-
         warnings.warn(f"{path}: unpickled with weights_only=False (--trust-checkpoint): this runs any code the "
                       "file holds; do it only for files from a source you trust", stacklevel=2)
         try:
@@ -77,17 +111,12 @@ def read_official(path: Path, trust: bool = False) -> dict:
         except Exception as e:  # pickle errors come in many types
             raise ValueError(f"{path}: cannot be read as a torch checkpoint ({type(e).__name__}: {e})") from None
     try:
-        with torch.serialization.safe_globals(_safe_globals()):
+        with torch.serialization.safe_globals(_safe_globals()), warnings.catch_warnings():
+            # torch's own note on old pickle protocols ("please file an issue") is not the user's to act on
+            warnings.filterwarnings("ignore", message=".*pickle protocol.*")
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle errors come in many types; all mean "cannot read this file"
-        # torch's message explains at length (with terminal colour codes); the line naming the
-        # class that blocked the safe unpickler is what the user needs
-        text = re.sub(r"\x1b\[[0-9;]*m", "", str(e))
-        blocked = next((line.strip() for line in text.splitlines() if "Unsupported global" in line), None)
-        detail = blocked or (text.splitlines()[0] if text else "")
-        raise ValueError(f"{path}: cannot be read as a torch checkpoint with weights_only=True "
-                         f"({type(e).__name__}: {detail}). If the file comes from a source you trust, "
-                         "--trust-checkpoint reads it with weights_only=False") from None
+        raise _refusal(path, e) from None
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -102,12 +131,15 @@ def parse_overrides(items: list[str]) -> dict:
 
 def convert(checkpoint: Path, layout: str, overrides: dict, trust: bool = False):  # type: ignore[no-untyped-def]
     """(our model with the weights loaded, registry name, dropped official keys)."""
-    from stereomamba.checkpoint import load_state_dict_strict
+    from stereomamba.checkpoint import CheckpointError, load_state_dict_strict
     from stereomamba.models.convert import _converter, strip_prefixes, unwrap_checkpoint
     from stereomamba.registry import create_model
 
-    state = strip_prefixes(unwrap_checkpoint(read_official(checkpoint, trust)))
-    name, ours, dropped, *implied = _converter(layout)(state)
+    try:
+        state = strip_prefixes(unwrap_checkpoint(read_official(checkpoint, trust)))
+        name, ours, dropped, *implied = _converter(layout)(state)
+    except CheckpointError as e:  # say which file
+        raise CheckpointError(f"{checkpoint}: {e}") from None
     model = create_model(name, **{**(implied[0] if implied else {}), **overrides})
     load_state_dict_strict(model, ours, source=f"{checkpoint} converted as '{layout}'")
     return model, name, dropped
@@ -118,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
 
     checkpoint = Path(args.checkpoint)
     out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():  # found now, not after the conversion
+        raise ValueError(f"-o {out_dir} is a file; it must be a folder (for weights.safetensors + config.json)")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not args.force:
         raise FileExistsError(f"-o {out_dir} is not empty: its files would be mixed with the converted model's "
                               "(choose an empty directory, or --force)")

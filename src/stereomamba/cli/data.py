@@ -65,6 +65,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--min-disp", type=float, default=1.0, help="smallest disparity in px")
     p.add_argument("--distribution", default="mixed", help="mixed, uniform, inverse-depth or near")
     p.add_argument("--clean", action="store_true", help="no photometric trouble (views agree exactly)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty OUT (its pairs are replaced)")
 
     p = action("inspect", "load a dataset by layout name and summarise it",
                "stereomamba data inspect --dataset auto --root my_pairs/ --samples 3")
@@ -139,6 +140,14 @@ def _sceneflow(args: argparse.Namespace) -> int:
     return 0
 
 
+def _remove_earlier_pairs(out: Path) -> None:
+    """--force: the files an earlier ``data synthetic`` wrote, so no stale pair outlives the new run."""
+    for sub, suffix in (("left", ".png"), ("right", ".png"), ("disparity", ".pfm"), ("occlusion", ".png")):
+        for path in (out / sub).glob(f"[0-9][0-9][0-9][0-9][0-9][0-9]{suffix}"):
+            path.unlink()
+    (out / "synthetic.json").unlink(missing_ok=True)
+
+
 def _synthetic(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -149,9 +158,22 @@ def _synthetic(args: argparse.Namespace) -> int:
         raise ValueError(f"--count must be >= 1, got {args.count}")
     if args.distribution not in DISTRIBUTIONS:
         raise ValueError(f"--distribution must be one of {', '.join(DISTRIBUTIONS)}, got {args.distribution!r}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     import numpy as np
 
     h, w = parse_size(args.size)
+    if args.max_disp >= w:
+        # every right pixel would see past the left image's edge: nothing but occlusion
+        raise ValueError(f"--max-disp {args.max_disp:g} must be below the image width {w}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} is a file; OUT must be a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not args.force:
+            raise FileExistsError(f"{out} is not empty: its files would be mixed with the new pairs (choose an "
+                                  "empty folder, or --force to replace the pairs of an earlier run)")
+        _remove_earlier_pairs(out)
     for i in tqdm(range(args.count), desc="synthetic pairs", unit="pair"):
         pair = make_pair(h, w, np.random.default_rng([args.seed, i]), args.max_disp, args.min_disp,
                          args.distribution, photometric=not args.clean)

@@ -39,12 +39,17 @@ def run(args: argparse.Namespace) -> int:
         OutputOptions,
         colorize_disparity,
         write_frame_outputs,
+        write_png,
     )
     from stereomamba.inference.predictor import Predictor, load_model_for_inference
     from stereomamba.metrics.disparity import disparity_metrics
 
     height, width = parse_size(args.size)
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():  # found now, not after the prediction
+        raise ValueError(f"--out {out} is a file; it must be a folder for the demo's outputs")
     t_start = time.perf_counter()
     model = load_model_for_inference(args.model)
     max_disp = float(model.config.max_disp)
@@ -70,13 +75,13 @@ def run(args: argparse.Namespace) -> int:
     images = {"left": pair.left, "right": pair.right}
     for name, img in images.items():
         path = out / f"demo_{name}.png"
-        cv2.imwrite(str(path), cv2.cvtColor((np.clip(img, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
+        write_png(path, cv2.cvtColor((np.clip(img, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
         written[name] = path
     written["gt_color"] = out / "demo_gt_color.png"
-    cv2.imwrite(str(written["gt_color"]), colorize_disparity(pair.disparity, vmax=max_disp))
+    write_png(written["gt_color"], colorize_disparity(pair.disparity, vmax=max_disp))
     written["error"] = out / "demo_error.png"
     valid = pair.disparity > 0
-    cv2.imwrite(str(written["error"]), _error_map(disp, pair.disparity, valid))
+    write_png(written["error"], _error_map(disp, pair.disparity, valid))
     summary = {
         "model": args.model, "architecture": model.config.architecture, "size": [height, width], "seed": args.seed,
         "device": str(predictor.device), "predict_seconds": round(t_pred, 3), "predict_timing": "median of 3 after 1 warm-up",

@@ -102,8 +102,10 @@ def png_scale_for(max_value: float, largest: float = 256.0) -> float:
     return scale
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
+def write_png(path: Path, image: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: a folder of that name is in the way of the PNG")
     if not cv2.imwrite(str(path), image):
         raise RuntimeError(f"{path}: OpenCV could not write this PNG")
 
@@ -149,15 +151,15 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
     _write_float(lossless, disp, write_pfm)
     written["disparity"] = lossless
     written["disparity_png"] = out / f"{name}_disp16.png"
-    _write_png(written["disparity_png"], disparity_png)
+    write_png(written["disparity_png"], disparity_png)
     written["color"] = out / f"{name}_color.png"
-    _write_png(written["color"], colorize_disparity(disp, opts.vmax, colormap=opts.colormap))
+    write_png(written["color"], colorize_disparity(disp, opts.vmax, colormap=opts.colormap))
     if opts.calib is not None:
         depth = disparity_to_depth(disp, opts.calib.fx, opts.calib.baseline, opts.calib.doffs)
         written["depth"] = out / f"{name}_depth.{'npy' if opts.save_numpy else 'pfm'}"
         _write_float(written["depth"], depth.astype(np.float32), write_pfm)
         written["depth_png"] = out / f"{name}_depth16.png"
-        _write_png(written["depth_png"], depth_png(depth, opts.depth_scale))
+        write_png(written["depth_png"], depth_png(depth, opts.depth_scale))
     if opts.ply:
         c = opts.calib
         assert c is not None  # checked above

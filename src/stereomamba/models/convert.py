@@ -31,6 +31,8 @@ def strip_prefixes(state: Mapping[str, torch.Tensor],
     """Remove DataParallel (``module.``) and torch.compile (``_orig_mod.``) prefixes, in any nesting."""
     out = {}
     for k, v in state.items():
+        if not isinstance(k, str):
+            raise CheckpointError(f"not a state dict: the key {k!r} ({type(k).__name__}) is not a tensor name")
         stripped = True
         while stripped:
             stripped = False
@@ -85,8 +87,22 @@ def strict_map(
             raise CheckpointError(f"official keys map twice onto {new!r} (second: {key!r})")
         ours[new] = value
     if unknown:
-        raise CheckpointError(f"{len(unknown)} official key(s) not recognised by this layout: " + ", ".join(unknown))
+        shown = ", ".join(unknown[:10]) + (f" ... and {len(unknown) - 10} more" if len(unknown) > 10 else "")
+        raise CheckpointError(f"{len(unknown)} of {len(official)} official key(s) not recognised by this layout: "
+                              f"{shown}{wrapper_prefix_hint(unknown, rename)}")
     return ours, dropped_keys
+
+
+def wrapper_prefix_hint(keys: list[str], rename: Callable[[str], str | None] | None = None) -> str:
+    """A hint when every key carries one extra leading component (Lightning's ``model.``, a
+    wrapper's ``net.``) under which they would be recognised; "" otherwise."""
+    first = {k.split(".", 1)[0] for k in keys}
+    if len(keys) < 2 or len(first) != 1 or not all("." in k for k in keys):
+        return ""
+    prefix = next(iter(first)) + "."
+    if rename is not None and not any(rename(k[len(prefix):]) is not None for k in keys):
+        return ""
+    return f"; every key starts with {prefix!r}: a wrapper's prefix? strip it from the keys and convert again"
 
 
 def _converter(layout: str):  # type: ignore[no-untyped-def]

@@ -21,7 +21,7 @@ import torch.nn as nn
 from ..checkpoint import CheckpointError
 from ..config import ModelConfig
 from ..registry import ModelEntry, register_model
-from .convert import strict_map
+from .convert import strict_map, wrapper_prefix_hint
 from .cross_attention import CrossAttentionBranch
 from .fusion import build_fusion
 from .inputs import check_stereo_pair, pad_to_multiple
@@ -282,7 +282,8 @@ def _renamer(rules: list[tuple[str, str]]) -> Callable[[str], str | None]:
 def _require(state: Mapping[str, torch.Tensor], keys: tuple[str, ...], layout: str) -> None:
     missing = [k for k in keys if k not in state]
     if missing:
-        raise CheckpointError(f"not a '{layout}' StereoMamba state dict: missing {', '.join(missing)}")
+        raise CheckpointError(f"not a '{layout}' StereoMamba state dict: missing {', '.join(missing)}"
+                              f"{wrapper_prefix_hint(list(state))}")
 
 
 def convert_paper(state: Mapping[str, torch.Tensor]) -> tuple[str, dict[str, torch.Tensor], list[str], dict]:
@@ -306,6 +307,6 @@ def convert_release(state: Mapping[str, torch.Tensor]) -> tuple[str, dict[str, t
     else:
         raise CheckpointError("not a 'release' StereoMamba state dict: found neither "
                               "feature_fusion.upsample_384 (2026 layout) nor feature_fusion.upsample_level2 "
-                              "(earlier 2026 layout)")
+                              f"(earlier 2026 layout){wrapper_prefix_hint(list(state))}")
     ours, dropped = strict_map(state, _renamer(rules), dropped=lambda k: bool(_RELEASE_DEAD.fullmatch(k)))
     return "stereomamba-release", ours, dropped, overrides
