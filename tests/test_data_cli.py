@@ -63,3 +63,22 @@ def test_models_command_lists_constraints_and_fails_on_an_unknown_pattern(capsys
     assert "width > 192" in capsys.readouterr().out
     assert main(["models", "no-such-*"]) == 1
     assert "no registered models match" in capsys.readouterr().err
+
+
+def test_synthetic_force_validates_first_and_removes_only_its_own_recorded_pairs(tmp_path, capsys):
+    out = tmp_path / "syn"
+    assert main(["data", "synthetic", str(out), "--count", "2", "--size", "32x48", "--max-disp", "12"]) == 0
+    # bad arguments with --force: refused before anything is deleted
+    assert main(["data", "synthetic", str(out), "--count", "1", "--size", "32x48", "--max-disp", "8",
+                 "--min-disp", "9", "--force"]) == 1
+    assert "need 0 < --min-disp < --max-disp" in capsys.readouterr().err
+    assert len(list((out / "left").iterdir())) == 2
+    # a folder of the user's own (no synthetic.json): --force writes over, deletes nothing else
+    mine = tmp_path / "mine"
+    (mine / "left").mkdir(parents=True)
+    for i in range(3):
+        (mine / "left" / f"{i:06d}.png").write_bytes(b"user's file")
+    assert main(["data", "synthetic", str(mine), "--count", "1", "--size", "32x48", "--max-disp", "12",
+                 "--force"]) == 0
+    assert sorted(p.name for p in (mine / "left").iterdir()) == ["000000.png", "000001.png", "000002.png"]
+    assert (mine / "left" / "000001.png").read_bytes() == b"user's file"

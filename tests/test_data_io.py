@@ -376,3 +376,26 @@ def test_jpeg_exif_orientation_is_not_applied(tmp_path):
 def test_a_folder_given_as_a_file_is_named_as_a_folder(tmp_path):
     with pytest.raises(IsADirectoryError, match="is a folder"):
         io.read_image(tmp_path)
+
+
+def test_tiff_header_claiming_a_huge_size_and_page_stacks_where_one_image_is_expected(tmp_path):
+    import struct
+
+    import tifffile
+
+    path = tmp_path / "big.tif"
+    cv2.imwrite(str(path), np.zeros((8, 8, 3), np.uint8))  # LZW: decoded by OpenCV here
+    with tifffile.TiffFile(path) as tif:
+        tags = {t.name: (t.valueoffset, int(t.dtype)) for t in tif.pages[0].tags.values()}
+    raw = bytearray(path.read_bytes())
+    for name in ("ImageWidth", "ImageLength"):
+        offset, dtype = tags[name]
+        struct.pack_into("<H" if dtype == 3 else "<I", raw, offset, 60000)
+    path.write_bytes(bytes(raw))
+    with pytest.raises(io.DataFormatError, match="big.tif"):
+        io.read_image(path)
+    stack = np.zeros((2, 6, 8), np.float32)
+    tifffile.imwrite(tmp_path / "stack.tif", stack, photometric="minisblack", metadata=None)
+    for read in (io.read_image, io.read_disparity):
+        with pytest.raises(io.DataFormatError, match="a multi-page TIFF \\(2 pages\\)"):
+            read(tmp_path / "stack.tif")

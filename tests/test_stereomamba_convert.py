@@ -261,3 +261,43 @@ def test_cli_convert_refusals_name_the_danger_and_never_suggest_trust_for_it(tmp
     with pytest.raises(CheckpointError, match=r"12 of 12 official key\(s\).*and 2 more.*starts with 'net.'"):
         strict_map({f"net.a{i}.weight": torch.zeros(1) for i in range(12)},
                    lambda k: k if k.startswith("a") else None)
+
+
+class _Exec:
+    def __reduce__(self):
+        import builtins
+
+        return (builtins.exec, ("raise SystemExit('this must never run')",))
+
+
+class _PathThenSystem:
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("echo this must never run",))
+
+
+def test_every_import_of_a_refused_file_is_judged_not_only_the_first(tmp_path, capsys):
+    import pathlib
+
+    cases = {
+        "exec.pth": ({"a": torch.zeros(1), "x": _Exec()}, {}),  # torch names it without "builtins."
+        "later.pth": ({"a": torch.zeros(1), "p": pathlib.PurePosixPath("/x"), "z": _PathThenSystem()}, {}),
+        "legacy.pth": ({"a": torch.zeros(1), "z": _PathThenSystem()}, {"_use_new_zipfile_serialization": False}),
+    }
+    for name, (obj, kwargs) in cases.items():
+        torch.save(obj, tmp_path / name, **kwargs)
+        assert main(["convert", "--from-official", str(tmp_path / name), "--layout", "paper", "-o",
+                     str(tmp_path / "o")]) == 1
+        err = capsys.readouterr().err
+        assert "refused: unpickling it would call" in err and "--trust-checkpoint reads it" not in err, err
+    # a harmless unknown class still gets the opt-in, and a cut download is named as one
+    torch.save({"a": torch.zeros(1), "p": pathlib.PurePosixPath("/x")}, tmp_path / "path.pth")
+    assert main(["convert", "--from-official", str(tmp_path / "path.pth"), "--layout", "paper", "-o",
+                 str(tmp_path / "o")]) == 1
+    assert "--trust-checkpoint reads it" in capsys.readouterr().err
+    data = (tmp_path / "path.pth").read_bytes()
+    (tmp_path / "cut.pth").write_bytes(data[: len(data) // 2])
+    assert main(["convert", "--from-official", str(tmp_path / "cut.pth"), "--layout", "paper", "-o",
+                 str(tmp_path / "o")]) == 1
+    assert "truncated or damaged zip" in capsys.readouterr().err

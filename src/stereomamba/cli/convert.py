@@ -38,7 +38,11 @@ def _safe_globals() -> list:  # type: ignore[type-arg]
     import argparse as _argparse
 
     import numpy as np
-    from numpy._core.multiarray import _reconstruct, scalar
+
+    try:  # numpy >= 1.26 (and 2.x) names the module numpy._core
+        from numpy._core.multiarray import _reconstruct, scalar
+    except ImportError:  # numpy 1.23-1.25
+        from numpy.core.multiarray import _reconstruct, scalar  # type: ignore[no-redef]
 
     allowed: list = [_argparse.Namespace, np.dtype, np.ndarray, scalar, _reconstruct]  # type: ignore[type-arg]
     allowed += [type(np.dtype(t)) for t in ("float64", "float32", "int64", "int32", "bool")]
@@ -57,8 +61,54 @@ def _safe_globals_take_names() -> bool:
 
 
 # what a pickle can call that no checkpoint needs: a file that does is not to be trusted
-_DANGEROUS_MODULES = ("os", "posix", "nt", "subprocess", "builtins", "sys", "shutil", "socket", "pty", "runpy",
-                      "importlib", "ctypes", "pickle", "marshal", "webbrowser", "code", "commands")
+_DANGEROUS_MODULES = ("os", "posix", "nt", "subprocess", "sys", "shutil", "socket", "pty", "runpy", "importlib",
+                      "ctypes", "pickle", "marshal", "webbrowser", "code", "commands", "timeit", "multiprocessing",
+                      "asyncio", "pydoc", "platform", "io", "urllib", "http")  # io.open truncates files
+_DANGEROUS_CALLABLES = {"eval", "exec", "compile", "getattr", "setattr", "delattr", "__import__", "open", "globals",
+                        "locals", "vars", "input", "breakpoint", "execfile", "apply", "operator.methodcaller",
+                        "operator.attrgetter", "functools.partial", "functools.reduce"}
+
+
+def _is_dangerous(name: str) -> bool:
+    module, _, attr = name.rpartition(".")
+    if module in ("", "builtins", "__builtin__"):  # torch's message drops the "builtins." prefix
+        return attr in _DANGEROUS_CALLABLES
+    return name in _DANGEROUS_CALLABLES or module.split(".")[0] in _DANGEROUS_MODULES
+
+
+_STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
+
+
+def pickled_globals(path: Path) -> list[str]:
+    """Every ``module.name`` a torch checkpoint's pickles would import, read without running them
+    (a zip archive's ``*.pkl`` entries, or the legacy format's leading pickles)."""
+    import io
+    import pickletools
+    import zipfile
+
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            streams = [archive.read(n) for n in archive.namelist() if n.endswith(".pkl")]
+    else:
+        streams = [path.read_bytes()]
+    names: list[str] = []
+    for data in streams:
+        stream = io.BytesIO(data)
+        for _ in range(8):  # the legacy format is a few pickles in a row, then raw storage bytes
+            strings: list[str] = []
+            try:
+                for op, arg, _pos in pickletools.genops(stream):
+                    if op.name == "GLOBAL":
+                        names.append(str(arg).replace(" ", "."))
+                    elif op.name in _STRING_OPS:
+                        strings.append(arg if isinstance(arg, str) else arg.decode("latin-1"))
+                    elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+                        names.append(f"{strings[-2]}.{strings[-1]}")
+            except Exception:  # raw bytes or a damaged stream: what was read so far
+                break
+            if stream.tell() >= len(data):
+                break
+    return names
 
 
 def _refusal(path: Path, error: Exception) -> ValueError:
@@ -66,19 +116,24 @@ def _refusal(path: Path, error: Exception) -> ValueError:
     import zipfile
 
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))
-    raw = path.read_bytes()[:2]
-    if not zipfile.is_zipfile(path) and raw[:1] != b"\x80":
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head.startswith(b"PK") and not zipfile.is_zipfile(path):
+        return ValueError(f"{path}: a truncated or damaged zip archive (an incomplete download?)")
+    if not zipfile.is_zipfile(path) and head[:1] != b"\x80":
         return ValueError(f"{path}: not a torch checkpoint (neither torch.save's zip archive nor a pickle; a "
                           "safetensors file needs the .safetensors suffix)")
+    # every import the file would make, not only the first one the safe unpickler stopped at
+    dangerous = [n for n in pickled_globals(path) if _is_dangerous(n)]
+    if dangerous:
+        return ValueError(f"{path}: refused: unpickling it would call {dangerous[0]}, which no checkpoint needs; the "
+                          "file may run code on your machine. Do not use --trust-checkpoint on it; ask its source "
+                          "for a plain state dict or safetensors")
     match = re.search(r"(?i)unsupported global:?\s*(?:GLOBAL\s+)?([\w.]+)", text)
     if match is None:
         detail = text.splitlines()[0] if text else type(error).__name__
         return ValueError(f"{path}: cannot be read as a torch checkpoint ({type(error).__name__}: {detail})")
     name = match.group(1)
-    if name.split(".")[0] in _DANGEROUS_MODULES:
-        return ValueError(f"{path}: refused: unpickling it would call {name}, which no checkpoint needs; the file may "
-                          "run code on your machine. Do not use --trust-checkpoint on it; ask its source for a "
-                          "plain state dict or safetensors")
     return ValueError(f"{path}: holds a {name} object, which the safe unpickler (weights_only=True) does not "
                       "create. If the file comes from a source you trust, --trust-checkpoint reads it with "
                       "weights_only=False")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 from pathlib import Path
 
@@ -141,11 +142,20 @@ def _sceneflow(args: argparse.Namespace) -> int:
 
 
 def _remove_earlier_pairs(out: Path) -> None:
-    """--force: the files an earlier ``data synthetic`` wrote, so no stale pair outlives the new run."""
+    """--force: the pairs an earlier ``data synthetic`` run recorded in ``synthetic.json``, so no
+    stale pair outlives the new run; nothing else (a folder without that record keeps its files,
+    and a symlinked sub-folder is not followed)."""
+    record = out / "synthetic.json"
+    try:
+        count = int(json.loads(record.read_text())["count"]) if record.is_file() else 0
+    except (ValueError, KeyError, TypeError, OSError):
+        count = 0
     for sub, suffix in (("left", ".png"), ("right", ".png"), ("disparity", ".pfm"), ("occlusion", ".png")):
-        for path in (out / sub).glob(f"[0-9][0-9][0-9][0-9][0-9][0-9]{suffix}"):
-            path.unlink()
-    (out / "synthetic.json").unlink(missing_ok=True)
+        if (out / sub).is_symlink():
+            continue
+        for i in range(count):
+            (out / sub / f"{i:06d}{suffix}").unlink(missing_ok=True)
+    record.unlink(missing_ok=True)
 
 
 def _synthetic(args: argparse.Namespace) -> int:
@@ -163,6 +173,8 @@ def _synthetic(args: argparse.Namespace) -> int:
     import numpy as np
 
     h, w = parse_size(args.size)
+    if not (math.isfinite(args.min_disp) and math.isfinite(args.max_disp) and 0 < args.min_disp < args.max_disp):
+        raise ValueError(f"need 0 < --min-disp < --max-disp, got {args.min_disp:g} and {args.max_disp:g}")
     if args.max_disp >= w:
         # every right pixel would see past the left image's edge: nothing but occlusion
         raise ValueError(f"--max-disp {args.max_disp:g} must be below the image width {w}")

@@ -241,8 +241,9 @@ def run(args: argparse.Namespace) -> int:
         _write_summary(args, predictor, opts, out, width, times, failure, known, expected)
     if expected is not None and len(times) < expected:
         # a truncated or damaged video decodes fewer frames than its header announces
-        warnings.warn(f"the input announced {known} frames but only {len(times)} could be read: the outputs "
-                      "stop there (a truncated or damaged file?)", stacklevel=2)
+        warnings.warn(f"the input's header announced {known} frames but only {len(times)} could be read: the "
+                      "outputs stop there (a truncated or damaged file? some containers only estimate the count)",
+                      stacklevel=2)
     fps = len(times) / sum(times) if times else 0.0
     print(f"{len(times)} pair(s) -> {out}; network time {fps:.2f} FPS on {predictor.device_name} "
           f"({predictor.dtype_name}, I/O not included)")

@@ -229,7 +229,7 @@ def read_image(path: PathLike) -> np.ndarray:
     scaled by their type's maximum; float images must already lie in [0, 1].
     """
     if Path(path).suffix.lower() in (".tif", ".tiff"):
-        img = _read_tiff_array(path, as_image=True)
+        img = _read_tiff_array(path, as_image=True, single_image=True)
     else:
         raw = _read_bytes(path)
         img = _decode(path, cv2.IMREAD_UNCHANGED, raw)
@@ -371,9 +371,10 @@ def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> 
 # TIFF / NPY
 
 
-def _read_tiff_array(path: PathLike, as_image: bool = False) -> np.ndarray:
-    """The first image of a TIFF as H×W or H×W×C; ``as_image`` also applies its colour
-    interpretation (palette colours, inverted grey) for use as a picture."""
+def _read_tiff_array(path: PathLike, as_image: bool = False, single_image: bool = False) -> np.ndarray:
+    """The first series of a TIFF: H×W or H×W×C (a page stack as N×H×W unless ``single_image``,
+    which refuses it); ``as_image`` also applies its colour interpretation (palette colours,
+    inverted grey) for use as a picture."""
     import tifffile
 
     raw = _read_bytes(path)  # existence check with our message
@@ -381,7 +382,11 @@ def _read_tiff_array(path: PathLike, as_image: bool = False) -> np.ndarray:
         with tifffile.TiffFile(str(path)) as tif:
             page = tif.pages[0]
             # the first series: the array as written (tifffile's shape metadata) or a page stack
-            arr = tif.series[0].asarray()
+            series = tif.series[0]
+            if single_image and len(series.pages) > 1 and not tif.is_shaped:
+                raise DataFormatError(f"{path}: a multi-page TIFF ({len(series.pages)} pages) where one image is "
+                                      "expected")
+            arr = series.asarray()
             planar = page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and page.samplesperpixel > 1
             if planar and arr.ndim == 3 and arr.shape[0] == page.samplesperpixel and \
                     (as_image or not tif.is_shaped):
@@ -424,8 +429,11 @@ def _tiff_colours(arr: np.ndarray, page: object, path: PathLike) -> np.ndarray:
 def _decode_tiff_with_opencv(raw: bytes, path: PathLike, cause: Exception) -> np.ndarray:
     """A compression tifffile decodes only with the optional imagecodecs (LZW, as OpenCV and many
     cameras write): OpenCV's libtiff reads it, and what libtiff reports decides whether it is whole."""
-    with _opencv_log_level(cv2.utils.logging.LOG_LEVEL_WARNING), _decoder_messages() as messages:
-        arr = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        with _opencv_log_level(cv2.utils.logging.LOG_LEVEL_WARNING), _decoder_messages() as messages:
+            arr = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:  # e.g. a header claiming a size OpenCV refuses to allocate
+        raise DataFormatError(f"{path}: cannot decode this TIFF ({e.msg if hasattr(e, 'msg') else e})") from None
     _check_tiff_messages(messages, path)
     if arr is None:
         raise DataFormatError(f"{path}: not a readable TIFF ({type(cause).__name__}: {cause})") from None
@@ -513,7 +521,7 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
         if not np.issubdtype(disp.dtype, np.floating):
             raise DataFormatError(f"{path}: .npy disparity must be floating point, got {disp.dtype}")
     elif kind == "tiff":
-        disp = _single_channel(_read_tiff_array(path), path)
+        disp = _single_channel(_read_tiff_array(path, single_image=True), path)
         if not np.issubdtype(disp.dtype, np.floating):
             # its scale is not recorded: reading 2560 (KITTI-style x256) as 2560 px would be silent
             raise DataFormatError(f"{path}: TIFF disparity must be floating point (pixels), got {disp.dtype}; "

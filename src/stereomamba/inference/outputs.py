@@ -63,7 +63,8 @@ class DepthCalibration:
     def check_image(self, width: int, height: int, name: str) -> None:
         """Refuse images of another size than the calibration's: focal length and principal point
         would be wrong by that ratio, and so would every depth. Where the file states no size, a
-        principal point far outside the image tells the same."""
+        principal point far outside the image (more than half its size) catches the grossest
+        mismatches only (a calibration for images 3x larger or more), not a 2x one."""
         from ..geometry.calibration import CalibrationError, check_image_size
 
         check_image_size(self.size, width, height, name, self.source)
