@@ -14,6 +14,10 @@ EXACT_PARAMETERS = {
     "stereomamba-release": 30_360_704,
     "gwcnet-g": 6_518_560,
     "gwcnet-gc": 6_909_728,
+    # our own definitions (docs/models.md), held so the documented counts cannot drift
+    "stereomamba-base": 5_983_568,
+    "stereomamba-tiny": 1_030_764,
+    "default": 1_030_764,
 }
 # spec section 1.7, the paper model part by part
 PAPER_PARTS = {
@@ -66,6 +70,15 @@ def test_exact_parameter_counts(name, built):
     if name not in list_models():
         pytest.skip(f"{name} is not registered in this checkout")
     assert n_params(_model(built, name)) == EXACT_PARAMETERS[name]
+
+
+def test_release_with_the_earlier_separate_upsamplers_b0():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model = create_model("stereomamba-release", fusion_shared_upsample=False)
+    assert n_params(model) == 31_147_264  # docs/models.md: the B0 layout
 
 
 def test_paper_parameter_breakdown(built):
