@@ -74,3 +74,12 @@ def test_a_yaml_error_names_the_file_once(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_experiment(tmp_path / "list.yaml")
     assert str(info.value).count("list.yaml") == 1 and "expected a mapping" in str(info.value)
+
+
+def test_apply_overrides_leaves_the_given_config_untouched():
+    from stereomamba.config import ExperimentConfig, apply_overrides
+
+    cfg = ExperimentConfig()
+    changed = apply_overrides(cfg, ["data.dataset_options.min_disp=2.0"])
+    assert changed.data.dataset_options == {"min_disp": 2.0}
+    assert cfg.data.dataset_options == {}  # a dict field of the original was edited in place before

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -81,7 +82,9 @@ def test_half_then_resume_gives_bitwise_identical_weights(full_run: Path, tmp_pa
     run = tmp_path / "split"
     first = train(tiny_config("train.stop_after_steps=2"), run)
     assert first["step"] == 2 and (run / "checkpoints" / "latest").read_text().strip() == "step_000002"
-    Trainer.resume(run, overrides=["train.stop_after_steps=0"]).fit()
+    # the stop counted that invocation's steps only: a plain --resume runs to the end
+    assert load_yaml(run / "config.yaml", ExperimentConfig).train.stop_after_steps == 0
+    Trainer.resume(run).fit()
     a, b = weights(full_run / "checkpoints" / "step_000004"), weights(run / "checkpoints" / "step_000004")
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from the uninterrupted run"
@@ -96,6 +99,9 @@ def test_half_then_resume_gives_bitwise_identical_weights(full_run: Path, tmp_pa
 def test_resume_refuses_a_changed_recipe_and_new_runs_never_overwrite(full_run: Path) -> None:
     with pytest.raises(ConfigError, match="optim.lr"):
         Trainer.resume(full_run, overrides=["optim.lr=0.1"])
+    # also a key the stored run does not have (a new layout option changes the training data)
+    with pytest.raises(ConfigError, match="data.dataset_options.min_disp"):
+        Trainer.resume(full_run, overrides=["data.dataset_options.min_disp=2.0"])
     with pytest.raises(RunExistsError, match="already exists"):
         Trainer.new(tiny_config(), full_run)
 
@@ -261,8 +267,10 @@ def test_bf16_is_refused_on_a_gpu_without_native_bf16(monkeypatch) -> None:
     _check_amp("bf16", torch.device("cpu"))  # CPU autocast does bf16 itself
 
 
-@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])  # SIGINT: Ctrl-C keeps the work too
-def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path, signame: str) -> None:
+# SIGINT: Ctrl-C keeps the work too; "group": torchrun and `kill -- -PGID` signal the DataLoader
+# workers as well, which must leave the stop to the trainer
+@pytest.mark.parametrize("signame, group", [("SIGTERM", False), ("SIGINT", False), ("SIGTERM", True)])
+def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path, signame: str, group: bool) -> None:
     import signal
     import time
 
@@ -273,14 +281,18 @@ def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path, 
     run = tmp_path / "term"
     proc = subprocess.Popen([sys.executable, "-m", "stereomamba", "train", str(cfg), "--out", str(run),
                              "--set", "schedule.max_steps=1000", "--set", "train.val_at_start=false",
-                             "--set", "train.val_every=0", "--set", "train.save_every=0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--set", "train.val_every=0", "--set", "train.save_every=0",
+                             "--set", f"data.num_workers={2 if group else 0}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=group)
     try:
         deadline = time.monotonic() + 240
         while not (run / "metrics.jsonl").is_file() or not (run / "metrics.jsonl").read_text().strip():
             assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
             time.sleep(0.2)
-        proc.send_signal(getattr(signal, signame))
+        if group:
+            os.killpg(proc.pid, getattr(signal, signame))
+        else:
+            proc.send_signal(getattr(signal, signame))
         out, err = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
@@ -289,6 +301,7 @@ def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path, 
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["reason"].startswith("stopped") and 1 <= summary["step"] < 1000
     assert (run / "checkpoints" / "latest").read_text().strip() == f"step_{summary['step']:06d}"
+    assert err.count("stopping after this step") <= 1  # not once more per DataLoader worker
 
 
 def test_skipped_steps_are_counted_in_every_record(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,

@@ -210,6 +210,8 @@ def to_dict(cfg: Any) -> dict[str, Any]:
             return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
         if isinstance(v, (list, tuple)):
             return [plain(x) for x in v]
+        if isinstance(v, dict):  # a copy: callers edit the result (apply_overrides), never the config
+            return {k: plain(x) for k, x in v.items()}
         return v
 
     return plain(cfg)

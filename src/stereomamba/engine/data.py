@@ -11,6 +11,7 @@ Two decisions carry the guarantees of the engine:
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Iterator
 from typing import Any
 
@@ -113,11 +114,21 @@ class TrainView(Dataset):
         }
 
 
+def _ignore_stop_signals(_worker_id: int) -> None:
+    """A DataLoader worker leaves SIGTERM and SIGINT to the training process: torchrun (and a
+    shell's Ctrl-C, or ``kill -- -PGID``) signals the whole process group, and a worker that died
+    of it would make the loader raise before the trainer could stop with a checkpoint; a worker
+    that kept the trainer's own handler would announce the stop once more per worker."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def make_loader(view: TrainView, batches: list[list[int]], epoch: int, num_workers: int,
                 pin_memory: bool = False) -> DataLoader:
     # a private generator: creating the loader must not consume the global RNG (exact resume)
     return DataLoader(view, batch_sampler=_FixedBatches(batches, epoch), num_workers=num_workers,
-                      pin_memory=pin_memory, generator=torch.Generator().manual_seed(view.seed))
+                      pin_memory=pin_memory, generator=torch.Generator().manual_seed(view.seed),
+                      worker_init_fn=_ignore_stop_signals if num_workers > 0 else None)
 
 
 def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:

@@ -13,6 +13,7 @@ Run layout (rank 0 writes everything)::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import random
@@ -47,6 +48,12 @@ SESSION_KEYS = frozenset({"train.time_budget_s", "train.stop_after_steps", "trai
                           "train.keep_checkpoints", "train.device"})
 
 
+def _stored_config(cfg: ExperimentConfig) -> ExperimentConfig:
+    """What RUN/config.yaml keeps: ``stop_after_steps`` counts the steps of one invocation, so a
+    plain --resume (or a replay of the file) must not stop again after as many steps."""
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, stop_after_steps=0))
+
+
 class RunExistsError(ValueError):
     """A new run was pointed at a directory that already holds something."""
 
@@ -67,7 +74,11 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def config_differences(a: ExperimentConfig, b: ExperimentConfig) -> list[str]:
     fa, fb = _flatten(to_dict(a)), _flatten(to_dict(b))
-    return sorted(k for k in fa if fa[k] != fb.get(k))
+    # over both configs' keys: a key only one has (a new data.dataset_options entry) is a difference
+    return sorted(k for k in fa.keys() | fb.keys() if fa.get(k, _MISSING) != fb.get(k, _MISSING))
+
+
+_MISSING = object()
 
 
 def _unwrap(model: nn.Module) -> nn.Module:
@@ -231,11 +242,11 @@ class Trainer:
                 f"--out, or continue it with --resume {self.run_dir}")
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "val").mkdir(exist_ok=True)
-        save_yaml(self.cfg, self.run_dir / "config.yaml")
+        save_yaml(_stored_config(self.cfg), self.run_dir / "config.yaml")
         write_version(self.run_dir, self.ctx.world_size)
 
     def _write_session_files(self, resume_from: Path) -> None:
-        save_yaml(self.cfg, self.run_dir / "config.yaml")  # only session keys can differ
+        save_yaml(_stored_config(self.cfg), self.run_dir / "config.yaml")  # only session keys can differ
         write_version(self.run_dir, self.ctx.world_size, resumed_from=resume_from.name)
 
     def _on_main(self, action: Callable[[], None]) -> None:
@@ -390,7 +401,9 @@ class Trainer:
                 bad_sum += float((err > 3).float().mean()) * 100
                 images += 1
                 k = mine[start + j]
-                if self.ctx.is_main and start + j < self.cfg.train.val_images:
+                # pairs 0 .. val_images-1 of the whole set, each drawn by the rank that validated it
+                # (one file per pair), so DDP writes the same images as one process
+                if k < self.cfg.train.val_images:
                     write_validation_png(self.run_dir / "val" / f"{step_dir_name(self.step)}_{k}.png",
                                          it["raw_left"], pred[j], gt)
         epe_sum, bad_sum, images = dist_utils.all_sum(self.ctx, [epe_sum, bad_sum, images])
