@@ -100,3 +100,30 @@ def test_data_mix_adds_datasets_to_the_training_set_only(tmp_path) -> None:
                          ("{dataset: folder}", "needs a root")):
         with pytest.raises(ValueError, match=message):
             build_datasets(resolve_experiment(base, [f"data.mix=[{bad}]"]))
+
+
+def test_an_error_in_a_loader_worker_does_not_hang_the_exit(tmp_path):
+    # multiprocessing ends leftover workers with SIGTERM at exit: a worker that ignored it would
+    # hang the process after an error (the trainer's stop signals must not change that)
+    import subprocess
+    import sys
+
+    script = tmp_path / "bad_loader.py"
+    script.write_text(
+        "import sys\n"
+        "from torch.utils.data import Dataset\n"
+        "from stereomamba.engine.data import make_loader\n"
+        "class Bad(Dataset):\n"
+        "    seed = 0\n"
+        "    def __len__(self): return 8\n"
+        "    def __getitem__(self, i):\n"
+        "        if i[0] == 3: raise ValueError('corrupt file')\n"
+        "        return i[0]\n"
+        "def run():\n"
+        "    try:\n"
+        "        for _ in make_loader(Bad(), [[i] for i in range(8)], 0, num_workers=2): pass\n"
+        "    except ValueError:\n"
+        "        return 1\n"
+        "sys.exit(run())\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr[-2000:]

@@ -115,11 +115,10 @@ class TrainView(Dataset):
 
 
 def _ignore_stop_signals(_worker_id: int) -> None:
-    """A DataLoader worker leaves SIGTERM and SIGINT to the training process: torchrun (and a
-    shell's Ctrl-C, or ``kill -- -PGID``) signals the whole process group, and a worker that died
-    of it would make the loader raise before the trainer could stop with a checkpoint; a worker
-    that kept the trainer's own handler would announce the stop once more per worker."""
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    """A DataLoader worker leaves Ctrl-C (SIGINT, which a shell sends to the whole process group)
+    to the training process: with the trainer's own handler, inherited through fork, each worker
+    would announce the stop once more. SIGTERM keeps its default: multiprocessing ends leftover
+    workers with it at exit, and a worker that ignored it would hang the exit after an error."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
