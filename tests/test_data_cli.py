@@ -82,3 +82,12 @@ def test_synthetic_force_validates_first_and_removes_only_its_own_recorded_pairs
                  "--force"]) == 0
     assert sorted(p.name for p in (mine / "left").iterdir()) == ["000000.png", "000001.png", "000002.png"]
     assert (mine / "left" / "000001.png").read_bytes() == b"user's file"
+
+
+def test_synthetic_force_also_clears_a_run_interrupted_before_its_record(tmp_path, capsys):
+    out = tmp_path / "syn"
+    assert main(["data", "synthetic", str(out), "--count", "3", "--size", "32x48", "--max-disp", "12"]) == 0
+    (out / "synthetic.json").unlink()  # an interrupted run never wrote it
+    assert main(["data", "synthetic", str(out), "--count", "1", "--size", "32x48", "--max-disp", "12",
+                 "--force"]) == 0
+    assert len(build_dataset("folder", out)) == 1

@@ -301,3 +301,23 @@ def test_every_import_of_a_refused_file_is_judged_not_only_the_first(tmp_path, c
     assert main(["convert", "--from-official", str(tmp_path / "cut.pth"), "--layout", "paper", "-o",
                  str(tmp_path / "o")]) == 1
     assert "truncated or damaged zip" in capsys.readouterr().err
+
+
+def test_a_damaged_zip_and_a_getattr_pickle_are_named_not_crashed_or_called_dangerous(tmp_path, capsys):
+    import zipfile
+
+    torch.save({"a": torch.zeros(1), "f": getattr}, tmp_path / "g.pth")  # as torch <= 2.3 pickled OneCycleLR
+    assert main(["convert", "--from-official", str(tmp_path / "g.pth"), "--layout", "paper", "-o",
+                 str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "refused" not in err and "--trust-checkpoint reads it" in err
+    bad = tmp_path / "crc.pth"
+    with zipfile.ZipFile(tmp_path / "g.pth") as src, zipfile.ZipFile(bad, "w") as dst:
+        for info in src.infolist():
+            dst.writestr(info, src.read(info))
+    raw = bytearray(bad.read_bytes())
+    at = raw.find(b"getattr")
+    raw[at] ^= 0x01  # one byte of data.pkl: its CRC no longer matches
+    bad.write_bytes(bytes(raw))
+    assert main(["convert", "--from-official", str(bad), "--layout", "paper", "-o", str(tmp_path / "o")]) == 1
+    assert "damaged zip archive" in capsys.readouterr().err

@@ -64,9 +64,10 @@ def _safe_globals_take_names() -> bool:
 _DANGEROUS_MODULES = ("os", "posix", "nt", "subprocess", "sys", "shutil", "socket", "pty", "runpy", "importlib",
                       "ctypes", "pickle", "marshal", "webbrowser", "code", "commands", "timeit", "multiprocessing",
                       "asyncio", "pydoc", "platform", "io", "urllib", "http")  # io.open truncates files
-_DANGEROUS_CALLABLES = {"eval", "exec", "compile", "getattr", "setattr", "delattr", "__import__", "open", "globals",
-                        "locals", "vars", "input", "breakpoint", "execfile", "apply", "operator.methodcaller",
-                        "operator.attrgetter", "functools.partial", "functools.reduce"}
+# (getattr and functools.partial stay out: torch <= 2.3 pickled a OneCycleLR state with getattr,
+# and whole-model pickles hold partials; on their own they cannot run code)
+_DANGEROUS_CALLABLES = {"eval", "exec", "compile", "setattr", "delattr", "__import__", "open", "globals", "locals",
+                        "vars", "input", "breakpoint", "execfile", "apply", "operator.methodcaller"}
 
 
 def _is_dangerous(name: str) -> bool:
@@ -114,6 +115,7 @@ def pickled_globals(path: Path) -> list[str]:
 def _refusal(path: Path, error: Exception) -> ValueError:
     """Why the safe unpickler refused ``path``, and whether --trust-checkpoint could help."""
     import zipfile
+    import zlib
 
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))
     with open(path, "rb") as f:
@@ -124,7 +126,10 @@ def _refusal(path: Path, error: Exception) -> ValueError:
         return ValueError(f"{path}: not a torch checkpoint (neither torch.save's zip archive nor a pickle; a "
                           "safetensors file needs the .safetensors suffix)")
     # every import the file would make, not only the first one the safe unpickler stopped at
-    dangerous = [n for n in pickled_globals(path) if _is_dangerous(n)]
+    try:
+        dangerous = [n for n in pickled_globals(path) if _is_dangerous(n)]
+    except (zipfile.BadZipFile, zlib.error, NotImplementedError, EOFError, OSError) as e:
+        return ValueError(f"{path}: a damaged zip archive ({type(e).__name__}: {e}; an incomplete download?)")
     if dangerous:
         return ValueError(f"{path}: refused: unpickling it would call {dangerous[0]}, which no checkpoint needs; the "
                           "file may run code on your machine. Do not use --trust-checkpoint on it; ask its source "

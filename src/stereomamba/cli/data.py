@@ -142,19 +142,20 @@ def _sceneflow(args: argparse.Namespace) -> int:
 
 
 def _remove_earlier_pairs(out: Path) -> None:
-    """--force: the pairs an earlier ``data synthetic`` run recorded in ``synthetic.json``, so no
-    stale pair outlives the new run; nothing else (a folder without that record keeps its files,
-    and a symlinked sub-folder is not followed)."""
+    """--force: the pairs of an earlier ``data synthetic`` run (also one interrupted before it wrote
+    ``synthetic.json``), so no stale pair outlives the new run; a folder that is not one of ours
+    keeps its files, and symlinked sub-folders are refused rather than written through."""
+    layout = (("left", ".png"), ("right", ".png"), ("disparity", ".pfm"), ("occlusion", ".png"))
     record = out / "synthetic.json"
-    try:
-        count = int(json.loads(record.read_text())["count"]) if record.is_file() else 0
-    except (ValueError, KeyError, TypeError, OSError):
-        count = 0
-    for sub, suffix in (("left", ".png"), ("right", ".png"), ("disparity", ".pfm"), ("occlusion", ".png")):
-        if (out / sub).is_symlink():
-            continue
-        for i in range(count):
-            (out / sub / f"{i:06d}{suffix}").unlink(missing_ok=True)
+    # ours: the record, or (a run interrupted before writing it) all four of its sub-folders
+    if not (record.is_file() or all((out / sub).is_dir() for sub, _ in layout)):
+        return
+    linked = [sub for sub, _ in layout if (out / sub).is_symlink()]
+    if linked:
+        raise ValueError(f"{out}: {', '.join(linked)} is a symbolic link; --force does not write through links")
+    for sub, suffix in layout:
+        for path in (out / sub).glob(f"[0-9][0-9][0-9][0-9][0-9][0-9]{suffix}"):
+            path.unlink()
     record.unlink(missing_ok=True)
 
 
