@@ -267,9 +267,10 @@ def test_bf16_is_refused_on_a_gpu_without_native_bf16(monkeypatch) -> None:
     _check_amp("bf16", torch.device("cpu"))  # CPU autocast does bf16 itself
 
 
-# SIGINT: Ctrl-C keeps the work too; "group": a shell's Ctrl-C reaches the DataLoader workers as
-# well, which must leave the stop to the trainer
-@pytest.mark.parametrize("signame, group", [("SIGTERM", False), ("SIGINT", False), ("SIGINT", True)])
+# SIGINT: Ctrl-C keeps the work too; "group": torchrun and a shell's Ctrl-C signal the whole
+# process group, and the DataLoader workers must leave the stop to the trainer
+@pytest.mark.parametrize("signame, group", [("SIGTERM", False), ("SIGINT", False), ("SIGTERM", True),
+                                            ("SIGINT", True)])
 def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path, signame: str, group: bool) -> None:
     import signal
     import time

@@ -11,6 +11,7 @@ Two decisions carry the guarantees of the engine:
 
 from __future__ import annotations
 
+import os
 import signal
 from collections.abc import Iterator
 from typing import Any
@@ -115,10 +116,17 @@ class TrainView(Dataset):
 
 
 def _ignore_stop_signals(_worker_id: int) -> None:
-    """A DataLoader worker leaves Ctrl-C (SIGINT, which a shell sends to the whole process group)
-    to the training process: with the trainer's own handler, inherited through fork, each worker
-    would announce the stop once more. SIGTERM keeps its default: multiprocessing ends leftover
-    workers with it at exit, and a worker that ignored it would hang the exit after an error."""
+    """A DataLoader worker leaves the stop signals to the training process. torchrun (and a
+    shell's Ctrl-C, or ``kill -- -PGID``) signal the whole process group: a worker in it would die
+    of SIGTERM, and the loader would raise before the trainer could stop with a checkpoint, or
+    run the trainer's inherited Ctrl-C handler once more. So the worker leaves the group, and
+    keeps SIGTERM's default otherwise: multiprocessing ends leftover workers with it at exit (a
+    worker that ignored it would hang the exit after an error), and torch's own handling of its
+    workers (they exit when the trainer dies) is unchanged."""
+    try:
+        os.setpgid(0, 0)
+    except OSError:  # not permitted here (e.g. a session leader): stay, and at least ignore Ctrl-C
+        pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
