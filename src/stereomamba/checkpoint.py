@@ -54,7 +54,8 @@ def _shared_prefix_hint(missing: list[str], unexpected: list[str]) -> str:
     return ""
 
 
-def _listed(items: list[str]) -> str:
+def listed_keys(items: list[str]) -> str:
+    """The first SHOWN_KEYS of ``items`` and how many more: a key list a person can read."""
     shown = "; ".join(items[:SHOWN_KEYS])
     return shown + (f"; ... and {len(items) - SHOWN_KEYS} more" if len(items) > SHOWN_KEYS else "")
 
@@ -74,7 +75,7 @@ def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], source
         lines = [f"{source} does not match the model ({len(own)} tensors in the model, {len(state)} in the file):"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
             if items:
-                lines.append(f"  {title} ({len(items)}): " + _listed(items))
+                lines.append(f"  {title} ({len(items)}): " + listed_keys(items))
         hint = _shared_prefix_hint(missing, unexpected)
         raise CheckpointError("\n".join(lines + ([hint] if hint else [])))
 

@@ -120,9 +120,10 @@ def _refusal(path: Path, error: Exception) -> ValueError:
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))
     with open(path, "rb") as f:
         head = f.read(4)
-    if head.startswith(b"PK") and not zipfile.is_zipfile(path):
+    is_zip = zipfile.is_zipfile(path)
+    if head.startswith(b"PK") and not is_zip:
         return ValueError(f"{path}: a truncated or damaged zip archive (an incomplete download?)")
-    if not zipfile.is_zipfile(path) and head[:1] != b"\x80":
+    if not is_zip and head[:1] != b"\x80":
         return ValueError(f"{path}: not a torch checkpoint (neither torch.save's zip archive nor a pickle; a "
                           "safetensors file needs the .safetensors suffix)")
     # every import the file would make, not only the first one the safe unpickler stopped at

@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping
 import torch
 import torch.nn as nn
 
-from ..checkpoint import CheckpointError, load_state_dict_strict
+from ..checkpoint import CheckpointError, listed_keys, load_state_dict_strict
 
 # layout name -> "module:function"; the function returns (registry name, converted state, dropped keys)
 LAYOUTS: dict[str, str] = {
@@ -87,9 +87,8 @@ def strict_map(
             raise CheckpointError(f"official keys map twice onto {new!r} (second: {key!r})")
         ours[new] = value
     if unknown:
-        shown = ", ".join(unknown[:10]) + (f" ... and {len(unknown) - 10} more" if len(unknown) > 10 else "")
         raise CheckpointError(f"{len(unknown)} of {len(official)} official key(s) not recognised by this layout: "
-                              f"{shown}{wrapper_prefix_hint(unknown, rename)}")
+                              f"{listed_keys(unknown)}{wrapper_prefix_hint(unknown, rename)}")
     return ours, dropped_keys
 
 
