@@ -44,6 +44,7 @@ def ssd_loop(x, dt, A, B, C, D=None, dt_bias=None, dt_softplus=False):
         dt = dt + dt_bias.double()
     if dt_softplus:
         dt = F.softplus(dt)
+    dt = dt.clamp_min(0.0)  # mamba_chunk_scan_combined's default dt_limit=(0, inf)
     per_group = heads // B.shape[2]
     Bh = B.repeat_interleave(per_group, dim=2)  # (b, L, h, N)
     Ch = C.repeat_interleave(per_group, dim=2)

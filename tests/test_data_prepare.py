@@ -254,6 +254,20 @@ def test_depth_in_raw_left_frame_reproduces_the_rendered_points(alpha):
         assert inside.mean() > 0.99
 
 
+def test_depth_in_raw_left_frame_does_not_blend_holes_into_new_depths():
+    from stereomamba.geometry import depth_in_raw_left_frame, stereo_rectify
+
+    rect = stereo_rectify(_raw_calibration(), size=(W, H), alpha=0.0)
+    full = np.full((H, W), 20.0, np.float32)
+    holed = full.copy()
+    holed[:, W // 2] = 0.0  # e.g. an SGBM column without a match
+    reference, _ = depth_in_raw_left_frame(full, rect.calib, (W, H))
+    depth, _ = depth_in_raw_left_frame(holed, rect.calib, (W, H))
+    # each raw pixel has the full map's depth or none: half-weight blends with 0 would double it
+    assert (depth == 0).any() and (depth > 0).mean() > 0.9
+    np.testing.assert_allclose(depth[depth > 0], reference[depth > 0], rtol=1e-6)
+
+
 def test_scared_challenge_protocol_end_to_end(tmp_path):
     from stereomamba.inference.evaluation import EvalOptions, evaluate
 

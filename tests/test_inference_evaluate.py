@@ -286,3 +286,65 @@ def test_a_photometric_frame_with_nothing_to_score_is_skipped_with_its_reason():
     assert summary["frames_evaluated"] == 1 and summary["frames_skipped"] == 1
     assert summary["skipped"][0]["name"] == "lost" and "outside the image" in summary["skipped"][0]["reason"]
     assert summary["overall"]["ssim"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_an_unrectified_calibration_gives_no_depth_mae():
+    # K1 D1 K2 D2 R T without P1/P2: fx is the raw camera's and |T| no rectified baseline
+    eye = np.eye(3).tolist()
+    raw = {"fx": 100.0, "baseline": 4.0, "source": "k/stereo_calib.json",
+           "matrices": {"K1": eye, "D1": [0.0] * 5, "K2": eye, "D2": [0.0] * 5, "R": eye, "T": [[-4.0], [0], [0]]}}
+    with pytest.warns(UserWarning, match="1 frame.*unrectified rig"):
+        rows, summary = evaluate(_constant(10.0), [_sample("x", np.full((2, 2), 20.0), calib=raw)],
+                                 EvalOptions("disparity"), progress=False)
+    assert "depth_mae" not in rows[0] and "depth_mae" not in summary["metrics"]
+    assert summary["frames_with_unrectified_calibration"] == 1 and summary["depth_unit"] is None
+
+
+@pytest.mark.parametrize("source, unit", [("scene/calib.txt", "mm"), ("k/stereo_calib.json", "")])
+def test_the_depth_unit_is_reported_where_the_format_states_it(tmp_path, source, unit):
+    calib = {"fx": 100.0, "baseline": 2.0, "units": "mm", "source": source}
+    rows, summary = evaluate(_constant(10.0), [_sample("x", np.full((2, 2), 20.0), calib=calib)],
+                             EvalOptions("disparity"), progress=False)
+    assert summary["depth_unit"] == unit
+    md = write_reports(tmp_path, rows, summary)["markdown"].read_text()
+    assert ("depth_mae (mm)" in md) == (unit == "mm")
+
+
+def test_depth_in_different_units_is_not_averaged():
+    kitti = {"fx": 100.0, "baseline": 0.5, "units": "m", "source": "calib_cam_to_cam.txt"}
+    midd = {"fx": 100.0, "baseline": 50.0, "units": "mm", "source": "calib.txt"}
+    data = [_sample("a", np.full((2, 2), 20.0), calib=kitti), _sample("b", np.full((2, 2), 20.0), calib=midd)]
+    with pytest.raises(ValueError, match=r"different units \(m, mm\)"):
+        evaluate(_constant(10.0), data, EvalOptions("disparity"), progress=False)
+
+
+def test_scared_paper_reports_a_keyframe_left_out_of_a_metric(tmp_path):
+    calib = _scared_calib(1000.0, -4.0)
+    far = np.full((4, 4), 250.0)  # GT everywhere, but none in 0 < gt < 192: no EPE, a depth MAE
+    data = [_sample("dataset_8/keyframe_0/0", np.full((4, 4), 20.0), calib=calib),
+            _sample("dataset_8/keyframe_1/0", far, calib=calib)]
+    with pytest.warns(UserWarning, match=r"leave out group\(s\).*epe: 1"):
+        rows, summary = evaluate(_constant(25.0), data, EvalOptions("scared-paper"), progress=False)
+    overall = summary["overall"]
+    assert overall["epe"] == pytest.approx(5.0)  # keyframe 0 alone
+    assert overall["depth_mae"] == pytest.approx((40.0 + abs(4000 / 250 - 160)) / 2)  # both keyframes
+    assert overall["left_out"] == {m: 1 for m in ("epe", "bad1", "bad2", "bad3", "bad5", "d1")}
+    # strict JSON: the NaN keyframe means are written as null
+    paths = write_reports(tmp_path, rows, summary)
+    stored = json.loads(paths["json"].read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON {c}"))
+    assert stored["groups"]["dataset_8/keyframe_1"]["epe"] is None
+    assert stored["overall"]["left_out"]["epe"] == 1
+
+
+def test_an_infinite_psnr_does_not_swallow_the_overall_mean():
+    left, right = make_shifted_pair(40, 256, 6)
+    noisy = np.clip(right + np.random.default_rng(0).normal(0, 0.05, right.shape), 0, 1).astype(np.float32)
+    same = [_sample("same", np.zeros((40, 256)), left, left), _sample("noisy", np.zeros((40, 256)), left, noisy)]
+    with pytest.warns(UserWarning, match=r"psnr: 1"):
+        rows, summary = evaluate(_constant(0.0), same[:1] + same[1:], EvalOptions("photometric"), progress=False)
+    assert rows[0]["psnr"] == np.inf and np.isfinite(rows[1]["psnr"])
+    assert summary["overall"]["psnr"] == pytest.approx(rows[1]["psnr"])
+    assert summary["overall"]["left_out"] == {"psnr": 1}
+    # only identical frames: the mean of perfect scores stays perfect
+    _, perfect = evaluate(_constant(0.0), same[:1], EvalOptions("photometric"), progress=False)
+    assert perfect["overall"]["psnr"] == np.inf and "left_out" not in perfect["overall"]

@@ -127,6 +127,8 @@ def fake_mamba_ssm(monkeypatch):
                           return_last_state=False):
         if u.shape[-1] == 0:
             raise RuntimeError("stand-in for a kernel that rejects an empty sequence")
+        # like selective_scan.cpp's checks: delta and the input-dependent B, C in u's dtype
+        assert delta.dtype == B.dtype == C.dtype == u.dtype, f"u {u.dtype}, delta {delta.dtype}, B {B.dtype}, C {C.dtype}"
         calls["selective_scan_fn"] = dict(D=D, z=z, delta_bias=delta_bias, delta_softplus=delta_softplus)
         return selective_scan_loop(u, delta, A, B, C, D, z, delta_bias, delta_softplus).to(u.dtype)
 
@@ -239,3 +241,14 @@ def test_ssd_gives_mamba_ssm_b_and_c_in_the_dtype_of_x(fake_mamba_ssm, monkeypat
     assert out.dtype == torch.bfloat16
     monkeypatch.undo()
     torch.testing.assert_close(out.float(), ops.ssd(x, dt, A, B, C, chunk_size=4).float(), rtol=2e-2, atol=2e-2)
+
+
+def test_selective_scan_gives_mamba_ssm_b_and_c_in_the_dtype_of_u(fake_mamba_ssm, monkeypatch):
+    g = torch.Generator().manual_seed(3)
+    b, d, n, length = 1, 4, 3, 7
+    u = torch.randn(b, d, length, generator=g).half()
+    delta, A = torch.rand(b, d, length, generator=g), -torch.rand(d, n, generator=g) - 0.1
+    B, C = torch.randn(b, n, length, generator=g), torch.randn(b, n, length, generator=g)  # float32
+    monkeypatch.setattr(backends, "choose", lambda device, dtype=None: "mamba_ssm")
+    out = ops.selective_scan(u, delta, A, B, C)  # mamba_ssm's kernel refuses float32 B beside half u
+    assert out.dtype == torch.float16

@@ -124,6 +124,24 @@ def test_ssd_length_one(backend):
     torch.testing.assert_close(ops.ssd(**inp, chunk_size=256), ssd_loop(**inp), rtol=1e-10, atol=1e-10)
 
 
+def test_ssd_clamps_negative_steps_at_zero_like_mamba_ssm(backend):
+    # mamba_chunk_scan_combined's default dt_limit=(0, inf): a negative step (no softplus) is a
+    # zero step, not a growth factor exp(-dt A) > 1, and no gradient flows through the clamp
+    import numpy as np
+
+    inp = _ssd_inputs(1, 40, 2, 3, 1, 4)
+    inp["dt"] = inp["dt"] - 0.5  # about half the steps negative
+    negative = inp["dt"] < 0
+    leaves = [v.requires_grad_() for v in inp.values()]
+    out = ops.ssd(**inp, chunk_size=16)
+    zeroed = {**inp, "dt": inp["dt"].detach().clamp_min(0)}
+    expected = ssd_loop(**zeroed)
+    torch.testing.assert_close(out, expected, rtol=1e-10, atol=1e-10)
+    (grad_dt,) = torch.autograd.grad(out.sum(), [leaves[1]])
+    assert negative.any() and (grad_dt[negative] == 0).all() and (grad_dt[~negative] != 0).any()
+    assert ops.ssd(**{k: v.detach() for k, v in inp.items()}, chunk_size=np.int64(16)).shape == out.shape
+
+
 @pytest.mark.parametrize(
     "change, message",
     [
@@ -149,6 +167,7 @@ def test_selective_scan_rejects_bad_shapes(change, message):
         (dict(D=torch.zeros(4, device="meta")), "D is on meta"),
         (dict(chunk_size=True), "chunk_size must be a positive int"),
         (dict(chunk_size=0), "chunk_size must be a positive int"),
+        (dict(chunk_size=4.0), "chunk_size must be a positive int"),
         (dict(dt=torch.zeros(1, 6, 3)), "dt must have shape"),
     ],
 )

@@ -159,6 +159,23 @@ def calibration_field(calib: Any, key: str, default: Any = None) -> Any:
     return calib.get(key, default) if isinstance(calib, dict) else getattr(calib, key, default)
 
 
+def is_unrectified(calib: Any) -> bool:
+    """True for a calibration of the raw rig (K1 D1 K2 D2 R T without P1/P2): its fx is the raw
+    left camera's and its baseline |T|, which give no depth for a rectified pair's disparity."""
+    matrices = calibration_field(calib, "matrices") or {}
+    return {"R", "T"} <= set(matrices) and "P1" not in matrices
+
+
+def depth_units(calib: Any) -> str:
+    """The unit depth from ``calib`` comes in, where its format defines one ('' otherwise).
+
+    Only KITTI's calibration (m) and Middlebury / ETH3D calib.txt (mm) state their unit; an
+    OpenCV JSON / YAML or StereoMIS ini baseline is in whatever it was measured in.
+    """
+    source = str(calibration_field(calib, "source") or "")
+    return str(calibration_field(calib, "units") or "") if source.lower().endswith(".txt") else ""
+
+
 # ---------------------------------------------------------------------------------------------
 # OpenCV JSON / YAML
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -9,6 +10,18 @@ import numpy as np
 
 if TYPE_CHECKING:
     from .calibration import StereoCalibration
+
+
+def interpolate_disparity(disp: np.ndarray, interpolate: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """``interpolate`` (a float32 H×W -> H'×W' resampling such as a bilinear resize or remap)
+    applied to a disparity map with holes (not positive or not finite): an output pixel that would
+    blend in a hole is a hole (0), since blending invents disparities between 0 and the valid ones."""
+    valid = np.isfinite(disp) & (disp > 0)
+    values = interpolate(np.where(valid, disp, 0).astype(np.float32))
+    if valid.all():
+        return values
+    coverage = interpolate(valid.astype(np.float32))
+    return np.where(coverage > 1 - 1e-6, values, 0.0).astype(np.float32)
 
 
 def disparity_to_depth(disp: np.ndarray, fx: float, baseline: float, doffs: float = 0.0,

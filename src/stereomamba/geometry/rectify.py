@@ -105,10 +105,11 @@ def depth_in_raw_left_frame(disparity: np.ndarray, calib: StereoCalibration, siz
                             ) -> tuple[np.ndarray, np.ndarray]:
     """(depth, inside) on the raw left image of ``size`` = (W, H) from a rectified left disparity.
 
-    Each raw pixel looks up the disparity where its ray meets the rectified image (bilinear; the
-    nearest border pixel where the ray leaves it: ``inside`` is False there), triangulates the
-    point in the rectified frame (depth = fx * B / (d + doffs)) and rotates it back by R1ᵀ; the
-    depth is that point's z in the raw camera frame, in the calibration's units. Rectification
+    Each raw pixel looks up the disparity where its ray meets the rectified image (bilinear, and
+    a hole where that would blend in one; the nearest border pixel where the ray leaves it:
+    ``inside`` is False there), triangulates the point in the rectified frame (depth = fx * B /
+    (d + doffs)) and rotates it back by R1ᵀ; the depth is that point's z in the raw camera frame,
+    in the calibration's units. Rectification
     only rotates the left camera, so the point lies on the raw pixel's own ray. Depth is 0 where
     the disparity there is not positive.
     """
@@ -120,8 +121,9 @@ def depth_in_raw_left_frame(disparity: np.ndarray, calib: StereoCalibration, siz
     xr, yr = rect[..., 0], rect[..., 1]
     h, w = disp.shape
     inside = (xr >= 0) & (xr <= w - 1) & (yr >= 0) & (yr <= h - 1)
-    d = cv2.remap(disp, xr, yr, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    from .projection import disparity_to_depth
+    from .projection import disparity_to_depth, interpolate_disparity
+
+    d = interpolate_disparity(disp, lambda m: cv2.remap(m, xr, yr, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
 
     z_rect = disparity_to_depth(d, calib.fx, calib.baseline, calib.doffs, dtype=np.float64)
     fx, fy, cx, cy = P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2]

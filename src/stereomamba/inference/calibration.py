@@ -14,7 +14,7 @@ from .outputs import DepthCalibration
 
 def from_stereo_calibration(calib: Any) -> DepthCalibration:
     """Adapt a geometry ``StereoCalibration`` (or any object / dict with fx, baseline, ...)."""
-    from ..geometry.calibration import calibration_field
+    from ..geometry.calibration import calibration_field, depth_units, is_unrectified
 
     def get(key: str, default: Any = None) -> Any:
         return calibration_field(calib, key, default)
@@ -22,20 +22,15 @@ def from_stereo_calibration(calib: Any) -> DepthCalibration:
     fx, baseline = get("fx"), get("baseline")
     if fx is None or baseline is None:
         raise ValueError(f"calibration {type(calib).__name__} has no fx/baseline")
-    matrices = get("matrices") or {}
-    if {"R", "T"} <= set(matrices) and "P1" not in matrices:
+    if is_unrectified(calib):
         raise ValueError(f"calibration {get('source') or ''} is of an unrectified rig (K1 D1 K2 D2 R T, no P1/P2): "
                          "depth needs the rectified pair's calibration. Rectify first (stereomamba data "
                          "scared-prepare / stereomis-prepare write a rectified stereo_calib.json) or give --fx "
                          "and --baseline")
     width, height = get("width"), get("height")
-    # only KITTI's calibration (m) and calib.txt (mm) define their unit; an OpenCV / ini file's is
-    # whatever its baseline was measured in, so none is claimed for it
-    source = str(get("source") or "")
-    units = str(get("units") or "") if source.lower().endswith(".txt") else ""
     return DepthCalibration(float(fx), abs(float(baseline)), get("cx"), get("cy"), float(get("doffs", 0.0) or 0.0),
                             get("fy"), (int(width), int(height)) if width and height else None,
-                            source, units)
+                            str(get("source") or ""), depth_units(calib))
 
 
 def load_depth_calibration(path: str | Path) -> DepthCalibration:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from ..geometry.calibration import StereoCalibration, calibration_field
+from ..geometry.calibration import StereoCalibration, calibration_field, depth_units, is_unrectified
 from ..metrics import protocols as P
 from ..metrics.depth import disparity_depth_mae
 from ..metrics.disparity import INVALID_PREDICTION_POLICY, fill_invalid_predictions
@@ -96,6 +96,8 @@ class FrameEvaluator:
 
     def __init__(self, opts: EvalOptions) -> None:
         self.opts = opts
+        self.depth_units: set[str] = set()  # of the calibrations depth MAE was computed with
+        self.unrectified_frames = 0  # frames whose calibration describes the raw rig: no depth MAE
         self.lpips_fn: LpipsDistance | None = None
         self.lpips_status = "not part of this protocol"
         if opts.protocol.startswith("photometric"):
@@ -133,15 +135,29 @@ class FrameEvaluator:
             if calib is None:
                 raise ValueError(f"frame {sample.get('name')!r} has no calibration (fx, baseline): the "
                                  "scared-paper protocol needs each keyframe's stereo_calib.json")
+            self.depth_units.add("mm")  # SCARED's calibrations and point maps are in mm
             out = P.scared_paper_frame(pred, gt, calib[0], calib[1], self.opts.max_disp, self.opts.min_gt_fraction)
             return out if out is not None else f"under {self.opts.min_gt_fraction:.0%} of pixels have GT"
         out = P.disparity_frame(pred, gt, mask=valid, max_disp=self.opts.max_disp)
         if out is None:
             return f"no ground-truth pixel with 0 < gt < {self.opts.max_disp:g}"
-        if calib is not None:
+        if calib is not None and is_unrectified(sample["calib"]):
+            # the raw left camera's fx and |T| are not the rectified pair's: no depth rather than a wrong one
+            self.unrectified_frames += 1
+        elif calib is not None:
             filled = fill_invalid_predictions(np.asarray(pred, dtype=np.float64))
             out["depth_mae"] = disparity_depth_mae(filled, gt, *calib, mask=valid)
+            self.depth_units.add(depth_units(sample["calib"]))
         return out
+
+    def depth_unit(self) -> str | None:
+        """The unit of every depth MAE computed ('' where the calibration format states none;
+        None where no depth was computed); several different units are an error."""
+        if len(self.depth_units) > 1:
+            raise ValueError(f"the frames' calibrations give depth in different units "
+                             f"({', '.join(sorted(u or 'unstated' for u in self.depth_units))}): their depth MAE "
+                             "cannot be averaged; evaluate the datasets separately")
+        return next(iter(self.depth_units), None)
 
     def _scared_challenge(self, sample: dict[str, Any], pred: np.ndarray) -> dict[str, float] | str:
         name = sample.get("name")
@@ -155,6 +171,7 @@ class FrameEvaluator:
                              "stereo_calib.json (K1, D1, R1, P1, P2)")
         if isinstance(calib, dict):
             calib = StereoCalibration.from_dict(calib)
+        self.depth_units.add("mm")  # SCARED's calibrations and point maps are in mm
         out = P.scared_challenge_frame(pred, np.asarray(sample["depth_original"], dtype=np.float64), calib,
                                        self.opts.min_gt_fraction)
         return out if out is not None else f"under {self.opts.min_gt_fraction:.0%} of pixels have GT"
@@ -188,10 +205,16 @@ def evaluate(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], dataset:
     if empty_groups:
         warnings.warn(f"{len(empty_groups)} group(s) had every frame skipped and are left out of the means: "
                       f"{', '.join(empty_groups)}", stacklevel=2)
+    if frame_eval.unrectified_frames:
+        warnings.warn(f"{frame_eval.unrectified_frames} frame(s) have the calibration of an unrectified rig (K1 D1 "
+                      "K2 D2 R T, no P1/P2): no depth MAE for them, since the raw camera's fx and |T| do not turn a "
+                      "rectified disparity into depth (give the rectified stereo_calib.json)", stacklevel=2)
     overall = {"scared-paper": "groups", "scared-challenge": "datasets"}.get(opts.protocol, "images")
     summary = P.summarize(kept, metrics, overall=overall)
+    _warn_left_out(summary, overall)
     summary.update({
         "protocol": opts.protocol, "options": asdict(opts), "metrics": metrics,
+        "depth_unit": frame_eval.depth_unit(), "frames_with_unrectified_calibration": frame_eval.unrectified_frames,
         "frames_evaluated": len(kept), "frames_skipped": len(rows) - len(kept),
         "skipped": [{"name": r["name"], "reason": r["skipped"]} for r in rows if "skipped" in r],
         "groups_without_evaluated_frames": empty_groups,
@@ -200,6 +223,28 @@ def evaluate(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], dataset:
         "completed": not interrupted, "frames_in_dataset": count,
     })
     return rows, summary
+
+
+def _warn_left_out(summary: dict[str, Any], overall: str) -> None:
+    """Say which overall means average fewer entries than the summary's count suggests."""
+    left_out = summary["overall"].get("left_out")
+    if left_out:
+        entries = {"images": "frame(s)", "groups": "group(s)", "datasets": "dataset(s)"}[overall]
+        listed = ", ".join(f"{m}: {n}" for m, n in left_out.items())
+        warnings.warn(f"overall means leave out {entries} without a finite value ({listed}): NaN where no "
+                      "pixel could be scored (e.g. every GT pixel outside 0 < gt < max_disp), inf for PSNR of "
+                      "identical images; counted under overall.left_out in summary.json", stacklevel=3)
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with NaN and ±inf as null: strict JSON parsers refuse NaN / Infinity."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def _evaluate_frame(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], frame_eval: FrameEvaluator,
@@ -244,13 +289,19 @@ def write_reports(out_dir: Path, rows: list[dict[str, Any]], summary: dict[str, 
             # every row names its protocol: photometric and photometric-paper share column names
             # whose numbers are not comparable
             writer.writerow({k: r.get(k, "") for k in columns} | {"protocol": summary["protocol"]})
-    paths["json"].write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n")
+    # NaN / inf (a metric no frame could score) become null: strict JSON parsers refuse them
+    paths["json"].write_text(json.dumps(_json_safe(summary), indent=2, allow_nan=False) + "\n")
     paths["markdown"].write_text(markdown_summary(summary))
     return paths
 
 
 _MEAN_OVER = {"groups": "unweighted mean of group means", "images": "mean over frames",
               "datasets": "mean of the dataset means, each the unweighted mean of its keyframe means"}
+
+
+def _header(metric: str, summary: dict[str, Any]) -> str:
+    unit = summary.get("depth_unit") if metric == "depth_mae" else None
+    return f"{metric} ({unit})" if unit else metric
 
 
 def markdown_summary(summary: dict[str, Any]) -> str:
@@ -264,7 +315,8 @@ def markdown_summary(summary: dict[str, Any]) -> str:
              f"{incomplete}Overall = {over}; {summary['frames_evaluated']} frame(s) evaluated, "
              f"{summary['frames_skipped']} skipped. LPIPS: {summary['lpips']}. "
              f"Invalid predictions: {summary['invalid_predictions']}.", "",
-             "| group | frames | " + " | ".join(metrics) + " |", "|---|---:|" + "---:|" * len(metrics)]
+             "| group | frames | " + " | ".join(_header(m, summary) for m in metrics) + " |",
+             "|---|---:|" + "---:|" * len(metrics)]
     rows = [("**overall**", summary["overall"])]
     rows += [(f"*{name}*", values) for name, values in summary.get("datasets", {}).items()]
     if len(summary["groups"]) > 1 or "" not in summary["groups"]:

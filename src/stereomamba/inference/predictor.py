@@ -89,13 +89,10 @@ def _resize_disparity(disp: np.ndarray, width: int, height: int) -> np.ndarray:
     """Bilinear resize to width x height, values scaled by the width ratio (disparity is a
     horizontal distance). A pixel that would blend in a hole (not positive, e.g. SGBM's) is a hole:
     blending would invent disparities between 0 and the valid value."""
-    valid = np.isfinite(disp) & (disp > 0)
-    resized = cv2.resize(np.where(valid, disp, 0).astype(np.float32), (width, height),
-                         interpolation=cv2.INTER_LINEAR) * (width / disp.shape[1])
-    if valid.all():
-        return resized
-    coverage = cv2.resize(valid.astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
-    return np.where(coverage > 1 - 1e-6, resized, 0.0)
+    from ..geometry.projection import interpolate_disparity
+
+    resized = interpolate_disparity(disp, lambda m: cv2.resize(m, (width, height), interpolation=cv2.INTER_LINEAR))
+    return resized * np.float32(width / disp.shape[1])
 
 
 class Predictor:

@@ -139,9 +139,27 @@ def group_of(name: str) -> str:
     return name.replace("\\", "/").rpartition("/")[0]
 
 
-def _mean(values: Iterable[float]) -> float:
-    finite = [v for v in values if v is not None and not math.isnan(v)]
-    return float(np.mean(finite)) if finite else float("nan")
+def _mean(values: Iterable[float]) -> tuple[float, int]:
+    """(mean of the finite values, how many were left out): NaN where a frame or group had no
+    pixel to score, inf where PSNR compared identical images."""
+    values = list(values)
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    if finite:
+        return float(np.mean(finite)), len(values) - len(finite)
+    # nothing finite: inf when every entry was a perfect PSNR, else nothing to average
+    perfect = bool(values) and all(v == math.inf for v in values)
+    return (math.inf if perfect else math.nan), 0 if perfect else len(values)
+
+
+def _means(entries: Sequence[dict[str, object]], metrics: Sequence[str]) -> dict[str, object]:
+    """Each metric's mean over ``entries`` (frames or group means) that have it, and under
+    ``left_out`` how many entries a metric's mean leaves out as non-finite (only where any)."""
+    out: dict[str, object] = {}
+    left_out: dict[str, int] = {}
+    for m in metrics:
+        out[m], left_out[m] = _mean(float(e[m]) for e in entries if m in e)  # type: ignore[arg-type]
+    left_out = {m: n for m, n in left_out.items() if n}
+    return out | ({"left_out": left_out} if left_out else {})
 
 
 def summarize(rows: Sequence[dict[str, object]], metrics: Sequence[str],
@@ -151,25 +169,23 @@ def summarize(rows: Sequence[dict[str, object]], metrics: Sequence[str],
     ``overall="images"`` averages every frame equally; ``overall="groups"`` is the unweighted mean
     of the group means (the SCARED paper protocol); ``overall="datasets"`` adds a ``datasets``
     level, each the unweighted mean of its keyframe means, and averages those (the SCARED
-    challenge). NaN entries (no valid pixel) are left out.
+    challenge). Non-finite entries (NaN: no pixel to score; inf: PSNR of identical images) are
+    left out of a mean, and counted per metric under that level's ``left_out``.
     """
     if overall not in ("images", "groups", "datasets"):
         raise ValueError(f"overall must be 'images', 'groups' or 'datasets', got {overall!r}")
     groups: dict[str, list[dict[str, object]]] = {}
     for row in rows:
         groups.setdefault(str(row.get("group", "")), []).append(row)
-    per_group = {
-        g: {"frames": len(members), **{m: _mean(float(r[m]) for r in members if m in r) for m in metrics}}
-        for g, members in sorted(groups.items())
-    }
+    per_group = {g: {"frames": len(members), **_means(members, metrics)} for g, members in sorted(groups.items())}
     out: dict[str, object] = {}
     if overall == "images":
-        total = {m: _mean(float(r[m]) for r in rows if m in r) for m in metrics}
+        total = _means(rows, metrics)
     elif overall == "groups":
-        total = {m: _mean(float(v[m]) for v in per_group.values()) for m in metrics}
+        total = _means(list(per_group.values()), metrics)
     else:
         per_dataset = _dataset_means(per_group, metrics)
-        total = {m: _mean(float(v[m]) for v in per_dataset.values()) for m in metrics}
+        total = _means(list(per_dataset.values()), metrics)
         out["datasets"] = per_dataset
     return {"overall": {"frames": len(rows), "groups": len(per_group), **total},
             "overall_mean_over": overall, "groups": per_group, **out}
@@ -186,5 +202,5 @@ def _dataset_means(per_group: dict[str, dict[str, float]], metrics: Sequence[str
     for group, values in per_group.items():
         datasets.setdefault(dataset_of(group), []).append(values)
     return {name: {"keyframes": len(members), "frames": int(sum(v["frames"] for v in members)),
-                   **{m: _mean(float(v[m]) for v in members) for m in metrics}}
+                   **_means(members, metrics)}
             for name, members in sorted(datasets.items())}

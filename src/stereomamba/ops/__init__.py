@@ -12,6 +12,8 @@ every backend only implements the bare scan and its gradient.
 
 from __future__ import annotations
 
+import operator
+
 import torch
 import torch.nn.functional as F
 
@@ -121,12 +123,10 @@ def selective_scan(
     if backend == "mamba_ssm":
         from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
 
-        # its CUDA kernel wants float32 weights (A, D, delta_bias), delta in u's dtype and B, C in
-        # u's dtype or float32; our API accepts any mix of float32 / float16 / bfloat16
-        def bc(t: torch.Tensor) -> torch.Tensor:
-            return t if t.dtype in (u.dtype, torch.float32) else t.to(u.dtype)
-
-        return selective_scan_fn(u, delta.to(u.dtype), A.float(), bc(B), bc(C), _float_or_none(D),
+        # its CUDA kernel wants float32 weights (A, D, delta_bias) and delta, B, C (input-dependent,
+        # "variable" B/C) in u's dtype, which it checks; our API accepts any mix of float32 /
+        # float16 / bfloat16
+        return selective_scan_fn(u, delta.to(u.dtype), A.float(), B.to(u.dtype), C.to(u.dtype), _float_or_none(D),
                                  None if z is None else z.to(u.dtype), _float_or_none(delta_bias),
                                  delta_softplus)
     uf, dl = u.to(dtype), delta.to(dtype)
@@ -164,7 +164,11 @@ def _validate_ssd(x, dt, A, B, C, chunk_size, D, dt_bias) -> None:
         _check("D", D, tuple(D.shape), dev)
     if dt_bias is not None:
         _check("dt_bias", dt_bias, (heads,), dev)
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+    try:  # any integer type (a numpy int from a config), but not a bool or a float
+        valid = not isinstance(chunk_size, bool) and operator.index(chunk_size) >= 1
+    except TypeError:
+        valid = False
+    if not valid:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
 
 
@@ -183,11 +187,14 @@ def ssd(
 
     x: (batch, L, heads, P); dt: (batch, L, heads); A: (heads,); B, C: (batch, L, groups, N)
     (head h uses group h // (heads // groups)); D: (heads,) or (heads, P) adds D*x;
-    ``dt = softplus(dt + dt_bias)`` when ``dt_softplus``. Returns (batch, L, heads, P) in x's dtype.
+    ``dt = softplus(dt + dt_bias)`` when ``dt_softplus``, then clamped at 0 as mamba_ssm's default
+    ``dt_limit=(0, inf)`` does (a negative step would turn the decay into growth; no gradient flows
+    where it clamps). Returns (batch, L, heads, P) in x's dtype.
     ``chunk_size`` is the chunk length of the chunked computation; the result does not depend on it
     beyond rounding.
     """
     _validate_ssd(x, dt, A, B, C, chunk_size, D, dt_bias)
+    chunk_size = operator.index(chunk_size)
     backend = backends.choose(x.device, x.dtype)
     optional = [t for t in (D, dt_bias) if t is not None]
     dtype = _compute_dtype(x, dt, A, B, C, *optional)  # refuses integer inputs, also for L = 0
@@ -199,7 +206,8 @@ def ssd(
         # its Triton kernels multiply B, C and x in tl.dot, which wants one operand dtype: B and C
         # follow x (as they do in mamba_ssm's own Mamba2, where all three come from one projection)
         return mamba_chunk_scan_combined(
-            x, dt, A.float(), B.to(x.dtype), C.to(x.dtype), chunk_size, D=_float_or_none(D), dt_bias=_float_or_none(dt_bias),
+            x, dt, A.float(), B.to(x.dtype), C.to(x.dtype), chunk_size, D=_float_or_none(D),
+            dt_bias=_float_or_none(dt_bias),
             dt_softplus=dt_softplus,
         )
     xf, dtf = x.to(dtype), dt.to(dtype)
@@ -207,6 +215,7 @@ def ssd(
         dtf = dtf + dt_bias.to(dtype)
     if dt_softplus:
         dtf = F.softplus(dtf)
+    dtf = dtf.clamp_min(0.0)  # mamba_ssm's default dt_limit (0, inf), applied in its kernels too
     if backend == "cpp":
         from .cpp_kernel import ssd_core_cpp
 

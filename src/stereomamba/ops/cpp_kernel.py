@@ -32,13 +32,28 @@ _SOURCES = [Path(__file__).with_name("csrc") / name
 _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp"]
 
 
+def _cpu_features() -> str:
+    """What -march=native compiles for: the CPU flags on Linux, the processor's name elsewhere."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):  # x86 / ARM
+                    return " ".join(sorted(line.partition(":")[2].split()))
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def _extension_name() -> str:
     source = "".join(path.read_text() for path in _SOURCES)
     # the name changes with the source and flags, so an edited kernel is never served stale, and
     # with where the sources and torch live: torch writes those absolute paths into the build
     # files, so two environments sharing one folder would rebuild it for each other in turn
     where = f"{_SOURCES[0].parent.resolve()} {Path(torch.__file__).resolve().parent}"
-    tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + torch.__version__ + where).encode())
+    # and with the CPU's instruction sets: -march=native code from a newer CPU, found in a shared
+    # cache (a cluster home, a container image), would die of SIGILL on an older one
+    tag = hashlib.sha1((source + " ".join(_CFLAGS) + platform.machine() + _cpu_features() + torch.__version__
+                        + where).encode())
     return f"stereomamba_scan_{tag.hexdigest()[:10]}"
 
 
