@@ -83,3 +83,16 @@ def test_apply_overrides_leaves_the_given_config_untouched():
     changed = apply_overrides(cfg, ["data.dataset_options.min_disp=2.0"])
     assert changed.data.dataset_options == {"min_disp": 2.0}
     assert cfg.data.dataset_options == {}  # a dict field of the original was edited in place before
+
+
+def test_normalisation_statistics_by_name():
+    from stereomamba.config import NORMALIZATION_STATISTICS, from_dict, to_dict
+
+    cfg = apply_overrides(ExperimentConfig(), ["model.mean=scared", "model.std=Scared"])
+    # data-and-protocols.md's SCARED figures, stored as numbers (config.json stays plain)
+    assert cfg.model.mean == (0.5339, 0.3666, 0.4537) and cfg.model.std == (0.2006, 0.1978, 0.2128)
+    assert list(to_dict(cfg)["model"]["mean"]) == [0.5339, 0.3666, 0.4537]
+    assert from_dict(ModelConfig, {"mean": "imagenet"}).mean == (0.485, 0.456, 0.406)
+    assert set(NORMALIZATION_STATISTICS) == {"imagenet", "sceneflow", "scared", "ris2017", "stereomis"}
+    with pytest.raises(ConfigError, match=r"model.mean: 'kitti' names no statistics; named ones: imagenet"):
+        apply_overrides(ExperimentConfig(), ["model.mean=kitti"])

@@ -37,7 +37,7 @@ def test_sceneflow_lists_command(tmp_path, capsys):
     from test_data_layouts import _sceneflow_tree
 
     _sceneflow_tree(tmp_path / "sf")
-    assert main(["data", "sceneflow-lists", str(tmp_path / "sf"), "--out", str(tmp_path / "lists")]) == 0
+    assert main(["data", "sceneflow-lists", str(tmp_path / "sf"), "--out", str(tmp_path / "lists"), "--force"]) == 0
     out = capsys.readouterr().out
     assert "train: 6 pairs (the paper has 35454)" in out and "test: 2 pairs" in out
     assert (tmp_path / "lists" / "sceneflow_cleanpass_test.txt").read_text().count("\n") == 2

@@ -43,7 +43,7 @@ def _sceneflow_tree(root, render_pass="cleanpass"):
 def test_sceneflow_lists_and_dataset(tmp_path):
     _sceneflow_tree(tmp_path)
     with pytest.warns(UserWarning, match=r"Monkaa: 1 left frame\(s\) without a right image or disparity.*9999"):
-        counts = write_sceneflow_lists(tmp_path, tmp_path / "lists")
+        counts = write_sceneflow_lists(tmp_path, tmp_path / "lists", allow_incomplete=True)
     assert counts == {"train": {"FlyingThings3D": 3, "Monkaa": 2, "Driving": 1}, "test": {"FlyingThings3D": 2}}
     rows = read_list(tmp_path / "lists" / "sceneflow_cleanpass_train.txt")
     assert rows[0] == ("FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png",
@@ -365,7 +365,7 @@ def test_kitti_train_and_val_hold_out_the_last_training_frames(tmp_path):
 def test_files_a_layout_names_are_checked_when_the_dataset_is_built(tmp_path):
     _sceneflow_tree(tmp_path / "sf")
     with pytest.warns(UserWarning):
-        write_sceneflow_lists(tmp_path / "sf", tmp_path / "lists")
+        write_sceneflow_lists(tmp_path / "sf", tmp_path / "lists", allow_incomplete=True)
     listed = tmp_path / "lists" / "sceneflow_cleanpass_test.txt"
     listed.write_text(listed.read_text() + "FlyingThings3D/frames_cleanpass/TEST/A/9999/left/0006.png "
                       "FlyingThings3D/frames_cleanpass/TEST/A/9999/right/0006.png "
@@ -392,11 +392,16 @@ def test_sceneflow_lists_are_written_only_when_every_split_is_there(tmp_path, ca
     _sceneflow_tree(tmp_path / "sf")
     shutil.rmtree(tmp_path / "sf" / "FlyingThings3D" / "frames_cleanpass" / "TEST")
     with pytest.raises(LayoutError, match="TEST"), pytest.warns(UserWarning):
-        write_sceneflow_lists(tmp_path / "sf", tmp_path / "lists")
+        write_sceneflow_lists(tmp_path / "sf", tmp_path / "lists", allow_incomplete=True)
     assert not (tmp_path / "lists").exists()
     _sceneflow_tree(tmp_path / "sf2")
+    # counts other than the paper's 35,454 / 4,370 (an incomplete download) write nothing unless forced
     with pytest.warns(UserWarning):
-        assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--out", str(tmp_path / "l2")]) == 0
+        assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--out", str(tmp_path / "l2")]) == 1
+    assert "found train 6 (the paper's split has 35454), test 2" in capsys.readouterr().err
+    assert not (tmp_path / "l2").exists()
+    with pytest.warns(UserWarning):
+        assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--out", str(tmp_path / "l2"), "--force"]) == 0
     assert "train: 6 pairs (the paper has 35454) = FlyingThings3D 3 + Monkaa 2 + Driving 1" in capsys.readouterr().out
     # a merged root must have the disparity folder of every frames folder
     merged = _merge_sceneflow(tmp_path / "sf2", tmp_path / "merged")
@@ -421,3 +426,66 @@ def test_unknown_options_and_a_root_for_synthetic_data_are_refused_by_name(tmp_p
         build_dataset("synthetic", length=1.5)
     with pytest.raises(ValueError, match="max_disp must be a number, got 'abc'"):
         build_dataset("synthetic", max_disp="abc")
+
+
+def test_a_middlebury_scene_missing_a_view_is_refused_not_dropped(tmp_path):
+    _middlebury_tree(tmp_path / "trainingQ")
+    _pair(tmp_path / "trainingQ" / "Motorcycle" / "im0.png", tmp_path / "trainingQ" / "Motorcycle" / "im1.png")
+    (tmp_path / "trainingQ" / "Motorcycle" / "im1.png").unlink()
+    with pytest.raises(LayoutError, match=r"Motorcycle: has im0.png but no im1.png"):
+        build_dataset("middlebury", tmp_path, split="trainingQ")
+    # a MiddEval3-like root: the error names the sub-folders that hold scenes
+    (tmp_path / "trainingQ" / "Motorcycle" / "im0.png").unlink()
+    with pytest.raises(LayoutError, match=r"sub-folders trainingQ hold scenes: pick one with --split trainingQ"):
+        build_dataset("middlebury", tmp_path)
+
+
+def test_eth3d_finds_its_gt_folder_beside_the_scenes(tmp_path):
+    scene = tmp_path / "two_view_training" / "delivery_area_1l"
+    _pair(scene / "im0.png", scene / "im1.png")
+    io.write_pfm(tmp_path / "two_view_training_gt" / "delivery_area_1l" / "disp0GT.pfm", np.full((H, W), 4.0, np.float32))
+    assert float(build_dataset("eth3d", tmp_path / "two_view_training")[0]["disparity"][0, 0]) == 4.0
+    assert float(build_dataset("eth3d", tmp_path, split="two_view_training")[0]["disparity"][0, 0]) == 4.0
+    # 'auto' sees Middlebury-like scenes; a gt_root makes them ETH3D's
+    auto = build_dataset("auto", tmp_path / "two_view_training", gt_root=tmp_path / "two_view_training_gt")
+    assert auto.description.startswith("eth3d") and float(auto[0]["disparity"][0, 0]) == 4.0
+    auto = build_dataset("auto", tmp_path / "two_view_training")  # and so does the folder beside them
+    assert auto.description.startswith("eth3d") and float(auto[0]["disparity"][0, 0]) == 4.0
+
+
+def test_scared_datasets_and_stereomis_sequences_accept_one_name_or_several(tmp_path):
+    _scared_tree(tmp_path / "scared")
+    for given in (8, "8", "dataset_8", [8]):
+        ds = build_dataset("scared", tmp_path / "scared", split="test", datasets=given)
+        assert {e.extra["dataset"] for e in ds.entries} == {8}, given
+    assert len(build_dataset("scared", tmp_path / "scared", split="test", datasets="8,9")) == 30
+    with pytest.raises(ValueError, match="'x' is not a dataset number"):
+        build_dataset("scared", tmp_path / "scared", split="test", datasets="x")
+    _stereomis_tree(tmp_path / "mis")
+    assert {e.extra["sequence"] for e in build_dataset("stereomis", tmp_path / "mis", sequences="P2_1").entries} == {"P2_1"}
+    assert len(build_dataset("stereomis", tmp_path / "mis", sequences="P2_1,P2_2")) == 4
+    with pytest.raises(LayoutError, match=r"no prepared StereoMIS sequence P1 under .*found: P2_1, P2_2"):
+        build_dataset("stereomis", tmp_path / "mis", sequences=["P1", "P2_1"])
+
+
+def test_a_kitti_split_folder_as_root_is_not_read_as_the_other_split(tmp_path):
+    _kitti_tree(tmp_path, ("image_2", "image_3", "disp_occ_0"))
+    with pytest.raises(LayoutError, match=r"is KITTI 2015's training/ folder, but split 'testing' reads testing/"):
+        build_dataset("kitti2015", tmp_path / "training", split="testing")
+    assert len(build_dataset("kitti2015", tmp_path / "training", split="train")) == 2
+    # a copy of testing/ given without a split is read as testing (no GT needed)
+    for i in range(2):
+        _pair(tmp_path / "testing" / "image_2" / f"{i:06d}_10.png", tmp_path / "testing" / "image_3" / f"{i:06d}_10.png")
+    ds = build_dataset("kitti2015", tmp_path / "testing")
+    assert len(ds) == 2 and "disparity" not in ds[0]
+
+
+def test_a_packaged_sceneflow_list_of_another_size_than_the_papers_is_warned_about(tmp_path, monkeypatch):
+    from stereomamba.data import layouts
+
+    _sceneflow_tree(tmp_path / "sf")
+    with pytest.warns(UserWarning):
+        write_sceneflow_lists(tmp_path / "sf", tmp_path / "lists", allow_incomplete=True)
+    monkeypatch.setattr(layouts, "packaged_list", lambda name: tmp_path / "lists" / name)
+    with pytest.warns(UserWarning, match=r"packaged SceneFlow list .* has 2 pairs, the paper's test split 4370"):
+        assert len(build_dataset("sceneflow", tmp_path / "sf", split="test")) == 2

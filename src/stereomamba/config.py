@@ -21,6 +21,15 @@ T = TypeVar("T")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# the authors' per-dataset statistics (RGB, images in [0, 1]): ``model.mean: scared`` and
+# ``model.std: scared`` name them; like any statistics, they are stored with the weights
+NORMALIZATION_STATISTICS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "imagenet": (IMAGENET_MEAN, IMAGENET_STD),
+    "sceneflow": (IMAGENET_MEAN, IMAGENET_STD),
+    "scared": ((0.5339, 0.3666, 0.4537), (0.2006, 0.1978, 0.2128)),
+    "ris2017": ((0.4899, 0.3078, 0.3474), (0.1800, 0.1592, 0.1763)),
+    "stereomis": ((0.2516, 0.3255, 0.5639), (0.2002, 0.2060, 0.2205)),
+}
 
 
 class ConfigError(ValueError):
@@ -299,8 +308,20 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
             f"unknown config key(s): {', '.join(prefix + k for k in unknown)} "
             f"(valid under '{prefix.rstrip('.') or '<root>'}': {', '.join(sorted(names))})"
         )
-    kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
+    kwargs = {k: _coerce(_named_statistics(cls, k, v, prefix), hints[k], prefix + k) for k, v in data.items()}
     return cls(**kwargs)
+
+
+def _named_statistics(cls: type, key: str, value: Any, prefix: str) -> Any:
+    """``model.mean: scared`` -> the SCARED mean of :data:`NORMALIZATION_STATISTICS` (std alike)."""
+    if cls is not ModelConfig or key not in ("mean", "std") or not isinstance(value, str):
+        return value
+    try:
+        mean, std = NORMALIZATION_STATISTICS[value.lower()]
+    except KeyError:
+        raise ConfigError(f"{prefix}{key}: {value!r} names no statistics; named ones: "
+                          f"{', '.join(NORMALIZATION_STATISTICS)} (or give three numbers)") from None
+    return mean if key == "mean" else std
 
 
 def replace(cfg: T, **changes: Any) -> T:

@@ -55,6 +55,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("root", type=Path, help="folder holding FlyingThings3D/, Monkaa/, Driving/")
     p.add_argument("--out", type=Path, default=None, help="where to write (default: the package's data/splits/, in a source checkout only; an installed package needs --out)")
     p.add_argument("--pass", dest="render_pass", choices=("cleanpass", "finalpass"), default="cleanpass")
+    p.add_argument("--force", action="store_true",
+                   help="write the lists even where a split's count differs from the paper's (an incomplete copy)")
 
     p = action("synthetic", "write procedural pairs in the folder layout (PNG + PFM)",
                "stereomamba data synthetic pairs/ --count 100 --size 256x512 --max-disp 96")
@@ -132,7 +134,7 @@ def _sceneflow(args: argparse.Namespace) -> int:
     from ..data.layouts import SCENEFLOW_PAPER_COUNTS, write_sceneflow_lists
 
     out = args.out or _packaged_splits_for_a_checkout()
-    counts = write_sceneflow_lists(args.root, out, args.render_pass)
+    counts = write_sceneflow_lists(args.root, out, args.render_pass, allow_incomplete=args.force)
     for split, by_subset in counts.items():
         n = sum(by_subset.values())
         note = "" if n == SCENEFLOW_PAPER_COUNTS[split] else f" (the paper has {SCENEFLOW_PAPER_COUNTS[split]})"

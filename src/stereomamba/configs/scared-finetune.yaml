@@ -6,6 +6,8 @@
 model_name: stereomamba
 model:
   max_disp: 192
+  # the statistics belong to the weights: keep the SceneFlow weights' ImageNet ones, or name the
+  # authors' SCARED statistics (mean: scared, std: scared; a start from other ones is warned about)
 data:
   dataset: scared
   root: ""

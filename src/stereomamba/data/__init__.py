@@ -65,6 +65,9 @@ def build_dataset(name: str, root: str | Path | None = None, split: str | None =
         from .layouts import detect_layout
 
         name = detect_layout(root, split)
+        scenes = root / split if split else root
+        if name == "middlebury" and ("gt_root" in options or (scenes.parent / f"{scenes.name}_gt").is_dir()):
+            name = "eth3d"  # the same scene folders; ETH3D's ground truth lives in a tree of its own
         label = f"{name} (recognised by 'auto')"
     else:
         label = name

@@ -105,14 +105,23 @@ def list_name(split: str, render_pass: str = "cleanpass") -> str:
     return f"sceneflow_{render_pass}_{split}.txt"
 
 
-def write_sceneflow_lists(root: Path, out_dir: Path, render_pass: str = "cleanpass") -> dict[str, dict[str, int]]:
+def write_sceneflow_lists(root: Path, out_dir: Path, render_pass: str = "cleanpass",
+                          allow_incomplete: bool = False) -> dict[str, dict[str, int]]:
     """Write ``sceneflow_<pass>_{train,test}.txt`` (``left right disparity`` per line, relative);
     returns {split: {subset: pairs}}. Both splits are gathered before either file is written, so
-    a tree that fails for one leaves no half-made set of lists."""
+    a tree that fails for one leaves no half-made set of lists. A split with another count than
+    the paper's (an incomplete download) is refused unless ``allow_incomplete``: a stored list
+    would make every later run use that smaller set."""
     gathered = {split: sceneflow_rows_by_subset(root, split, render_pass) for split in ("train", "test")}
     for split, by_subset in gathered.items():
         if not any(by_subset.values()):
             raise LayoutError(f"no SceneFlow {split} pairs under {root} (expected FlyingThings3D/frames_{render_pass}/...)")
+    counts = {split: sum(len(rows) for rows in by_subset.values()) for split, by_subset in gathered.items()}
+    off = {split: n for split, n in counts.items() if n != SCENEFLOW_PAPER_COUNTS[split]}
+    if off and not allow_incomplete:
+        found = ", ".join(f"{split} {n} (the paper's split has {SCENEFLOW_PAPER_COUNTS[split]})" for split, n in off.items())
+        raise LayoutError(f"{root}: found {found} pairs: an incomplete copy? No list written; pass --force "
+                          "(allow_incomplete=True) to store lists of this copy anyway")
     out_dir.mkdir(parents=True, exist_ok=True)
     for split, by_subset in gathered.items():
         rows = [row for subset_rows in by_subset.values() for row in subset_rows]
@@ -149,6 +158,9 @@ def sceneflow_layout(root: Path, split: str | None = None, render_pass: str = "c
     source = Path(list_file) if list_file else packaged_list(list_name(split, render_pass))
     if source is not None:
         rows = read_list(source)
+        if not list_file and split in SCENEFLOW_PAPER_COUNTS and len(rows) != SCENEFLOW_PAPER_COUNTS[split]:
+            warnings.warn(f"the packaged SceneFlow list {source} has {len(rows)} pairs, the paper's {split} split "
+                          f"{SCENEFLOW_PAPER_COUNTS[split]}", stacklevel=2)
         if rows and not (root / rows[0][0]).is_file() and (root / _without_subset(rows[0][0])).is_file():
             # a merged root: the same files without the FlyingThings3D/, Monkaa/, Driving/ prefix
             rows = [tuple(_without_subset(p) for p in row) for row in rows]  # type: ignore[misc]
@@ -226,7 +238,8 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
     base = root / ("training_data" if split == "train" else "test_data")
     require_dir(base, f"the SCARED {'training_data' if split == 'train' else 'test_data'} folder "
                 "(processed layout: test_data/dataset_8/keyframe_0/data/left_rectified/000000.png ...)")
-    wanted = set(datasets) if datasets is not None else (set(SCARED_TRAIN_DATASETS) if split == "train" else {8, 9})
+    wanted = _dataset_numbers(datasets) if datasets is not None else (
+        set(SCARED_TRAIN_DATASETS) if split == "train" else {8, 9})
     keyframes = [k for k in _keyframe_dirs(base, r"dataset_?(\d+)") if k[0] in wanted]
     if not keyframes:
         raise LayoutError(f"no dataset*/keyframe* folders for datasets {sorted(wanted)} under {base}")
@@ -236,6 +249,30 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
     if split == "test" and datasets is None:
         _check_scared_test_counts(entries, base)
     return entries
+
+
+def _names(value: Any, what: str) -> list[str]:
+    """An option naming one or several things: ``P1``, ``P1,P2_0`` or a list (YAML ``[P1, P2_0]``)."""
+    if isinstance(value, (str, int)) and not isinstance(value, bool):
+        items = [v.strip() for v in str(value).split(",")]
+    elif isinstance(value, (list, tuple, set)):
+        items = [str(v).strip() for v in value]
+    else:
+        raise ValueError(f"{what} must be a name, a comma-separated list or a list, got {value!r}")
+    if not items or any(not v for v in items):
+        raise ValueError(f"{what}: an empty name in {value!r}")
+    return items
+
+
+def _dataset_numbers(datasets: Any) -> set[int]:
+    """SCARED's ``datasets`` option: ``8``, ``8,9`` or ``[8, 9]`` (``dataset_8`` also accepted)."""
+    numbers = set()
+    for item in _names(datasets, "SCARED's datasets option"):
+        digits = item.lower().removeprefix("dataset").lstrip("_")
+        if not digits.isdigit():
+            raise ValueError(f"SCARED's datasets option: {item!r} is not a dataset number (e.g. datasets=[8, 9])")
+        numbers.add(int(digits))
+    return numbers
 
 
 def _check_scared_test_counts(entries: list[PairEntry], base: Path) -> None:
@@ -261,6 +298,7 @@ KITTI_SPLITS = ("training", "testing", "train", "val")
 
 def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ: bool, year: str,
            calib_keys: tuple[str, str] = ("P_rect_02", "P_rect_03")) -> list[PairEntry]:
+    split_given = split is not None
     split = split or "training"
     folder = {"train": "training", "val": "training", "training": "training", "test": "testing",
               "testing": "testing"}.get(split)
@@ -268,8 +306,18 @@ def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ:
         raise ValueError(f"KITTI split must be one of {', '.join(KITTI_SPLITS)} (train/val: frames below / from "
                          f"{KITTI_VAL_FROM:06d} of training), got {split!r}")
     left_name, right_name, occ_name, noc_name = names
-    # a root that holds the split's folders itself (e.g. a copy of training/) is accepted as that split
-    base = root if (root / left_name).is_dir() and not (root / folder).is_dir() else root / folder
+    base = root / folder
+    if (root / left_name).is_dir() and not (root / folder).is_dir():
+        # a root that holds the split's folders itself (e.g. a copy of training/) is accepted as the
+        # asked-for split, unless its name says it is the other one
+        own = root.name if root.name in ("training", "testing") else None
+        if own is not None and own != folder:
+            if split_given:
+                raise LayoutError(f"--root {root} is KITTI {year}'s {own}/ folder, but split {split!r} reads "
+                                  f"{folder}/: give the folder that holds {folder}/ (here {root.parent}), or "
+                                  f"split {own!r}")
+            folder = own
+        base = root
     left_dir = require_dir(base / left_name, f"KITTI {year} left images ({folder}/{left_name}/000000_10.png)")
     right_dir = require_dir(base / right_name, f"KITTI {year} right images ({folder}/{right_name}/)")
     disp_dir = base / (occ_name if occ else noc_name)
@@ -348,12 +396,24 @@ def middlebury_convention(scene: Path) -> str | None:
     return present[0] if present else None
 
 
+def _refuse_half_pair(scene: Path) -> None:
+    """A folder with one view of a convention but not the other is a broken scene: dropping it
+    would quietly average a benchmark over fewer scenes."""
+    for year, (a, b) in MIDDLEBURY_VIEWS.items():
+        found, other = _image(scene, a), _image(scene, b)
+        if (found is None) != (other is None):
+            present, missing = (found, b) if found is not None else (other, a)
+            raise LayoutError(f"{scene}: has {present.name} but no {missing}.png (or another image type), the "  # type: ignore[union-attr]
+                              f"other view of a Middlebury {year} scene: a missing or misnamed file?")
+
+
 def middlebury_scene(scene: Path, nonocc: bool = False, factor: float | None = None) -> PairEntry | None:
     """One scene folder in whichever Middlebury convention it follows (None when none fits)."""
     from ..geometry.calibration import load_middlebury_calib
 
     convention = middlebury_convention(scene)
     if convention is None:
+        _refuse_half_pair(scene)
         return None
     left, right = (_image(scene, stem) for stem in MIDDLEBURY_VIEWS[convention])
     if convention == "2014":
@@ -394,15 +454,24 @@ def middlebury_layout(root: Path, split: str | None = None, nonocc: bool = False
     entries = [e for scene in sorted(p for p in base.iterdir() if p.is_dir())
                if (e := middlebury_scene(scene, nonocc, factor)) is not None]
     if not entries:
-        raise LayoutError(f"no Middlebury scenes under {base}: expected folders holding im0.png + im1.png "
-                          "(2014/2021), view1.png + view5.png (2005/06) or im2 + im6 (2003)")
+        holders = [d.name for d in sorted(p for p in base.iterdir() if p.is_dir())
+                   if any(middlebury_convention(q) for q in d.iterdir() if q.is_dir())]
+        hint = (f"; its sub-folders {', '.join(holders)} hold scenes: pick one with --split "
+                f"{holders[0]} (or data.train_split / val_split)") if holders else ""
+        raise LayoutError(f"no Middlebury / ETH3D scenes under {base}: expected folders holding im0.png + im1.png "
+                          f"(2014/2021, ETH3D), view1.png + view5.png (2005/06) or im2 + im6 (2003){hint}")
     return entries
 
 
 def eth3d_layout(root: Path, split: str | None = None, gt_root: str | Path | None = None, nonocc: bool = False,
                  **_: Any) -> list[PairEntry]:
     """ETH3D two-view: ``<scene>/im0.png im1.png calib.txt``; ground truth ``disp0GT.pfm`` and
-    ``mask0nocc.png`` in the scene folder or in ``gt_root/<scene>/`` (two_view_training_gt)."""
+    ``mask0nocc.png`` in the scene folder or in ``gt_root/<scene>/`` (two_view_training_gt); without
+    ``gt_root``, a ``<root>_gt/`` folder beside the scenes' folder (ETH3D's own download layout,
+    ``two_view_training/`` + ``two_view_training_gt/``) is used when it exists."""
+    base = root / split if split else root
+    if gt_root is None and (base.parent / f"{base.name}_gt").is_dir():
+        gt_root = base.parent / f"{base.name}_gt"
     if gt_root is None:
         return middlebury_layout(root, split, nonocc)
     require_dir(Path(gt_root), "the ETH3D ground truth (gt_root: two_view_training_gt/<scene>/disp0GT.pfm)")
@@ -456,9 +525,14 @@ def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[s
     with ``<sequence>/stereo_calib.json``."""
     base = root / split if split else root
     require_dir(base, "the prepared StereoMIS sequences")
-    wanted = set(sequences) if sequences is not None else None
+    wanted = set(_names(sequences, "StereoMIS's sequences option")) if sequences is not None else None
     seqs = [p for p in sorted(base.iterdir()) if p.is_dir() and (p / "left").is_dir()
             and (wanted is None or p.name in wanted)]
+    absent = sorted(wanted - {p.name for p in seqs}) if wanted is not None else []
+    if absent:
+        found = sorted(p.name for p in base.iterdir() if p.is_dir() and (p / "left").is_dir())
+        raise LayoutError(f"no prepared StereoMIS sequence {', '.join(absent)} under {base} (<name>/left/, "
+                          f"<name>/right/); found: {', '.join(found) or 'none'}")
     if not seqs:
         raise LayoutError(f"expected prepared StereoMIS sequences <name>/left/, <name>/right/ under {base} "
                           "(run 'stereomamba data stereomis-prepare RAW OUT' first)")
