@@ -87,6 +87,30 @@ def test_a_failed_build_is_remembered_not_recompiled_by_every_process(no_compile
     assert not ok and len(calls) == 1  # not compiled again
 
 
+def test_a_build_killed_for_memory_is_retried_by_the_next_process(no_compiler, monkeypatch):
+    import shutil
+    import sys
+
+    import torch.utils.cpp_extension as cpp_extension
+
+    monkeypatch.setenv("CXX", sys.executable)
+    if shutil.which("ninja") is None:
+        pytest.skip("ninja is not installed")
+    calls = []
+
+    def killed_load(**kwargs):
+        calls.append(kwargs["name"])
+        raise RuntimeError("Error building extension\nc++: fatal error: Killed signal terminated program cc1plus\n"
+                           "ninja: build stopped")
+
+    monkeypatch.setattr(cpp_extension, "load", killed_load)
+    for attempt in (1, 2):
+        cpp_kernel._build.cache_clear()  # a new process each time
+        with pytest.warns(RuntimeWarning, match="Killed signal"):
+            ok, _ = cpp_kernel.status()
+        assert not ok and len(calls) == attempt  # built again: an out-of-memory kill is not remembered
+
+
 def test_device_rules(monkeypatch):
     monkeypatch.delenv(backends.ENV_VAR, raising=False)
     # a device no compiled backend handles always gets pure PyTorch

@@ -104,6 +104,16 @@ def _failure_reason(exc: Exception) -> str:
     return lines[-1] if lines else ""
 
 
+# a build that failed for one of these reasons may well succeed next time: not remembered
+_TRANSIENT_FAILURES = ("Killed", "terminated by signal", "No space left", "Cannot allocate memory",
+                       "virtual memory exhausted", "Resource temporarily unavailable", "Interrupted")
+
+
+def _is_transient(text: str) -> bool:
+    """A build killed for memory, a full disk or an interrupt, rather than a compile error."""
+    return any(needle in text for needle in _TRANSIENT_FAILURES)
+
+
 def _put_pip_ninja_on_path() -> None:
     """torch looks for ``ninja`` on PATH; the pip package installs it beside the interpreter, which
     is not on PATH when a virtual environment's python is run without activating it."""
@@ -156,7 +166,7 @@ def _build() -> tuple[ModuleType | None, str]:
             )
     except Exception as exc:  # no ninja, a compiler error, read-only cache, ...: fall back, say why
         reason = f"{type(exc).__name__}: {_failure_reason(exc)[:200]}"
-        if failed_marker is not None:
+        if failed_marker is not None and not _is_transient(str(exc)):
             with contextlib.suppress(OSError):  # a read-only cache cannot remember; it retries next time
                 failed_marker.write_text(reason + "\n")
         return _unavailable(reason)
