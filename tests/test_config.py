@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from stereomamba.config import (
@@ -95,4 +97,12 @@ def test_normalisation_statistics_by_name():
     assert from_dict(ModelConfig, {"mean": "imagenet"}).mean == (0.485, 0.456, 0.406)
     assert set(NORMALIZATION_STATISTICS) == {"imagenet", "sceneflow", "scared", "ris2017", "stereomis"}
     with pytest.raises(ConfigError, match=r"model.mean: 'kitti' names no statistics; named ones: imagenet"):
-        apply_overrides(ExperimentConfig(), ["model.mean=kitti"])
+        apply_overrides(ExperimentConfig(), ["model.mean=kitti", "model.std=kitti"])
+    # a mean of one dataset with the std of another normalises for neither
+    with pytest.raises(ConfigError, match=r"model.mean names 'scared' but model.std is \[0.229, 0.224, 0.225\]"):
+        apply_overrides(ExperimentConfig(), ["model.mean=scared"])
+    with pytest.raises(ConfigError, match="mean names 'scared' but std names 'ris2017'"):
+        from_dict(ModelConfig, {"mean": "scared", "std": "ris2017"})
+    # the constructor and dataclasses.replace resolve names too
+    assert ModelConfig(mean=" SCARED", std="scared").std == (0.2006, 0.1978, 0.2128)
+    assert dataclasses.replace(ModelConfig(), mean="stereomis", std="stereomis").mean == (0.2516, 0.3255, 0.5639)

@@ -400,6 +400,9 @@ def test_sceneflow_lists_are_written_only_when_every_split_is_there(tmp_path, ca
         assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--out", str(tmp_path / "l2")]) == 1
     assert "found train 6 (the paper's split has 35454), test 2" in capsys.readouterr().err
     assert not (tmp_path / "l2").exists()
+    # --force into the package's own folder would serve that copy's lists to every later run
+    assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--force"]) == 1
+    assert "--force needs --out DIR" in capsys.readouterr().err
     with pytest.warns(UserWarning):
         assert main(["data", "sceneflow-lists", str(tmp_path / "sf2"), "--out", str(tmp_path / "l2"), "--force"]) == 0
     assert "train: 6 pairs (the paper has 35454) = FlyingThings3D 3 + Monkaa 2 + Driving 1" in capsys.readouterr().out
@@ -430,17 +433,25 @@ def test_unknown_options_and_a_root_for_synthetic_data_are_refused_by_name(tmp_p
 
 def test_a_middlebury_scene_missing_a_view_is_refused_not_dropped(tmp_path):
     _middlebury_tree(tmp_path / "trainingQ")
-    _pair(tmp_path / "trainingQ" / "Motorcycle" / "im0.png", tmp_path / "trainingQ" / "Motorcycle" / "im1.png")
-    (tmp_path / "trainingQ" / "Motorcycle" / "im1.png").unlink()
+    moto = tmp_path / "trainingQ" / "Motorcycle"
+    _pair(moto / "im0.png", moto / "im1.png")
+    io.write_pfm(moto / "disp0GT.pfm", np.full((H, W), 3.0, np.float32))
+    (moto / "im1.png").unlink()
     with pytest.raises(LayoutError, match=r"Motorcycle: has im0.png but no im1.png"):
         build_dataset("middlebury", tmp_path, split="trainingQ")
+    # a folder that is no scene (no calib.txt, no disp*) with a lone view is only warned about
+    (moto / "disp0GT.pfm").unlink()
+    _img(tmp_path / "trainingQ" / "results" / "im0.png")
+    with pytest.warns(UserWarning, match=r"results: has im0.png but no im1.png.*not read as a scene"):
+        assert len(build_dataset("middlebury", tmp_path, split="trainingQ")) == 2
     # a MiddEval3-like root: the error names the sub-folders that hold scenes
-    (tmp_path / "trainingQ" / "Motorcycle" / "im0.png").unlink()
+    (moto / "im0.png").unlink()
+    (tmp_path / "trainingQ" / "results" / "im0.png").unlink()
     with pytest.raises(LayoutError, match=r"sub-folders trainingQ hold scenes: pick one with --split trainingQ"):
         build_dataset("middlebury", tmp_path)
 
 
-def test_eth3d_finds_its_gt_folder_beside_the_scenes(tmp_path):
+def test_eth3d_finds_its_gt_folder_beside_the_scenes(tmp_path, monkeypatch):
     scene = tmp_path / "two_view_training" / "delivery_area_1l"
     _pair(scene / "im0.png", scene / "im1.png")
     io.write_pfm(tmp_path / "two_view_training_gt" / "delivery_area_1l" / "disp0GT.pfm", np.full((H, W), 4.0, np.float32))
@@ -451,16 +462,24 @@ def test_eth3d_finds_its_gt_folder_beside_the_scenes(tmp_path):
     assert auto.description.startswith("eth3d") and float(auto[0]["disparity"][0, 0]) == 4.0
     auto = build_dataset("auto", tmp_path / "two_view_training")  # and so does the folder beside them
     assert auto.description.startswith("eth3d") and float(auto[0]["disparity"][0, 0]) == 4.0
+    monkeypatch.chdir(tmp_path / "two_view_training")  # also from inside the scenes' folder
+    assert float(build_dataset("eth3d", ".")[0]["disparity"][0, 0]) == 4.0
+    # a ground-truth folder without any scene's disp0GT.pfm is the wrong folder, not "no GT"
+    (tmp_path / "elsewhere" / "delivery_area_1l").mkdir(parents=True)
+    with pytest.raises(LayoutError, match=r"elsewhere holds no <scene>/disp0GT.pfm for any of the 1 scene"):
+        build_dataset("eth3d", tmp_path / "two_view_training", gt_root=tmp_path / "elsewhere")
 
 
 def test_scared_datasets_and_stereomis_sequences_accept_one_name_or_several(tmp_path):
     _scared_tree(tmp_path / "scared")
-    for given in (8, "8", "dataset_8", [8]):
+    for given in (8, "8", "dataset_8", [8], np.int64(8), range(8, 9), np.array([8])):
         ds = build_dataset("scared", tmp_path / "scared", split="test", datasets=given)
         assert {e.extra["dataset"] for e in ds.entries} == {8}, given
     assert len(build_dataset("scared", tmp_path / "scared", split="test", datasets="8,9")) == 30
     with pytest.raises(ValueError, match="'x' is not a dataset number"):
         build_dataset("scared", tmp_path / "scared", split="test", datasets="x")
+    with pytest.raises(LayoutError, match=r"no dataset 90 under .*test_data.*found: 8, 9"):
+        build_dataset("scared", tmp_path / "scared", split="test", datasets="8,90")  # a typo, not a smaller set
     _stereomis_tree(tmp_path / "mis")
     assert {e.extra["sequence"] for e in build_dataset("stereomis", tmp_path / "mis", sequences="P2_1").entries} == {"P2_1"}
     assert len(build_dataset("stereomis", tmp_path / "mis", sequences="P2_1,P2_2")) == 4
@@ -468,11 +487,14 @@ def test_scared_datasets_and_stereomis_sequences_accept_one_name_or_several(tmp_
         build_dataset("stereomis", tmp_path / "mis", sequences=["P1", "P2_1"])
 
 
-def test_a_kitti_split_folder_as_root_is_not_read_as_the_other_split(tmp_path):
+def test_a_kitti_split_folder_as_root_is_not_read_as_the_other_split(tmp_path, monkeypatch):
     _kitti_tree(tmp_path, ("image_2", "image_3", "disp_occ_0"))
     with pytest.raises(LayoutError, match=r"is KITTI 2015's training/ folder, but split 'testing' reads testing/"):
         build_dataset("kitti2015", tmp_path / "training", split="testing")
     assert len(build_dataset("kitti2015", tmp_path / "training", split="train")) == 2
+    monkeypatch.chdir(tmp_path / "training")  # the folder's name also counts when given as '.'
+    with pytest.raises(LayoutError, match="training/ folder, but split 'test' reads testing/"):
+        build_dataset("kitti2015", ".", split="test")
     # a copy of testing/ given without a split is read as testing (no GT needed)
     for i in range(2):
         _pair(tmp_path / "testing" / "image_2" / f"{i:06d}_10.png", tmp_path / "testing" / "image_3" / f"{i:06d}_10.png")

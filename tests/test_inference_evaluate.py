@@ -314,8 +314,16 @@ def test_depth_in_different_units_is_not_averaged():
     kitti = {"fx": 100.0, "baseline": 0.5, "units": "m", "source": "calib_cam_to_cam.txt"}
     midd = {"fx": 100.0, "baseline": 50.0, "units": "mm", "source": "calib.txt"}
     data = [_sample("a", np.full((2, 2), 20.0), calib=kitti), _sample("b", np.full((2, 2), 20.0), calib=midd)]
-    with pytest.raises(ValueError, match=r"different units \(m, mm\)"):
-        evaluate(_constant(10.0), data, EvalOptions("disparity"), progress=False)
+    calls = []
+
+    def counting(left, right):
+        calls.append(1)
+        return np.full(left.shape[:2], 10.0, np.float32)
+
+    # refused at the frame that differs, naming it
+    with pytest.raises(ValueError, match=r"frame 'b': its calibration gives depth in mm, the frames before it in m"):
+        evaluate(counting, data, EvalOptions("disparity"), progress=False)
+    assert len(calls) == 2
 
 
 def test_scared_paper_reports_a_keyframe_left_out_of_a_metric(tmp_path):
@@ -323,7 +331,7 @@ def test_scared_paper_reports_a_keyframe_left_out_of_a_metric(tmp_path):
     far = np.full((4, 4), 250.0)  # GT everywhere, but none in 0 < gt < 192: no EPE, a depth MAE
     data = [_sample("dataset_8/keyframe_0/0", np.full((4, 4), 20.0), calib=calib),
             _sample("dataset_8/keyframe_1/0", far, calib=calib)]
-    with pytest.warns(UserWarning, match=r"leave out group\(s\).*epe: 1"):
+    with pytest.warns(UserWarning, match=r"group\(s\) in the overall means \(epe: 1"):
         rows, summary = evaluate(_constant(25.0), data, EvalOptions("scared-paper"), progress=False)
     overall = summary["overall"]
     assert overall["epe"] == pytest.approx(5.0)  # keyframe 0 alone
@@ -336,7 +344,7 @@ def test_scared_paper_reports_a_keyframe_left_out_of_a_metric(tmp_path):
     assert stored["overall"]["left_out"]["epe"] == 1
 
 
-def test_an_infinite_psnr_does_not_swallow_the_overall_mean():
+def test_an_infinite_psnr_does_not_swallow_the_overall_mean(tmp_path):
     left, right = make_shifted_pair(40, 256, 6)
     noisy = np.clip(right + np.random.default_rng(0).normal(0, 0.05, right.shape), 0, 1).astype(np.float32)
     same = [_sample("same", np.zeros((40, 256)), left, left), _sample("noisy", np.zeros((40, 256)), left, noisy)]
@@ -345,6 +353,18 @@ def test_an_infinite_psnr_does_not_swallow_the_overall_mean():
     assert rows[0]["psnr"] == np.inf and np.isfinite(rows[1]["psnr"])
     assert summary["overall"]["psnr"] == pytest.approx(rows[1]["psnr"])
     assert summary["overall"]["left_out"] == {"psnr": 1}
-    # only identical frames: the mean of perfect scores stays perfect
-    _, perfect = evaluate(_constant(0.0), same[:1], EvalOptions("photometric"), progress=False)
+    # only identical frames: the mean of perfect scores stays perfect, and summary.json says "inf"
+    rows, perfect = evaluate(_constant(0.0), same[:1], EvalOptions("photometric"), progress=False)
     assert perfect["overall"]["psnr"] == np.inf and "left_out" not in perfect["overall"]
+    stored = json.loads(write_reports(tmp_path, rows, perfect)["json"].read_text())
+    assert stored["overall"]["psnr"] == "inf"
+
+
+def test_frames_left_out_of_a_group_mean_are_warned_about():
+    calib = _scared_calib(1000.0, -4.0)
+    data = [_sample("dataset_8/keyframe_0/0", np.full((4, 4), 20.0), calib=calib),
+            _sample("dataset_8/keyframe_0/1", np.full((4, 4), 250.0), calib=calib)]  # no EPE for this frame
+    with pytest.warns(UserWarning, match=r"frame\(s\) in the group means \(epe: 1"):
+        _, summary = evaluate(_constant(25.0), data, EvalOptions("scared-paper"), progress=False)
+    assert summary["groups"]["dataset_8/keyframe_0"]["left_out"]["epe"] == 1
+    assert "left_out" not in summary["overall"]

@@ -106,6 +106,8 @@ class ModelConfig:
     sgbm_color: bool = False
 
     def __post_init__(self) -> None:
+        if isinstance(self.mean, str) or isinstance(self.std, str):  # ModelConfig(mean="scared", std="scared")
+            self.mean, self.std = resolve_statistics(self.mean, self.std)
         # values that would otherwise fail deep inside a builder (ZeroDivisionError, empty layers)
         positive = ("max_disp", "patch_size", "d_state", "fusion_channels", "cross_d_model", "cross_d_state",
                     "cross_headdim", "cross_expand", "cross_d_conv", "cross_chunk_size", "num_groups",
@@ -308,20 +310,45 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
             f"unknown config key(s): {', '.join(prefix + k for k in unknown)} "
             f"(valid under '{prefix.rstrip('.') or '<root>'}': {', '.join(sorted(names))})"
         )
-    kwargs = {k: _coerce(_named_statistics(cls, k, v, prefix), hints[k], prefix + k) for k, v in data.items()}
+    if cls is ModelConfig and any(isinstance(data.get(k), str) for k in ("mean", "std")):
+        data = dict(data)
+        data["mean"], data["std"] = resolve_statistics(data.get("mean", IMAGENET_MEAN), data.get("std", IMAGENET_STD),
+                                                       prefix)
+    kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
     return cls(**kwargs)
 
 
-def _named_statistics(cls: type, key: str, value: Any, prefix: str) -> Any:
-    """``model.mean: scared`` -> the SCARED mean of :data:`NORMALIZATION_STATISTICS` (std alike)."""
-    if cls is not ModelConfig or key not in ("mean", "std") or not isinstance(value, str):
-        return value
+def resolve_statistics(mean: Any, std: Any, prefix: str = "model.") -> tuple[Any, Any]:
+    """``mean`` / ``std`` with names of :data:`NORMALIZATION_STATISTICS` (``"scared"``) replaced
+    by their numbers. A name on one side needs the same statistics on the other: a mean of one
+    dataset with the std of another normalises for neither."""
+    named = {k: v for k, v in (("mean", mean), ("std", std)) if isinstance(v, str)}
+    if not named:
+        return mean, std
+    keys = {k: v.strip().lower() for k, v in named.items()}
+    for k, name in keys.items():
+        if name not in NORMALIZATION_STATISTICS:
+            raise ConfigError(f"{prefix}{k}: {named[k]!r} names no statistics; named ones: "
+                              f"{', '.join(NORMALIZATION_STATISTICS)} (or give three numbers)")
+    if len(set(keys.values())) > 1:
+        raise ConfigError(f"{prefix}mean names {named['mean']!r} but {prefix}std names {named['std']!r}: "
+                          "the two statistics belong to one dataset")
+    name = next(iter(keys.values()))
+    want_mean, want_std = NORMALIZATION_STATISTICS[name]
+    for k, value, want in (("mean", mean, want_mean), ("std", std, want_std)):
+        if k not in named and not _same_numbers(value, want):
+            given = next(iter(named))
+            raise ConfigError(f"{prefix}{given} names {name!r} but {prefix}{k} is {list(value)}, not {name!r}'s "
+                              f"{list(want)}: give {prefix}{k}: {name} too (the two statistics belong to one dataset)")
+    return want_mean, want_std
+
+
+def _same_numbers(value: Any, want: tuple[float, ...]) -> bool:
     try:
-        mean, std = NORMALIZATION_STATISTICS[value.lower()]
-    except KeyError:
-        raise ConfigError(f"{prefix}{key}: {value!r} names no statistics; named ones: "
-                          f"{', '.join(NORMALIZATION_STATISTICS)} (or give three numbers)") from None
-    return mean if key == "mean" else std
+        return len(value) == len(want) and all(math.isclose(float(a), b, rel_tol=0, abs_tol=1e-12)
+                                                for a, b in zip(value, want))
+    except (TypeError, ValueError):
+        return False
 
 
 def replace(cfg: T, **changes: Any) -> T:

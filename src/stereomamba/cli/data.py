@@ -133,6 +133,9 @@ def _packaged_splits_for_a_checkout() -> Path:
 def _sceneflow(args: argparse.Namespace) -> int:
     from ..data.layouts import SCENEFLOW_PAPER_COUNTS, write_sceneflow_lists
 
+    if args.force and args.out is None:
+        raise ValueError("--force needs --out DIR: lists of an incomplete copy written into the package would be "
+                         "used by every later SceneFlow run")
     out = args.out or _packaged_splits_for_a_checkout()
     counts = write_sceneflow_lists(args.root, out, args.render_pass, allow_incomplete=args.force)
     for split, by_subset in counts.items():

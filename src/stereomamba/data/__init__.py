@@ -62,11 +62,10 @@ def build_dataset(name: str, root: str | Path | None = None, split: str | None =
     if not root.is_dir():
         raise LayoutError(f"dataset {name!r}: root {root} is not a folder")
     if name == "auto":
-        from .layouts import detect_layout
+        from .layouts import detect_layout, gt_folder_beside
 
         name = detect_layout(root, split)
-        scenes = root / split if split else root
-        if name == "middlebury" and ("gt_root" in options or (scenes.parent / f"{scenes.name}_gt").is_dir()):
+        if name == "middlebury" and ("gt_root" in options or gt_folder_beside(root / split if split else root)):
             name = "eth3d"  # the same scene folders; ETH3D's ground truth lives in a tree of its own
         label = f"{name} (recognised by 'auto')"
     else:

@@ -6,6 +6,7 @@ Each layout documents the tree it expects; a root that does not match raises
 
 from __future__ import annotations
 
+import numbers
 import re
 import warnings
 from collections.abc import Iterable
@@ -160,7 +161,8 @@ def sceneflow_layout(root: Path, split: str | None = None, render_pass: str = "c
         rows = read_list(source)
         if not list_file and split in SCENEFLOW_PAPER_COUNTS and len(rows) != SCENEFLOW_PAPER_COUNTS[split]:
             warnings.warn(f"the packaged SceneFlow list {source} has {len(rows)} pairs, the paper's {split} split "
-                          f"{SCENEFLOW_PAPER_COUNTS[split]}", stacklevel=2)
+                          f"{SCENEFLOW_PAPER_COUNTS[split]}: written from an incomplete copy? Delete it (the folders "
+                          "are then scanned) or write it again from a full copy", stacklevel=3)
         if rows and not (root / rows[0][0]).is_file() and (root / _without_subset(rows[0][0])).is_file():
             # a merged root: the same files without the FlyingThings3D/, Monkaa/, Driving/ prefix
             rows = [tuple(_without_subset(p) for p in row) for row in rows]  # type: ignore[misc]
@@ -240,7 +242,12 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
                 "(processed layout: test_data/dataset_8/keyframe_0/data/left_rectified/000000.png ...)")
     wanted = _dataset_numbers(datasets) if datasets is not None else (
         set(SCARED_TRAIN_DATASETS) if split == "train" else {8, 9})
-    keyframes = [k for k in _keyframe_dirs(base, r"dataset_?(\d+)") if k[0] in wanted]
+    found = _keyframe_dirs(base, r"dataset_?(\d+)")
+    absent = sorted(wanted - {k[0] for k in found}) if datasets is not None else []
+    if absent:
+        raise LayoutError(f"no dataset {', '.join(map(str, absent))} under {base} (dataset*/keyframe*/); found: "
+                          f"{', '.join(map(str, sorted({k[0] for k in found}))) or 'none'}")
+    keyframes = [k for k in found if k[0] in wanted]
     if not keyframes:
         raise LayoutError(f"no dataset*/keyframe* folders for datasets {sorted(wanted)} under {base}")
     entries = []
@@ -253,9 +260,11 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
 
 def _names(value: Any, what: str) -> list[str]:
     """An option naming one or several things: ``P1``, ``P1,P2_0`` or a list (YAML ``[P1, P2_0]``)."""
-    if isinstance(value, (str, int)) and not isinstance(value, bool):
+    if isinstance(value, bool):
+        raise ValueError(f"{what} must be a name, a comma-separated list or a list, got {value!r}")
+    if isinstance(value, (str, numbers.Integral)):
         items = [v.strip() for v in str(value).split(",")]
-    elif isinstance(value, (list, tuple, set)):
+    elif isinstance(value, Iterable):  # a list, range, set, numpy array, dict keys, ...
         items = [str(v).strip() for v in value]
     else:
         raise ValueError(f"{what} must be a name, a comma-separated list or a list, got {value!r}")
@@ -310,7 +319,7 @@ def _kitti(root: Path, split: str | None, names: tuple[str, str, str, str], occ:
     if (root / left_name).is_dir() and not (root / folder).is_dir():
         # a root that holds the split's folders itself (e.g. a copy of training/) is accepted as the
         # asked-for split, unless its name says it is the other one
-        own = root.name if root.name in ("training", "testing") else None
+        own = root.resolve().name if root.resolve().name in ("training", "testing") else None
         if own is not None and own != folder:
             if split_given:
                 raise LayoutError(f"--root {root} is KITTI {year}'s {own}/ folder, but split {split!r} reads "
@@ -397,14 +406,19 @@ def middlebury_convention(scene: Path) -> str | None:
 
 
 def _refuse_half_pair(scene: Path) -> None:
-    """A folder with one view of a convention but not the other is a broken scene: dropping it
-    would quietly average a benchmark over fewer scenes."""
+    """A scene folder (it holds ``calib.txt`` or a ``disp*`` file) with one view of a convention but
+    not the other is broken: dropping it would quietly average a benchmark over fewer scenes. Any
+    other folder with a lone view (a results folder, a stray image) is only warned about."""
     for year, (a, b) in MIDDLEBURY_VIEWS.items():
         found, other = _image(scene, a), _image(scene, b)
         if (found is None) != (other is None):
             present, missing = (found, b) if found is not None else (other, a)
-            raise LayoutError(f"{scene}: has {present.name} but no {missing}.png (or another image type), the "  # type: ignore[union-attr]
-                              f"other view of a Middlebury {year} scene: a missing or misnamed file?")
+            message = (f"{scene}: has {present.name} but no {missing}.png (or another image type), the "  # type: ignore[union-attr]
+                       f"other view of a Middlebury {year} scene")
+            if (scene / "calib.txt").is_file() or any(scene.glob("disp*")):
+                raise LayoutError(f"{message}: a missing or misnamed file?")
+            warnings.warn(f"{message}; not read as a scene", stacklevel=4)
+            return
 
 
 def middlebury_scene(scene: Path, nonocc: bool = False, factor: float | None = None) -> PairEntry | None:
@@ -451,7 +465,7 @@ def middlebury_layout(root: Path, split: str | None = None, nonocc: bool = False
     own = middlebury_scene(base, nonocc, factor)
     if own is not None:
         return [own]
-    entries = [e for scene in sorted(p for p in base.iterdir() if p.is_dir())
+    entries = [e for scene in _subdirs(base) if not scene.name.startswith("__MACOSX")
                if (e := middlebury_scene(scene, nonocc, factor)) is not None]
     if not entries:
         holders = [d.name for d in sorted(p for p in base.iterdir() if p.is_dir())
@@ -463,15 +477,23 @@ def middlebury_layout(root: Path, split: str | None = None, nonocc: bool = False
     return entries
 
 
+def gt_folder_beside(scenes: Path) -> Path | None:
+    """ETH3D's download layout: ``two_view_training_gt/`` beside ``two_view_training/`` (any
+    ``<folder>_gt``), found also when ``scenes`` is ``.``."""
+    scenes = scenes.resolve()
+    candidate = scenes.parent / f"{scenes.name}_gt"
+    return candidate if candidate.is_dir() else None
+
+
 def eth3d_layout(root: Path, split: str | None = None, gt_root: str | Path | None = None, nonocc: bool = False,
                  **_: Any) -> list[PairEntry]:
     """ETH3D two-view: ``<scene>/im0.png im1.png calib.txt``; ground truth ``disp0GT.pfm`` and
     ``mask0nocc.png`` in the scene folder or in ``gt_root/<scene>/`` (two_view_training_gt); without
     ``gt_root``, a ``<root>_gt/`` folder beside the scenes' folder (ETH3D's own download layout,
     ``two_view_training/`` + ``two_view_training_gt/``) is used when it exists."""
-    base = root / split if split else root
-    if gt_root is None and (base.parent / f"{base.name}_gt").is_dir():
-        gt_root = base.parent / f"{base.name}_gt"
+    beside = gt_folder_beside(root / split if split else root)
+    if gt_root is None and beside is not None:
+        gt_root = beside
     if gt_root is None:
         return middlebury_layout(root, split, nonocc)
     require_dir(Path(gt_root), "the ETH3D ground truth (gt_root: two_view_training_gt/<scene>/disp0GT.pfm)")
@@ -484,6 +506,9 @@ def eth3d_layout(root: Path, split: str | None = None, gt_root: str | Path | Non
             e.mask = _image(e.left.parent, "mask0nocc") or _image(gt, "mask0nocc")
             if e.mask is None:
                 raise LayoutError(f"{e.name}: nonocc=True needs mask0nocc.png in {e.left.parent} or {gt}")
+    if all(e.disparity is None for e in entries):
+        raise LayoutError(f"the ground-truth folder {gt_root} holds no <scene>/disp0GT.pfm for any of the "
+                          f"{len(entries)} scene(s) (e.g. {gt_root}/{entries[0].name}/disp0GT.pfm): the wrong folder?")
     return entries
 
 

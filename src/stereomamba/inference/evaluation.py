@@ -96,7 +96,7 @@ class FrameEvaluator:
 
     def __init__(self, opts: EvalOptions) -> None:
         self.opts = opts
-        self.depth_units: set[str] = set()  # of the calibrations depth MAE was computed with
+        self.depth_unit: str | None = None  # of the calibrations depth MAE was computed with ('' unstated)
         self.unrectified_frames = 0  # frames whose calibration describes the raw rig: no depth MAE
         self.lpips_fn: LpipsDistance | None = None
         self.lpips_status = "not part of this protocol"
@@ -135,7 +135,7 @@ class FrameEvaluator:
             if calib is None:
                 raise ValueError(f"frame {sample.get('name')!r} has no calibration (fx, baseline): the "
                                  "scared-paper protocol needs each keyframe's stereo_calib.json")
-            self.depth_units.add("mm")  # SCARED's calibrations and point maps are in mm
+            self._depth_unit("mm")  # SCARED's calibrations and point maps are in mm
             out = P.scared_paper_frame(pred, gt, calib[0], calib[1], self.opts.max_disp, self.opts.min_gt_fraction)
             return out if out is not None else f"under {self.opts.min_gt_fraction:.0%} of pixels have GT"
         out = P.disparity_frame(pred, gt, mask=valid, max_disp=self.opts.max_disp)
@@ -146,18 +146,18 @@ class FrameEvaluator:
             self.unrectified_frames += 1
         elif calib is not None:
             filled = fill_invalid_predictions(np.asarray(pred, dtype=np.float64))
+            self._depth_unit(depth_units(sample["calib"]))
             out["depth_mae"] = disparity_depth_mae(filled, gt, *calib, mask=valid)
-            self.depth_units.add(depth_units(sample["calib"]))
         return out
 
-    def depth_unit(self) -> str | None:
-        """The unit of every depth MAE computed ('' where the calibration format states none;
-        None where no depth was computed); several different units are an error."""
-        if len(self.depth_units) > 1:
-            raise ValueError(f"the frames' calibrations give depth in different units "
-                             f"({', '.join(sorted(u or 'unstated' for u in self.depth_units))}): their depth MAE "
-                             "cannot be averaged; evaluate the datasets separately")
-        return next(iter(self.depth_units), None)
+    def _depth_unit(self, unit: str) -> None:
+        """Note a frame's depth unit; one that differs from the earlier frames' is an error at that
+        frame (their depth MAE could not be averaged)."""
+        if self.depth_unit is not None and unit != self.depth_unit:
+            raise ValueError(f"its calibration gives depth in {unit or 'an unstated unit'}, the frames before it in "
+                             f"{self.depth_unit or 'an unstated unit'}: their depth MAE cannot be averaged; "
+                             "evaluate the datasets separately")
+        self.depth_unit = unit
 
     def _scared_challenge(self, sample: dict[str, Any], pred: np.ndarray) -> dict[str, float] | str:
         name = sample.get("name")
@@ -171,7 +171,7 @@ class FrameEvaluator:
                              "stereo_calib.json (K1, D1, R1, P1, P2)")
         if isinstance(calib, dict):
             calib = StereoCalibration.from_dict(calib)
-        self.depth_units.add("mm")  # SCARED's calibrations and point maps are in mm
+        self._depth_unit("mm")  # SCARED's calibrations and point maps are in mm
         out = P.scared_challenge_frame(pred, np.asarray(sample["depth_original"], dtype=np.float64), calib,
                                        self.opts.min_gt_fraction)
         return out if out is not None else f"under {self.opts.min_gt_fraction:.0%} of pixels have GT"
@@ -214,7 +214,7 @@ def evaluate(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], dataset:
     _warn_left_out(summary, overall)
     summary.update({
         "protocol": opts.protocol, "options": asdict(opts), "metrics": metrics,
-        "depth_unit": frame_eval.depth_unit(), "frames_with_unrectified_calibration": frame_eval.unrectified_frames,
+        "depth_unit": frame_eval.depth_unit, "frames_with_unrectified_calibration": frame_eval.unrectified_frames,
         "frames_evaluated": len(kept), "frames_skipped": len(rows) - len(kept),
         "skipped": [{"name": r["name"], "reason": r["skipped"]} for r in rows if "skipped" in r],
         "groups_without_evaluated_frames": empty_groups,
@@ -226,20 +226,33 @@ def evaluate(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], dataset:
 
 
 def _warn_left_out(summary: dict[str, Any], overall: str) -> None:
-    """Say which overall means average fewer entries than the summary's count suggests."""
-    left_out = summary["overall"].get("left_out")
-    if left_out:
-        entries = {"images": "frame(s)", "groups": "group(s)", "datasets": "dataset(s)"}[overall]
-        listed = ", ".join(f"{m}: {n}" for m, n in left_out.items())
-        warnings.warn(f"overall means leave out {entries} without a finite value ({listed}): NaN where no "
-                      "pixel could be scored (e.g. every GT pixel outside 0 < gt < max_disp), inf for PSNR of "
-                      "identical images; counted under overall.left_out in summary.json", stacklevel=3)
+    """Say which means average fewer entries than the summary's counts suggest: frames within
+    groups, groups within datasets, and the overall's own entries."""
+    levels = [("frame(s) in the group means", [g.get("left_out", {}) for g in summary["groups"].values()])]
+    if overall == "datasets":
+        levels.append(("keyframe(s) in the dataset means", [d.get("left_out", {}) for d in summary["datasets"].values()]))
+    if overall != "images":
+        levels.append(({"groups": "group(s)", "datasets": "dataset(s)"}[overall] + " in the overall means",
+                       [summary["overall"].get("left_out", {})]))
+    parts = []
+    for what, counts in levels:
+        total: dict[str, int] = {}
+        for left_out in counts:
+            for m, n in left_out.items():
+                total[m] = total.get(m, 0) + n
+        if total:
+            parts.append(f"{what} ({', '.join(f'{m}: {n}' for m, n in total.items())})")
+    if parts:
+        warnings.warn(f"means leave out entries without a finite value: {'; '.join(parts)}. NaN where no pixel could "
+                      "be scored (e.g. every GT pixel outside 0 < gt < max_disp), inf for PSNR of identical images; "
+                      "counted under each level's left_out in summary.json", stacklevel=3)
 
 
 def _json_safe(value: Any) -> Any:
-    """``value`` with NaN and ±inf as null: strict JSON parsers refuse NaN / Infinity."""
+    """``value`` with NaN as null and ±inf as "inf" / "-inf": strict JSON parsers refuse NaN and
+    Infinity, and a perfect PSNR is not "nothing to average"."""
     if isinstance(value, float):
-        return value if math.isfinite(value) else None
+        return value if math.isfinite(value) else (None if math.isnan(value) else ("inf" if value > 0 else "-inf"))
     if isinstance(value, dict):
         return {k: _json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -257,7 +270,7 @@ def _evaluate_frame(predictor: Callable[[np.ndarray, np.ndarray], np.ndarray], f
         seconds = time.perf_counter() - start
         result = frame_eval(sample, pred)
     except ValueError as e:
-        if name in str(e):
+        if repr(name) in str(e):  # the message names the frame already
             raise
         raise ValueError(f"frame {name!r}: {e}") from e
     row: dict[str, Any] = {"name": name, "group": str(sample.get("group") or P.group_of(name)), "seconds": seconds}
@@ -333,7 +346,8 @@ def comparison_markdown(summaries: dict[str, dict[str, Any]]) -> str:
     lines = [f"### {first['protocol']} on {first.get('dataset', '?')}: models side by side", "",
              f"Overall values ({_MEAN_OVER[first['overall_mean_over']]}); "
              f"invalid predictions: {first['invalid_predictions']}.", "",
-             "| model | frames | " + " | ".join(metrics) + " |", "|---|---:|" + "---:|" * len(metrics)]
+             "| model | frames | " + " | ".join(_header(m, first) for m in metrics) + " |",
+             "|---|---:|" + "---:|" * len(metrics)]
     for label, s in summaries.items():
         values = s["overall"]
         lines.append(f"| {label} | {s['frames_evaluated']} | "
