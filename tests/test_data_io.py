@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import warnings
 
 import cv2
 import numpy as np
@@ -399,3 +400,135 @@ def test_tiff_header_claiming_a_huge_size_and_page_stacks_where_one_image_is_exp
     for read in (io.read_image, io.read_disparity):
         with pytest.raises(io.DataFormatError, match="a multi-page TIFF \\(2 pages\\)"):
             read(tmp_path / "stack.tif")
+
+
+# ---------------------------------------------------------------------------------------------
+# damaged files that decoders return as plausible arrays (found by fuzzing)
+
+
+def test_a_tiff_whose_directories_loop_is_refused_quickly(tmp_path):
+    import struct
+
+    def ifd(height, next_ifd):  # one 4 x height float32 strip at offset 512
+        entries = [(256, 4, 1, 4), (257, 4, 1, height), (258, 3, 1, 32), (273, 4, 1, 512), (277, 3, 1, 1),
+                   (278, 4, 1, 4), (279, 4, 1, 64), (339, 3, 1, 3)]
+        return struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHII", *e) for e in entries) + \
+            struct.pack("<I", next_ifd)
+
+    second = 8 + len(ifd(0, 0))  # page 0 points to page 1, which points to itself
+    raw = (b"II*\0" + struct.pack("<I", 8) + ifd(0, second) + ifd(4, second)).ljust(512, b"\0") + bytes(64)
+    (tmp_path / "loop.tif").write_bytes(raw)
+    import subprocess
+    import sys
+
+    # in a child process: a regression would spin forever (tifffile's series iteration did)
+    code = ("import sys\nfrom stereomamba.data import io\ntry:\n    io.read_disparity(sys.argv[1], 'tiff')\n"
+            "except io.DataFormatError as e:\n    print('refused:', e)\nelse:\n    print('read')")
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "loop.tif")], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith(("refused:", "read")) and ("loop.tif" in done.stdout or done.stdout == "read\n")
+
+
+def test_a_tiff_with_a_short_or_missing_segment_is_refused(tmp_path):
+    import tifffile
+
+    disp = np.arange(24 * 20, dtype=np.float32).reshape(24, 20)
+    tifffile.imwrite(tmp_path / "tiled.tif", disp, tile=(16, 16))
+    raw = (tmp_path / "tiled.tif").read_bytes()
+    last = tifffile.TiffFile(tmp_path / "tiled.tif").pages[0].dataoffsets[-1]
+    (tmp_path / "cut.tif").write_bytes(raw[:last + 128])  # the last tile cut short
+    with pytest.raises(io.DataFormatError, match=r"cut.tif: corrupt TIFF"):
+        io.read_disparity(tmp_path / "cut.tif", "tiff")
+    # a strip whose byte count is 0 ("sparse"): tifffile would fill it with zeros
+    tifffile.imwrite(tmp_path / "strips.tif", disp, rowsperstrip=4)
+    page = tifffile.TiffFile(tmp_path / "strips.tif").pages[0]
+    tag = page.tags["StripByteCounts"]
+    patched = bytearray((tmp_path / "strips.tif").read_bytes())
+    offset = tag.valueoffset + 4 * 2  # the third strip's count (LONG values stored out of line)
+    patched[offset:offset + 4] = (0).to_bytes(4, "little")
+    (tmp_path / "sparse.tif").write_bytes(bytes(patched))
+    with pytest.raises(io.DataFormatError, match=r"sparse.tif: corrupt TIFF: a strip/tile of 0 bytes"):
+        io.read_disparity(tmp_path / "sparse.tif", "tiff")
+    np.testing.assert_array_equal(io.read_disparity(tmp_path / "strips.tif", "tiff"), disp)  # intact: read
+
+
+def test_a_crlf_pfm_one_byte_short_is_truncated_not_shifted(tmp_path):
+    body = (np.arange(4, dtype="<f4").reshape(2, 2) + 1)[::-1].tobytes()
+    for header in (b"Pf\n2 2\n-1\r\n", b"Pf 2 2 -1\r\n"):
+        (tmp_path / "x.pfm").write_bytes(header + body[:-1])
+        with pytest.raises(io.DataFormatError, match="truncated PFM"):
+            io.read_pfm(tmp_path / "x.pfm")
+    # the CR-only header whose first data byte is 0x0A still reads
+    data = np.array([[np.frombuffer(b"\x0a\x00\x00\x00", "<f4")[0], 1.0]], np.float32)
+    (tmp_path / "cr.pfm").write_bytes(b"Pf\r2 1\r-1\r" + data[::-1].astype("<f4").tobytes())
+    np.testing.assert_array_equal(io.read_pfm(tmp_path / "cr.pfm"), data)
+
+
+def test_an_npy_whose_header_shape_was_damaged_is_refused(tmp_path):
+    np.save(tmp_path / "d.npy", np.ones((24, 20), np.float32))
+    raw = (tmp_path / "d.npy").read_bytes()
+    (tmp_path / "d.npy").write_bytes(raw.replace(b"(24, 20)", b"(24, 2) "))
+    with pytest.raises(io.DataFormatError, match=r"d.npy: its header describes a \(24, 2\) float32 array"):
+        io.read_disparity(tmp_path / "d.npy", "npy")
+
+
+def test_jpeg_data_corruption_is_an_error_padding_before_the_end_a_warning(tmp_path):
+    from stereomamba.data.io import _jpeg_data_corrupt
+
+    assert _jpeg_data_corrupt("Corrupt JPEG data: bad Huffman code")
+    assert _jpeg_data_corrupt("Corrupt JPEG data: 12 extraneous bytes before marker 0xd3")
+    assert _jpeg_data_corrupt("Corrupt JPEG data: found marker 0xd5 instead of RST2")
+    assert _jpeg_data_corrupt("Inconsistent progression sequence for component 0 coefficient 1")
+    assert not _jpeg_data_corrupt("Corrupt JPEG data: 3 extraneous bytes before marker 0xd9")
+    rng = np.random.default_rng(0)
+    io.write_image(tmp_path / "a.jpg", rng.random((64, 64, 3)))
+    raw = (tmp_path / "a.jpg").read_bytes()
+    scan = raw.find(b"\xff\xda")
+    refused = 0
+    for k in range(scan + 40, len(raw) - 4, 7):  # flip bits in the entropy-coded data
+        damaged = bytearray(raw)
+        damaged[k] ^= 0x10
+        (tmp_path / "b.jpg").write_bytes(bytes(damaged))
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                io.read_image(tmp_path / "b.jpg")
+        except io.DataFormatError as e:
+            assert "b.jpg: corrupt JPEG" in str(e)
+            refused += 1
+    assert refused > 0
+
+
+def test_netpbm_headers_are_parsed_whole(tmp_path):
+    # a comment longer than any fixed window still leaves the maxval found
+    (tmp_path / "c.pgm").write_bytes(b"P5\n#" + b"x" * 600 + b"\n2 2\n100\n" + bytes([0, 50, 100, 100]))
+    np.testing.assert_allclose(io.read_image(tmp_path / "c.pgm")[..., 0], [[0, 0.5], [1, 1]])
+    (tmp_path / "p.pam").write_bytes(b"P7\nWIDTH 2\nHEIGHT 1\nDEPTH 1\nMAXVAL 100\nTUPLTYPE GRAYSCALE\nENDHDR\n"
+                                     + bytes([0, 100]))
+    from stereomamba.data.io import _netpbm_header
+
+    header = _netpbm_header((tmp_path / "p.pam").read_bytes(), "p.pam")
+    assert (header.width, header.height, header.channels, header.maxval) == (2, 1, 1, 100)
+    # a size digit damaged: more samples than the header's image is an error, not a crop
+    (tmp_path / "s.pgm").write_bytes(b"P5\n4 1\n255\n" + bytes(8))
+    with pytest.raises(io.DataFormatError, match=r"s.pgm: 4 bytes after the 4x1 image"):
+        io.read_image(tmp_path / "s.pgm")
+    # a disparity PGM must keep its stored integers: a maxval other than 255 would be stretched
+    (tmp_path / "d.pgm").write_bytes(b"P2\n2 1\n100\n0 100\n")
+    with pytest.raises(io.DataFormatError, match="disparity PGM must have maxval 255"):
+        io.read_disparity(tmp_path / "d.pgm", "middlebury-2003")
+    (tmp_path / "ok.pgm").write_bytes(b"P5\n2 1\n255\n" + bytes([0, 40]))
+    np.testing.assert_array_equal(io.read_disparity(tmp_path / "ok.pgm", "middlebury-2003"), [[0, 10]])
+
+
+def test_a_png_whose_header_height_was_damaged_is_refused(tmp_path):
+    import zlib
+
+    io.write_image(tmp_path / "a.png", np.random.default_rng(0).random((24, 20, 3)))
+    raw = bytearray((tmp_path / "a.png").read_bytes())
+    raw[20:24] = (19).to_bytes(4, "big")  # IHDR height 24 -> 19, CRC recomputed
+    raw[29:33] = zlib.crc32(bytes(raw[12:29])).to_bytes(4, "big")
+    (tmp_path / "b.png").write_bytes(bytes(raw))
+    with pytest.raises(io.DataFormatError, match=r"(?i)b.png: corrupt PNG: .*too much image data"):
+        io.read_image(tmp_path / "b.png")

@@ -345,7 +345,7 @@ def test_every_loader_validates_what_it_returns(tmp_path):
     ("cam0=[4161.221 0 1445.577", "cam0=[4161.221 3 1445.577", "no skew"),
     ("0 0 1]\ncam1", "0 0 2]\ncam1", "last row"),
     ("doffs=209.059", "doffs=150", "doffs = 150 but cam1's cx - cam0's cx = 209.059"),
-    ("width=2880", "width=-5", "width must be a positive whole number"),
+    ("width=2880", "width=-5", "width must be a whole number of pixels from 1"),
     ("ndisp=290", "ndisp=0", "ndisp must be positive"),
 ])
 def test_calib_txt_inconsistencies_are_refused(tmp_path, old, new, message):
@@ -372,3 +372,40 @@ def test_yaml_image_size_and_stereomis_resolutions(tmp_path):
         StereoCalibration.load(tmp_path / "StereoCalibration.ini")
     with pytest.raises(IsADirectoryError, match="is a folder"):
         StereoCalibration.load(tmp_path)
+
+
+def test_damaged_calibration_files_name_themselves(tmp_path):
+    # found by fuzzing: each used to load wrong numbers, hang, or raise a bare Python error
+    cut = ADIRONDACK[:ADIRONDACK.index("baseline=176") + len("baseline=17")]  # a file cut short
+    (tmp_path / "calib.txt").write_text(cut)
+    with pytest.raises(CalibrationError, match=r"calib.txt: ends in the middle of its 'baseline' line"):
+        StereoCalibration.load(tmp_path / "calib.txt")
+    (tmp_path / "calib.txt").write_text(ADIRONDACK.rstrip("\n"))  # complete, only the last newline missing
+    assert StereoCalibration.load(tmp_path / "calib.txt").baseline == pytest.approx(176.252)
+    # nested YAML aliases would expand to gigabytes; OpenCV never writes aliases
+    bomb = "%YAML:1.0\na0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
+        f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]\n" for i in range(1, 8)) + "P1: *a7\n"
+    (tmp_path / "bomb.yaml").write_text(bomb)
+    with pytest.raises(CalibrationError, match=r"bomb.yaml: not valid OpenCV YAML \(an alias"):
+        StereoCalibration.load(tmp_path / "bomb.yaml")
+    cases = {
+        "deep.json": '{"P1": ' + "[" * 100000 + "]" * 100000 + "}",
+        "huge.json": '{"P1": {"rows": 1e400, "cols": 4, "data": []}}',
+        "digits.json": '{"P1": [[' + "9" * 400 + ", 0, 0, 0]]}",
+        "bool.json": '{"K1": [[1,0,0],[0,1,0],[0,0,1]], "D1": [0,0,0,0,0], "K2": [[1,0,0],[0,1,0],[0,0,1]], '
+                     '"D2": [0,0,0,0,0], "R": [[1,0,0],[0,1,0],[0,0,1]], "T": [-1, 0, 0], "width": true, "height": 4}',
+        "size.json": '{"K1": [[1,0,0],[0,1,0],[0,0,1]], "D1": [0,0,0,0,0], "K2": [[1,0,0],[0,1,0],[0,0,1]], '
+                     '"D2": [0,0,0,0,0], "R": [[1,0,0],[0,1,0],[0,0,1]], "T": [-1, 0, 0], "image_size": "64"}',
+    }
+    for name, text in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(CalibrationError, match=name):
+            StereoCalibration.load(tmp_path / name)
+    (tmp_path / "kitti.txt").write_text("P2: " + " ".join(["1"] * 12) + "\nP3: " + " ".join(["1"] * 12) +
+                                        "\nP3: " + " ".join(["2"] * 12) + "\n")
+    from stereomamba.geometry.calibration import load_kitti_calib
+
+    with pytest.raises(CalibrationError, match="'P3' is given twice"):
+        load_kitti_calib(tmp_path / "kitti.txt")
+    with pytest.raises(CalibrationError, match="width must be a whole number of pixels from 1 to 32768"):
+        StereoCalibration(fx=1.0, fy=1.0, cx=0.0, cy=0.0, baseline=1.0, width=10 ** 300, height=4).validated()

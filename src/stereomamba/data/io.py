@@ -30,6 +30,7 @@ import tempfile
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -134,16 +135,19 @@ def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
         raise DataFormatError(f"{path}: empty file")
     _check_complete(raw, path)
     is_jpeg = raw.startswith(b"\xff\xd8")
+    is_png = raw.startswith(b"\x89PNG\r\n\x1a\n")
     # IMREAD_UNCHANGED also ignores a JPEG's EXIF orientation, deliberately: a calibration and the
     # epipolar geometry describe the sensor's pixel grid, which a rotation for display would turn
     # (epipolar lines vertical), and PNG / TIFF carry no such tag for the other view to match
     try:
-        with _decoder_messages() if is_jpeg else nullcontext([]) as messages:
+        with _decoder_messages() if is_jpeg or is_png else nullcontext([]) as messages:
             img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), flags)
     except cv2.error as e:  # OpenCV rejects some corrupt headers by raising
         raise DataFormatError(f"{path}: cannot decode image ({e.msg if hasattr(e, 'msg') else e})") from None
     if is_jpeg:
         _check_jpeg_messages(messages, path)
+    if is_png:
+        _check_png_messages(messages, path)
     if img is None or img.size == 0:
         raise DataFormatError(f"{path}: not a readable image (corrupt, truncated or unsupported format)")
     return img
@@ -206,16 +210,44 @@ def _check_tiff_messages(messages: list[str], path: PathLike) -> None:
         warnings.warn(f"{path}: the TIFF decoder said: {' | '.join(others)}", stacklevel=4)
 
 
+def _check_png_messages(messages: list[str], path: PathLike) -> None:
+    # libpng's "Too much image data": more rows than the header's height, which it drops (a
+    # damaged IHDR returns a cropped image); other warnings leave the image whole
+    cropped = [m for m in messages if "too much image data" in m.lower()]
+    if cropped:
+        raise DataFormatError(f"{path}: corrupt PNG: {cropped[0].strip()} (its header's size does not match the "
+                              "image data; the decoder would crop it)")
+    failed = [m for m in messages if "libpng error" in m.lower()]
+    if failed:
+        raise DataFormatError(f"{path}: corrupt PNG: {failed[0].strip()}")
+    others = [m for m in messages if m.strip()]
+    if others:
+        warnings.warn(f"{path}: the PNG decoder said: {' | '.join(m.strip() for m in others)}", stacklevel=4)
+
+
 def _check_jpeg_messages(messages: list[str], path: PathLike) -> None:
     lost = [m for m in messages if any(k in m.lower() for k in _JPEG_DATA_LOST)]
     if lost:
         raise DataFormatError(f"{path}: corrupt JPEG: the image data ends early ({lost[0].strip()}); "
                               "the decoder would fill the rest with grey")
+    corrupt = [m for m in messages if _jpeg_data_corrupt(m)]
+    if corrupt:
+        raise DataFormatError(f"{path}: corrupt JPEG: {corrupt[0].strip()} (the decoded image would be wrong)")
     others = [m for m in messages if m.strip()]
     if others:
-        # e.g. "Corrupt JPEG data: 3 extraneous bytes before marker": the image is complete,
-        # but say so, and give back what another thread may have printed meanwhile
+        # e.g. "3 extraneous bytes before marker 0xd9": padding before the end marker, the image
+        # is complete; say so, and give back what another thread may have printed meanwhile
         warnings.warn(f"{path}: the JPEG decoder said: {' | '.join(m.strip() for m in others)}", stacklevel=4)
+
+
+def _jpeg_data_corrupt(message: str) -> bool:
+    """libjpeg's "Corrupt JPEG data" (a bad Huffman code, a missing restart marker, junk inside the
+    scan) and "Inconsistent progression" mean wrong pixels; junk right before the end marker
+    (0xd9) comes after every pixel and is only padding."""
+    text = message.lower()
+    if "inconsistent progression" in text:
+        return True
+    return "corrupt jpeg data" in text and not re.search(r"extraneous bytes before marker 0xd9\b", text)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -235,7 +267,10 @@ def read_image(path: PathLike) -> np.ndarray:
         img = _decode(path, cv2.IMREAD_UNCHANGED, raw)
         if img.ndim == 3:
             img = img[..., 2::-1] if img.shape[2] >= 3 else img  # BGR(A) -> RGB
-        maxval = _netpbm_maxval(raw, path)
+        netpbm = _netpbm_header(raw, path)
+        if netpbm is not None:
+            _check_netpbm_size(raw, netpbm, path)
+        maxval = None if netpbm is None else netpbm.maxval
         if maxval is not None and raw[:2] in (b"P2", b"P3") and maxval < 256:
             maxval = None  # OpenCV already stretches an ASCII file's samples to 0..255
         if maxval is not None and maxval not in (255, 65535):
@@ -245,16 +280,83 @@ def read_image(path: PathLike) -> np.ndarray:
 
 
 def _netpbm_maxval(raw: bytes, path: PathLike) -> int | None:
-    """The maxval of a PGM/PPM header (binary P5/P6 or ASCII P2/P3), None for other files."""
-    head = raw[:512]
-    if head[:2] not in (b"P2", b"P3", b"P5", b"P6"):
+    """The maxval of a PGM/PPM/PAM header, None for other files (and for bitmaps, P1/P4)."""
+    header = _netpbm_header(raw, path)
+    return None if header is None else header.maxval
+
+
+@dataclass(frozen=True)
+class _NetpbmHeader:
+    magic: bytes
+    width: int
+    height: int
+    channels: int
+    maxval: int | None
+    data_start: int  # where the samples begin
+
+
+_NETPBM_CHANNELS = {b"P1": 1, b"P2": 1, b"P3": 3, b"P4": 1, b"P5": 1, b"P6": 3}
+_NETPBM_HEADER_LIMIT = 1 << 16  # comments may be long, but not a header of 64 kB
+
+
+def _netpbm_header(raw: bytes, path: PathLike) -> _NetpbmHeader | None:
+    """Parse a netpbm header token by token (comments of any length anywhere in it); None when
+    ``raw`` is no netpbm file."""
+    magic = raw[:2]
+    if magic == b"P7":
+        return _pam_header(raw, path)
+    if magic not in _NETPBM_CHANNELS:
         return None
-    text = re.sub(rb"#[^\n]*", b" ", head[2:])  # comments may sit anywhere in the header
-    fields = text.split()
-    try:
-        return int(fields[2]) if len(fields) >= 3 else None
-    except ValueError:
-        raise DataFormatError(f"{path}: malformed PGM/PPM header") from None
+    wanted = 2 if magic in (b"P1", b"P4") else 3
+    tokens: list[int] = []
+    i, end = 2, min(len(raw), _NETPBM_HEADER_LIMIT)
+    while len(tokens) < wanted:
+        while i < end and raw[i:i + 1].isspace():
+            i += 1
+        if i < end and raw[i:i + 1] == b"#":
+            i = raw.find(b"\n", i, end)
+            if i < 0:
+                break
+            continue
+        start = i
+        while i < end and raw[i:i + 1].isdigit():
+            i += 1
+        if i == start:
+            break
+        tokens.append(int(raw[start:i]))
+    if len(tokens) < wanted or i >= len(raw) or not raw[i:i + 1].isspace():
+        raise DataFormatError(f"{path}: malformed {magic.decode()} header (width, height"
+                              f"{', maxval' if wanted == 3 else ''} expected)")
+    maxval = tokens[2] if wanted == 3 else None
+    return _NetpbmHeader(magic, tokens[0], tokens[1], _NETPBM_CHANNELS[magic], maxval, i + 1)
+
+
+def _pam_header(raw: bytes, path: PathLike) -> _NetpbmHeader:
+    """P7 (PAM): ``KEY value`` lines up to ``ENDHDR``."""
+    end = raw.find(b"ENDHDR", 0, _NETPBM_HEADER_LIMIT)
+    if end < 0 or raw[end + 6:end + 7] != b"\n":
+        raise DataFormatError(f"{path}: malformed PAM header (no ENDHDR line)")
+    fields: dict[str, int] = {}
+    for line in raw[2:end].splitlines():
+        parts = line.split(b"#", 1)[0].split()
+        if len(parts) == 2 and parts[0] in (b"WIDTH", b"HEIGHT", b"DEPTH", b"MAXVAL") and parts[1].isdigit():
+            fields[parts[0].decode()] = int(parts[1])
+    missing = [k for k in ("WIDTH", "HEIGHT", "DEPTH", "MAXVAL") if k not in fields]
+    if missing:
+        raise DataFormatError(f"{path}: malformed PAM header (no {', '.join(missing)})")
+    return _NetpbmHeader(b"P7", fields["WIDTH"], fields["HEIGHT"], fields["DEPTH"], fields["MAXVAL"], end + 7)
+
+
+def _check_netpbm_size(raw: bytes, header: _NetpbmHeader, path: PathLike) -> None:
+    """A binary netpbm file holds exactly one image's samples: more would be a second image (which
+    we do not read) or a header whose size was damaged, which a decoder would crop silently."""
+    if header.magic not in (b"P5", b"P6", b"P7") or header.maxval is None:
+        return
+    size = header.width * header.height * header.channels * (1 if header.maxval < 256 else 2)
+    extra = raw[header.data_start + size:]
+    if extra.strip():  # a trailing newline is harmless
+        raise DataFormatError(f"{path}: {len(extra)} bytes after the {header.width}x{header.height} image its "
+                              f"header describes (a damaged size, or several images in one file, which is not read)")
 
 
 def _to_rgb_float(img: np.ndarray, path: PathLike, scale: float | None = None) -> np.ndarray:
@@ -334,7 +436,8 @@ def read_pfm(path: PathLike) -> np.ndarray:
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
     expected = width * height * channels * 4
     start = m.end()
-    if len(raw) - start == expected - 1 and raw[start - 2:start] == b"\r\n" and raw[2:4] != b"\r\n":
+    cr_only = raw[2:3] == b"\r" and raw[3:4] != b"\n"  # the header's lines end in CR alone
+    if len(raw) - start == expected - 1 and raw[start - 2:start] == b"\r\n" and cr_only:
         # a header of CR-ended lines whose first data byte happens to be 0x0A: that byte is data
         start -= 1
     payload = raw[start:]
@@ -381,8 +484,14 @@ def _read_tiff_array(path: PathLike, as_image: bool = False, single_image: bool 
     try:
         with tifffile.TiffFile(str(path)) as tif:
             page = tif.pages[0]
+            # counting the pages walks the chain of directories with tifffile's loop detection:
+            # a chain that points back into itself would otherwise make tif.series spin forever
+            if len(tif.pages) > MAX_TIFF_PAGES:
+                raise DataFormatError(f"{path}: {len(tif.pages)} TIFF pages, more than the {MAX_TIFF_PAGES} read")
             # the first series: the array as written (tifffile's shape metadata) or a page stack
             series = tif.series[0]
+            for part in series.pages:
+                _check_tiff_segments(part, len(raw), path)
             if single_image and len(series.pages) > 1 and not tif.is_shaped:
                 raise DataFormatError(f"{path}: a multi-page TIFF ({len(series.pages)} pages) where one image is "
                                       "expected")
@@ -403,6 +512,35 @@ def _read_tiff_array(path: PathLike, as_image: bool = False, single_image: bool 
     if arr.ndim not in (2, 3) or arr.size == 0:
         raise DataFormatError(f"{path}: expected a 2-D or H×W×C TIFF, got shape {arr.shape}")
     return arr
+
+
+MAX_TIFF_PAGES = 1 << 16
+
+
+def _check_tiff_segments(page: object, file_size: int, path: PathLike) -> None:
+    """Every strip / tile present and inside the file, and an uncompressed one as long as its
+    samples: tifffile fills a missing ("sparse", byte count 0) segment with zeros and reshapes a
+    short one into the image's corner, without a word."""
+    offsets = getattr(page, "dataoffsets", None)
+    counts = getattr(page, "databytecounts", None)
+    if page is None or offsets is None or counts is None:
+        return
+    for offset, count in zip(offsets, counts):
+        if count <= 0 or offset + count > file_size:
+            raise DataFormatError(f"{path}: corrupt TIFF: a strip/tile of {count} bytes at {offset} is "
+                                  f"{'missing' if count <= 0 else 'beyond the end of the file'} ({file_size} bytes)")
+    bits = getattr(page, "bitspersample", 0)
+    if getattr(page, "compression", None) != 1 or bits % 8:  # only uncompressed samples have a known size
+        return
+    itemsize = bits // 8
+    if getattr(page, "is_tiled", False):
+        chunk = int(np.prod(page.chunks)) * itemsize  # type: ignore[attr-defined]
+        short = [c for c in counts if c < chunk]
+        if short:
+            raise DataFormatError(f"{path}: corrupt TIFF: a tile of {short[0]} bytes where {chunk} are needed")
+    elif sum(counts) < page.size * itemsize:  # type: ignore[attr-defined]
+        raise DataFormatError(f"{path}: corrupt TIFF: {sum(counts)} bytes of strips for "
+                              f"{page.size * itemsize} bytes of samples")  # type: ignore[attr-defined]
 
 
 def _tiff_colours(arr: np.ndarray, page: object, path: PathLike) -> np.ndarray:
@@ -464,14 +602,30 @@ def write_tiff(path: PathLike, array: np.ndarray) -> None:
 
 
 def _read_npy(path: PathLike) -> np.ndarray:
-    _read_bytes(path)
+    raw = _read_bytes(path)
     try:
         arr = np.load(str(path), allow_pickle=False)
     except Exception as e:
         raise DataFormatError(f"{path}: not a readable .npy array ({type(e).__name__}: {e})") from None
     if not isinstance(arr, np.ndarray):
         raise DataFormatError(f"{path}: expected a single array, got {type(arr).__name__}")
+    _check_npy_size(raw, arr, path)
     return arr
+
+
+def _check_npy_size(raw: bytes, arr: np.ndarray, path: PathLike) -> None:
+    """np.load reads the samples its header's shape asks for and ignores the rest: a damaged shape
+    would come back as a smaller array built from the first values."""
+    import io as _io
+
+    with _io.BytesIO(raw) as f:
+        version = np.lib.format.read_magic(f)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        read_header(f)
+        data_start = f.tell()
+    if len(raw) - data_start != arr.nbytes:
+        raise DataFormatError(f"{path}: its header describes a {arr.shape} {arr.dtype} array ({arr.nbytes} bytes) but "
+                              f"the file holds {len(raw) - data_start} data bytes (a damaged header?)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -528,7 +682,15 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
                                   "store float32, or a PNG with a declared scale")
     else:
         scale = _png_scale(kind, path)
-        raw = _single_channel(_decode(path, cv2.IMREAD_UNCHANGED), path)
+        data = _read_bytes(path)
+        netpbm = _netpbm_header(data, path)
+        if netpbm is not None:
+            _check_netpbm_size(data, netpbm, path)
+            if netpbm.maxval not in (255, 65535):
+                # OpenCV stretches some maxvals to the full range (ASCII files), keeps others: a
+                # disparity's stored integers would not come back as stored
+                raise DataFormatError(f"{path}: a disparity PGM must have maxval 255 (or 65535), got {netpbm.maxval}")
+        raw = _single_channel(_decode(path, cv2.IMREAD_UNCHANGED, data), path)
         if raw.dtype not in (np.uint8, np.uint16):
             raise DataFormatError(f"{path}: integer disparity PNG must be 8- or 16-bit, got {raw.dtype}")
         if isinstance(kind, str) and kind in ("kitti", "scared") and raw.dtype != np.uint16:

@@ -138,10 +138,14 @@ class StereoCalibration:
                 if m.ndim == 2 and m.shape[0] >= 2 and m.shape[1] >= 2 and not (m[0, 0] > 0 and m[1, 1] > 0):
                     raise CalibrationError(f"{where}: {key} must have positive focal lengths, got "
                                            f"{m[0, 0]:g}, {m[1, 1]:g}")
+        from ..data.io import MAX_SIDE
+
         for key in ("width", "height"):
             value = getattr(self, key)
-            if value is not None and not (isinstance(value, (int, np.integer)) and value > 0):
-                raise CalibrationError(f"{where}: {key} must be a positive whole number of pixels, got {value!r}")
+            if value is not None and not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+                                          and 0 < value <= MAX_SIDE):
+                raise CalibrationError(f"{where}: {key} must be a whole number of pixels from 1 to {MAX_SIDE}, "
+                                       f"got {value!r}")
         return self
 
 
@@ -184,21 +188,28 @@ def _matrix_from_json(node: Any, key: str, path: Path) -> np.ndarray:
     if isinstance(node, list):
         try:
             return np.asarray(node, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise CalibrationError(f"{path}: matrix '{key}' is malformed ({e})") from None
+        except (TypeError, ValueError, OverflowError, RecursionError) as e:  # a 400-digit number, deep nesting
+            raise CalibrationError(f"{path}: matrix '{key}' is malformed ({type(e).__name__}: {str(e)[:100]})") from None
     if not isinstance(node, dict) or not {"rows", "cols", "data"} <= set(node):
         raise CalibrationError(f"{path}: '{key}' is not an OpenCV matrix "
                                "({'type_id', 'rows', 'cols', 'dt', 'data'})")
     try:
-        rows, cols = int(node["rows"]), int(node["cols"])
+        rows, cols = _whole_number(node["rows"]), _whole_number(node["cols"])
         data = np.asarray(node["data"], dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise CalibrationError(f"{path}: matrix '{key}' is malformed ({e})") from None
+    except (TypeError, ValueError, OverflowError, RecursionError) as e:
+        raise CalibrationError(f"{path}: matrix '{key}' is malformed ({type(e).__name__}: {str(e)[:100]})") from None
     if rows < 1 or cols < 1 or data.ndim != 1 or data.size != rows * cols:
         shape = f"{data.size} values" if data.ndim == 1 else f"data nested as {'×'.join(map(str, data.shape))}"
         raise CalibrationError(f"{path}: matrix '{key}' declares {rows}×{cols} but has {shape} (expected a flat list "
                                f"of {rows * cols})")
     return data.reshape(rows, cols)
+
+
+def _whole_number(value: Any) -> int:
+    """A count as a file states it: an integer (not a bool, not 2.5, not 1e400)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
+        raise ValueError(f"{value!r} is not a whole number")
+    return int(value)
 
 
 def matrices_to_opencv_json(matrices: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -229,8 +240,8 @@ def load_opencv_json(path: str | Path) -> StereoCalibration:
     p = Path(path)
     try:
         data = json.loads(p.read_text(encoding="utf-8-sig"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"{p}: not valid JSON ({e})") from None
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:  # ValueError: JSON errors, huge ints
+        raise CalibrationError(f"{p}: not valid JSON ({type(e).__name__}: {str(e)[:200]})") from None
     if not isinstance(data, dict):
         raise CalibrationError(f"{p}: expected a JSON object of OpenCV matrices")
     mats = {k: _matrix_from_json(data[k], k, p) for k in MATRIX_KEYS if k in data}
@@ -250,13 +261,17 @@ def _with_image_size(calib: StereoCalibration, data: dict[str, Any], path: Path)
                 break
     if size is None:
         return calib
+    if not isinstance(size, (list, tuple)) or len(size) != 2:
+        raise CalibrationError(f"{path}: the image size must be two numbers (width, height), got {size!r}")
     try:
-        width, height = (float(v) for v in size)
-    except (TypeError, ValueError):
-        raise CalibrationError(f"{path}: the image size must be two numbers (width, height), got {size!r}") from None
-    if not (width.is_integer() and height.is_integer() and width > 0 and height > 0):
-        raise CalibrationError(f"{path}: the image size must be whole positive pixels, got {width:g}x{height:g}")
-    calib.width, calib.height = int(width), int(height)
+        width, height = (_whole_number(v) for v in size)
+    except (TypeError, ValueError, OverflowError):
+        raise CalibrationError(f"{path}: the image size must be two whole numbers (width, height), got {size!r}") from None
+    from ..data.io import MAX_SIDE
+
+    if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
+        raise CalibrationError(f"{path}: implausible image size {width}x{height}")
+    calib.width, calib.height = width, height
     return calib
 
 
@@ -285,7 +300,15 @@ def load_opencv_yaml(path: str | Path) -> StereoCalibration:
 
 
 class _OpenCVYamlLoader(yaml.SafeLoader):
-    """SafeLoader that understands OpenCV's ``!!opencv-matrix`` tag."""
+    """SafeLoader that understands OpenCV's ``!!opencv-matrix`` tag and refuses aliases: OpenCV
+    never writes them, and a few lines of nested aliases expand to gigabytes."""
+
+    def compose_node(self, parent, index):  # type: ignore[no-untyped-def]
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, f"an alias (*{event.anchor}), which OpenCV never writes",
+                                              event.start_mark)
+        return super().compose_node(parent, index)
 
 
 def _construct_matrix(loader: yaml.SafeLoader, node: yaml.Node) -> dict[str, Any]:
@@ -305,7 +328,7 @@ def _read_opencv_yaml(raw: bytes, p: Path) -> tuple[dict[str, np.ndarray], dict[
         # line is blanked rather than removed so that error line numbers stay the file's
         lines = ["" if line.startswith("%YAML") else line for line in text.splitlines()]
         data = yaml.load("\n".join(lines), Loader=_OpenCVYamlLoader)  # a SafeLoader subclass
-    except (UnicodeDecodeError, yaml.YAMLError, RecursionError) as e:
+    except (UnicodeDecodeError, yaml.YAMLError, RecursionError, ValueError, OverflowError) as e:
         detail = type(e).__name__
         mark = getattr(e, "problem_mark", None)
         if getattr(e, "problem", None):
@@ -402,6 +425,7 @@ def load_middlebury_calib(path: str | Path) -> StereoCalibration:
         lines = p.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise CalibrationError(f"{p}: not a text calibration file ({e})") from None
+    _refuse_cut_last_line(p, lines, "=", ("cam0", "cam1", "doffs", "baseline", "width", "height"))
     values: dict[str, str] = {}
     for line in lines:
         if "=" in line:
@@ -439,6 +463,17 @@ def load_middlebury_calib(path: str | Path) -> StereoCalibration:
     return StereoCalibration(fx=float(cam0[0, 0]), fy=float(cam0[1, 1]), cx=float(cam0[0, 2]), cy=float(cam0[1, 2]),
                              baseline=baseline, doffs=doffs, width=width, height=height, units="mm",
                              source=str(p), matrices=mats).validated()
+
+
+def _refuse_cut_last_line(path: Path, lines: list[str], separator: str, needed: tuple[str, ...]) -> None:
+    """A text calibration that ends mid-line in a value depth needs was probably cut short: a
+    baseline of "19" for 193.001 would pass every other check. (Writers end each line.)"""
+    if not lines or path.read_bytes().endswith((b"\n", b"\r")):
+        return
+    key = lines[-1].partition(separator)[0].strip()
+    if key in needed:
+        raise CalibrationError(f"{path}: ends in the middle of its '{key}' line ({lines[-1].strip()!r}): cut short? "
+                               "(end the line with a newline if the file is complete)")
 
 
 def _text_matrix(text: str, key: str, path: Path) -> np.ndarray:
@@ -481,9 +516,13 @@ def load_kitti_calib(path: str | Path, left: str = "P_rect_02", right: str = "P_
     for line in lines:
         key, _, rest = line.partition(":")
         try:
-            rows[key.strip()] = [float(v) for v in rest.split()]
+            numbers = [float(v) for v in rest.split()]
         except ValueError:
             continue  # other entries (e.g. calib_time) are not matrices
+        if key.strip() in rows:
+            raise CalibrationError(f"{p}: '{key.strip()}' is given twice")
+        rows[key.strip()] = numbers
+    _refuse_cut_last_line(p, lines, ":", (left, right, "P2", "P3"))
     if left not in rows and "P2" in rows:
         left, right = "P2", "P3"
     for key in (left, right):
