@@ -254,6 +254,32 @@ def test_depth_in_raw_left_frame_reproduces_the_rendered_points(alpha):
         assert inside.mean() > 0.99
 
 
+def test_gather_leaves_a_small_depth_step_a_hole_rather_than_blending_it():
+    # two fronto-parallel planes 1.6 % apart in depth (under the 2 % depth rule): at this rig's
+    # ~15 px a 0.25 px step, which a blend across it would turn into values up to 0.12 px off
+    from stereomamba.data.prepare import disparity_by_gather
+    from stereomamba.geometry import stereo_rectify
+
+    def depth_of(directions):
+        return np.where(directions[..., 0] / directions[..., 2] < 0.02, 50.0, 50.8)
+
+    rays = _rays(K1, D1)
+    points = rays * depth_of(rays)[..., None]
+    rect = stereo_rectify(_raw_calibration(), size=(W, H), alpha=0.0)
+    m = rect.calib.matrices
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    dirs = np.stack([(u - m["P1"][0, 2]) / m["P1"][0, 0], (v - m["P1"][1, 2]) / m["P1"][1, 1], np.ones_like(u)], -1)
+    raw_dirs = dirs @ m["R1"]  # R1^T applied to each rectified ray
+    truth_pts = raw_dirs / raw_dirs[..., 2:] * depth_of(raw_dirs)[..., None]
+    pr = truth_pts @ m["R1"].T
+    truth = (m["P1"][0, 0] * pr[..., 0] / pr[..., 2] + m["P1"][0, 2]) - (
+        (m["P2"][0, 0] * pr[..., 0] + m["P2"][0, 3]) / pr[..., 2] + m["P2"][0, 2])
+    disp = disparity_by_gather(points, rect)
+    defined = disp > 0
+    assert defined.mean() > 0.9
+    assert np.abs(disp - truth)[defined].max() < 0.1
+
+
 def test_depth_in_raw_left_frame_does_not_blend_holes_into_new_depths():
     from stereomamba.geometry import depth_in_raw_left_frame, stereo_rectify
 
@@ -403,7 +429,7 @@ def test_archive_members_are_matched_by_frame_and_bad_ones_named(tmp_path):
 def test_gt_beyond_the_png_range_is_written_unknown_and_counted(tmp_path):
     kf = _scared_keyframe(tmp_path / "raw", with_video=False)
     points = tifffile.imread(kf / "left_depth_map.tiff")
-    points[60:63, 80:83] *= 0.02  # a blob of points a millimetre from the lens: disparity > 512 px
+    points[56:66, 76:86] *= 0.02  # a patch of points a millimetre from the lens: disparity > 512 px
     tifffile.imwrite(kf / "left_depth_map.tiff", points, photometric="minisblack")
     with pytest.warns(UserWarning, match=r"GT pixel\(s\) had disparity > 511.99 px"):
         summary = scared_prepare(tmp_path / "raw", tmp_path / "out")
@@ -445,3 +471,36 @@ def test_stereomis_side_by_side_and_a_wrong_cut(tmp_path):
     with pytest.raises(ValueError, match=r"K1's principal point \(81.3, 63.1\) is far from the centre of the 320×64 view"):
         stereomis_prepare(tmp_path / "raw", tmp_path / "wrong", every=2)
     assert not (tmp_path / "wrong" / "P2_3").exists()
+
+
+def test_a_keyframe_appears_under_its_name_only_when_converted_whole(tmp_path, monkeypatch):
+    from stereomamba.data import prepare
+
+    _scared_keyframe(tmp_path / "raw", with_video=False)
+    dest = _kf_out(tmp_path / "out")
+    # a run killed outright (SIGKILL, a scheduler's SIGTERM) earlier left its staging folder
+    stale = dest.parent / ".keyframe_2.partial"
+    (stale / "data" / "left_rectified").mkdir(parents=True)
+    seen = []
+    real_write = prepare.io.write_disparity_png
+
+    def watching(path, *args, **kwargs):
+        seen.append(dest.exists())  # mid-conversion: no keyframe_2 a dataset could read yet
+        return real_write(path, *args, **kwargs)
+
+    monkeypatch.setattr(prepare.io, "write_disparity_png", watching)
+    scared_prepare(tmp_path / "raw", tmp_path / "out")
+    assert seen == [False] and dest.is_dir() and not stale.exists()
+    assert len(build_dataset("scared", tmp_path / "out", split="test", datasets=[8])) == 1
+
+
+def test_a_keyframe_or_sequence_found_twice_under_raw_is_refused(tmp_path):
+    _scared_keyframe(tmp_path / "raw" / "a", with_video=False)
+    _scared_keyframe(tmp_path / "raw" / "b", with_video=False)
+    with pytest.raises(ValueError, match=r"dataset 8 keyframe 2 is found twice under RAW \(.*a/dataset_8/keyframe_2 "
+                                         r"and .*b/dataset_8/keyframe_2\)"):
+        scared_prepare(tmp_path / "raw", tmp_path / "out")
+    _stereomis_sequence(tmp_path / "mis" / "x")
+    _stereomis_sequence(tmp_path / "mis" / "y")
+    with pytest.raises(ValueError, match="sequence P2_3 is found twice under RAW"):
+        stereomis_prepare(tmp_path / "mis", tmp_path / "mis_out")

@@ -551,11 +551,13 @@ def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[s
     base = root / split if split else root
     require_dir(base, "the prepared StereoMIS sequences")
     wanted = set(_names(sequences, "StereoMIS's sequences option")) if sequences is not None else None
-    seqs = [p for p in sorted(base.iterdir()) if p.is_dir() and (p / "left").is_dir()
+    # hidden folders are not sequences (a conversion's staging folder, .ipynb_checkpoints)
+    seqs = [p for p in sorted(base.iterdir()) if p.is_dir() and not p.name.startswith(".") and (p / "left").is_dir()
             and (wanted is None or p.name in wanted)]
     absent = sorted(wanted - {p.name for p in seqs}) if wanted is not None else []
     if absent:
-        found = sorted(p.name for p in base.iterdir() if p.is_dir() and (p / "left").is_dir())
+        found = sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")
+                       and (p / "left").is_dir())
         raise LayoutError(f"no prepared StereoMIS sequence {', '.join(absent)} under {base} (<name>/left/, "
                           f"<name>/right/); found: {', '.join(found) or 'none'}")
     if not seqs:

@@ -30,6 +30,7 @@ of the video, a video shorter than its header says.
 
 from __future__ import annotations
 
+import io as pyio
 import re
 import shutil
 import tarfile
@@ -70,12 +71,22 @@ def _project_disparity(points_rect: np.ndarray, P1: np.ndarray, P2: np.ndarray) 
     return xl, yl, xl - xr
 
 
-def disparity_by_gather(points: np.ndarray, rect: Rectification, max_depth_ratio: float = 1.02) -> np.ndarray:
-    """Rectified left disparity (0 unknown) from a raw left point map, one ray per pixel."""
+def disparity_by_gather(points: np.ndarray, rect: Rectification, max_depth_ratio: float = 1.02,
+                        max_curvature_px: float = 0.2) -> np.ndarray:
+    """Rectified left disparity (0 unknown) from a raw left point map, one ray per pixel.
+
+    Each rectified pixel's ray meets the raw image between four raw pixels, whose points are
+    blended bilinearly: only where they lie on one smooth surface. Their depths must agree within
+    ``max_depth_ratio``, and the disparity's second differences along each raw row and column at
+    each of the four must stay within ``max_curvature_px``: a step of s px would be blended into
+    values up to s/2 off, a curvature of k px into at most k/4 off. So a pixel is a hole rather
+    than more than ~0.1 px wrong.
+    """
     m = rect.calib.matrices
     h, w = points.shape[:2]
     known = _known(points)
     pts = np.where(known[..., None], points, 0).astype(np.float64)
+    smooth = _smooth_disparity(pts, known, m, max_curvature_px)
     mx, my = rect.left_maps
     inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
     x0 = np.clip(np.floor(mx).astype(np.int64), 0, w - 2)
@@ -85,7 +96,7 @@ def disparity_by_gather(points: np.ndarray, rect: Rectification, max_depth_ratio
     ok = inside.copy()
     zs = []
     for yy, xx in corners:
-        ok &= known[yy, xx]
+        ok &= known[yy, xx] & smooth[yy, xx]
         zs.append(pts[yy, xx, 2])
     z_stack = np.stack(zs)
     # never blend across a depth edge: the four neighbours must lie on one surface
@@ -100,6 +111,19 @@ def disparity_by_gather(points: np.ndarray, rect: Rectification, max_depth_ratio
     return np.where(ok, disp, 0).astype(np.float32)
 
 
+def _smooth_disparity(pts: np.ndarray, known: np.ndarray, m: dict[str, np.ndarray], limit: float) -> np.ndarray:
+    """Raw pixels whose points' rectified disparity has second differences within ``limit`` px
+    along the raw row and column (where the two neighbours are known; image borders pass)."""
+    rotated = pts @ m["R1"].T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        _, _, d = _project_disparity(rotated, m["P1"], m["P2"])
+    d = np.where(known & np.isfinite(d), d, np.nan)
+    second = np.zeros(d.shape + (2,))
+    second[:, 1:-1, 0] = d[:, 2:] - 2 * d[:, 1:-1] + d[:, :-2]
+    second[1:-1, :, 1] = d[2:] - 2 * d[1:-1] + d[:-2]
+    return ~(np.abs(np.nan_to_num(second, nan=0.0)) > limit).any(-1)
+
+
 def disparity_by_splat(points: np.ndarray, rect: Rectification) -> np.ndarray:
     """The toolkit's forward projection: nearest point wins at each rounded left pixel."""
     m = rect.calib.matrices
@@ -110,9 +134,11 @@ def disparity_by_splat(points: np.ndarray, rect: Rectification) -> np.ndarray:
     u, v = np.rint(xl).astype(np.int64), np.rint(yl).astype(np.int64)
     keep = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (disp > 0)
     u, v, disp, z = u[keep], v[keep], disp[keep], pts[keep, 2]
-    order = np.argsort(-z)  # far first, so the nearest point is written last and wins
+    pixel = v * w + u
+    order = np.lexsort((z, pixel))  # by pixel, nearest first within each
+    pixels, first = np.unique(pixel[order], return_index=True)
     out = np.zeros((h, w), dtype=np.float32)
-    out[v[order], u[order]] = disp[order]
+    out.flat[pixels] = disp[order][first]  # the nearest point at each pixel
     return out
 
 
@@ -125,6 +151,17 @@ class KeyframeSource:
     dataset: int
     keyframe: int
     folder: Path
+
+
+def _refuse_duplicates(named: list[tuple[str, Path]]) -> None:
+    """Two sources that would be written to one output folder (a keyframe or sequence found twice
+    under RAW): one would silently replace the other."""
+    seen: dict[str, Path] = {}
+    for name, folder in named:
+        if name in seen:
+            raise ValueError(f"{name} is found twice under RAW ({seen[name]} and {folder}): both would be "
+                             "written to one output folder; convert them separately")
+        seen[name] = folder
 
 
 def find_scared_keyframes(raw: Path) -> list[KeyframeSource]:
@@ -140,6 +177,7 @@ def find_scared_keyframes(raw: Path) -> list[KeyframeSource]:
         if not (k and d):
             raise ValueError(f"{folder}: SCARED keyframes must sit in dataset_N/keyframe_M/ folders")
         found.append(KeyframeSource(int(d.group(1)), int(k.group(1)), folder))
+    _refuse_duplicates([(f"dataset {s.dataset} keyframe {s.keyframe}", s.folder) for s in found])
     if not found:
         raise FileNotFoundError(f"no SCARED keyframes under {raw}: expected dataset_N/keyframe_M/"
                                 "endoscope_calibration.yaml (with Left_Image.png, Right_Image.png, left_depth_map.tiff)")
@@ -187,7 +225,9 @@ class PointMapArchive:
             handle = self._tar.extractfile(member)
             if handle is None:
                 raise io.DataFormatError(f"{where}: not a regular file")
-            return np.asarray(tifffile.imread(handle))
+            # read the member whole: tifffile seeks backwards, and each backward seek in a .tar.gz
+            # decompresses the archive again from its first byte (quadratic over a keyframe)
+            return np.asarray(tifffile.imread(pyio.BytesIO(handle.read())))
         except (tarfile.TarError, OSError, EOFError, ValueError) as e:
             raise io.DataFormatError(f"{where}: cannot read this point map ({e})") from None
 
@@ -273,17 +313,27 @@ def prepare_scared_keyframe(src: KeyframeSource, out: Path, alpha: float = 0.0, 
         raise ValueError(f"unknown disparity method {method!r}; expected 'gather' or 'splat'")
     dest = keyframe_output_dir(out, src.dataset, src.keyframe)
     return _into_fresh_folder(dest, force, f"dataset {src.dataset} keyframe {src.keyframe}",
-                              lambda: _convert_keyframe(src, dest, alpha, method, use_video, max_frames, original_depth))
+                              lambda work: _convert_keyframe(src, work, alpha, method, use_video, max_frames,
+                                                             original_depth))
 
 
-def _into_fresh_folder(dest: Path, force: bool, what: str, convert: Callable[[], T]) -> T:
-    """Run ``convert`` into ``dest`` claimed by :func:`claim_output`; a failure part-way (Ctrl-C
-    included) removes the folder again, so nothing half-converted is left for a dataset to read."""
+def _into_fresh_folder(dest: Path, force: bool, what: str, convert: Callable[[Path], T]) -> T:
+    """Run ``convert`` into a hidden staging folder beside ``dest`` and give it ``dest``'s name
+    only once it has finished. A failure part-way (Ctrl-C included) removes the staging folder; a
+    run killed outright (SIGTERM from a scheduler, SIGKILL) leaves it hidden, where no dataset
+    reads it, and the next run replaces it: nothing half-converted is ever read as a keyframe."""
     claim_output(dest, force, what)
+    staging = dest.parent / f".{dest.name}.partial"
+    if staging.exists():
+        shutil.rmtree(staging)  # an earlier run killed part-way
     try:
-        return convert()
+        result = convert(staging)
+        if dest.is_dir():
+            dest.rmdir()  # empty: claim_output refused or removed anything in it
+        staging.rename(dest)
+        return result
     except BaseException:
-        shutil.rmtree(dest, ignore_errors=True)
+        shutil.rmtree(staging, ignore_errors=True)
         raise
 
 
@@ -408,6 +458,7 @@ def find_stereomis_sequences(raw: Path) -> list[tuple[Path, Path]]:
             raise FileNotFoundError(f"{folder}: expected exactly one stacked stereo video "
                                     f"({', '.join(VIDEO_SUFFIXES)}) next to StereoCalibration.ini, found {len(videos)}")
         found.append((videos[0], folder / "StereoCalibration.ini"))
+    _refuse_duplicates([(f"sequence {ini.parent.name}", ini.parent) for _, ini in found])
     if not found:
         raise FileNotFoundError(f"no StereoMIS sequences under {raw}: expected <sequence>/StereoCalibration.ini "
                                 "with the sequence's stacked video beside it")
@@ -432,7 +483,7 @@ def stereomis_prepare(raw: Path, out: Path, every: int = 10, alpha: float = 0.0,
         summary[ini.parent.name] = _into_fresh_folder(
             dest, force, f"sequence {ini.parent.name}",
             # called at once, inside this iteration: the loop variables are the current ones
-            lambda: _convert_sequence(video, ini, dest, every, alpha, max_frames, layout))  # noqa: B023
+            lambda work: _convert_sequence(video, ini, work, every, alpha, max_frames, layout))  # noqa: B023
     return summary
 
 
