@@ -448,7 +448,7 @@ def test_a_tiff_with_a_short_or_missing_segment_is_refused(tmp_path):
     offset = tag.valueoffset + 4 * 2  # the third strip's count (LONG values stored out of line)
     patched[offset:offset + 4] = (0).to_bytes(4, "little")
     (tmp_path / "sparse.tif").write_bytes(bytes(patched))
-    with pytest.raises(io.DataFormatError, match=r"sparse.tif: corrupt TIFF: a strip/tile of 0 bytes"):
+    with pytest.raises(io.DataFormatError, match=r"sparse.tif: corrupt TIFF: strip/tile \d+ is missing"):
         io.read_disparity(tmp_path / "sparse.tif", "tiff")
     np.testing.assert_array_equal(io.read_disparity(tmp_path / "strips.tif", "tiff"), disp)  # intact: read
 
@@ -532,3 +532,86 @@ def test_a_png_whose_header_height_was_damaged_is_refused(tmp_path):
     (tmp_path / "b.png").write_bytes(bytes(raw))
     with pytest.raises(io.DataFormatError, match=r"(?i)b.png: corrupt PNG: .*too much image data"):
         io.read_image(tmp_path / "b.png")
+
+
+def _set_strip_counts(path, out, change):
+    import struct
+
+    import tifffile
+
+    raw = bytearray(path.read_bytes())
+    with tifffile.TiffFile(path) as tif:
+        page = tif.pages[0]
+        tag = page.tags["StripByteCounts"]
+        counts = change(list(page.databytecounts))
+    fmt = {3: "H", 4: "I", 16: "Q"}[tag.dtype]
+    for i, value in enumerate(counts):
+        struct.pack_into("<" + fmt, raw, tag.valueoffset + i * struct.calcsize(fmt), value)
+    out.write_bytes(bytes(raw))
+
+
+def test_old_writers_tiff_strip_quirks_still_read(tmp_path):
+    import tifffile
+
+    image = np.random.default_rng(1).integers(0, 256, (97, 131), dtype=np.uint8)
+    tifffile.imwrite(tmp_path / "one.tif", image, rowsperstrip=97, compression=None, metadata=None)
+    tifffile.imwrite(tmp_path / "ten.tif", image, rowsperstrip=10, compression=None, metadata=None)
+    quirks = {
+        # a single strip with a bogus count of 0 (libtiff's "Plexus" case) or one past the end
+        "zero.tif": ("one.tif", lambda c: [0]),
+        "past_end.tif": ("one.tif", lambda c: [c[0] + 4096]),
+        # the last strip declared at full rows-per-strip, ending at the end of the file
+        "last_full.tif": ("ten.tif", lambda c: c[:-1] + [10 * 131]),
+        "padded.tif": ("ten.tif", lambda c: [x + 16 for x in c[:-1]] + c[-1:]),
+    }
+    for name, (source, change) in quirks.items():
+        _set_strip_counts(tmp_path / source, tmp_path / name, change)
+        got = io.read_image(tmp_path / name)
+        np.testing.assert_array_equal(got[..., 0], image / 255.0 if got.dtype == np.float64 else
+                                      (image / np.float32(255)).astype(got.dtype), err_msg=name)
+
+
+def test_jpeg_junk_between_header_segments_is_not_corruption(tmp_path):
+    io.write_image(tmp_path / "a.jpg", np.random.default_rng(0).random((32, 32, 3)))
+    raw = (tmp_path / "a.jpg").read_bytes()
+    dht = raw.find(b"\xff\xc4")
+    (tmp_path / "junk.jpg").write_bytes(raw[:dht] + b"\x00" + raw[dht:])  # as some webcams write
+    with pytest.warns(UserWarning, match="extraneous bytes before marker 0xc4"):
+        np.testing.assert_array_equal(io.read_image(tmp_path / "junk.jpg"), io.read_image(tmp_path / "a.jpg"))
+
+
+def test_binary_pgm_disparities_keep_any_maxval(tmp_path):
+    # OpenCV returns a binary P5's samples as stored whatever its maxval (only ASCII is stretched)
+    (tmp_path / "d.pgm").write_bytes(b"P5\n2 1\n99\n" + bytes([0, 40]))
+    np.testing.assert_array_equal(io.read_disparity(tmp_path / "d.pgm", "middlebury-2003"), [[0, 10]])
+
+
+def test_decoder_message_capture_is_safe_across_threads(tmp_path):
+    import os
+    import zlib
+    from concurrent.futures import ThreadPoolExecutor
+
+    good = np.random.default_rng(0).random((24, 20, 3))
+    io.write_image(tmp_path / "good.png", good)
+    raw = bytearray((tmp_path / "good.png").read_bytes())
+    raw[20:24] = (19).to_bytes(4, "big")
+    raw[29:33] = zlib.crc32(bytes(raw[12:29])).to_bytes(4, "big")
+    (tmp_path / "bad.png").write_bytes(bytes(raw))  # libpng: "Too much image data"
+    before = os.readlink("/proc/self/fd/2") if os.path.exists("/proc/self/fd/2") else None
+
+    def read(k):
+        name = "bad.png" if k % 10 == 0 else "good.png"
+        try:
+            io.read_image(tmp_path / name)
+            return name, "ok"
+        except io.DataFormatError as e:
+            return name, "refused" if name in str(e) else f"wrong file named: {e}"
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with ThreadPoolExecutor(4) as pool:
+            outcomes = list(pool.map(read, range(200)))
+    assert {o for n, o in outcomes if n == "good.png"} == {"ok"}  # never another thread's message
+    assert {o for n, o in outcomes if n == "bad.png"} == {"refused"}
+    if before is not None:
+        assert os.readlink("/proc/self/fd/2") == before  # stderr restored

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -378,10 +380,12 @@ def test_damaged_calibration_files_name_themselves(tmp_path):
     # found by fuzzing: each used to load wrong numbers, hang, or raise a bare Python error
     cut = ADIRONDACK[:ADIRONDACK.index("baseline=176") + len("baseline=17")]  # a file cut short
     (tmp_path / "calib.txt").write_text(cut)
-    with pytest.raises(CalibrationError, match=r"calib.txt: ends in the middle of its 'baseline' line"):
+    with pytest.warns(UserWarning, match=r"calib.txt: ends without a newline in its 'baseline' line"):
         StereoCalibration.load(tmp_path / "calib.txt")
     (tmp_path / "calib.txt").write_text(ADIRONDACK.rstrip("\n"))  # complete, only the last newline missing
-    assert StereoCalibration.load(tmp_path / "calib.txt").baseline == pytest.approx(176.252)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # its last line (dyavg=) is none depth needs: no warning
+        assert StereoCalibration.load(tmp_path / "calib.txt").baseline == pytest.approx(176.252)
     # nested YAML aliases would expand to gigabytes; OpenCV never writes aliases
     bomb = "%YAML:1.0\na0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
         f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]\n" for i in range(1, 8)) + "P1: *a7\n"
@@ -407,5 +411,10 @@ def test_damaged_calibration_files_name_themselves(tmp_path):
 
     with pytest.raises(CalibrationError, match="'P3' is given twice"):
         load_kitti_calib(tmp_path / "kitti.txt")
+    # blank lines (hand-edited files) are no keys
+    p2 = "7.215377e+02 0 6.095593e+02 4.485728e+01 0 7.215377e+02 1.728540e+02 2.163791e-01 0 0 1 2.745884e-03"
+    p3 = "7.215377e+02 0 6.095593e+02 -3.395242e+02 0 7.215377e+02 1.728540e+02 2.199936e+00 0 0 1 2.729905e-03"
+    (tmp_path / "kitti.txt").write_text(f"calib_time: x\n\nP2: {p2}\n\nP3: {p3}\n\n\n")
+    assert load_kitti_calib(tmp_path / "kitti.txt").baseline == pytest.approx((44.85728 + 339.5242) / 721.5377)
     with pytest.raises(CalibrationError, match="width must be a whole number of pixels from 1 to 32768"):
         StereoCalibration(fx=1.0, fy=1.0, cx=0.0, cy=0.0, baseline=1.0, width=10 ** 300, height=4).validated()

@@ -27,6 +27,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
@@ -55,13 +56,17 @@ class DataFormatError(ValueError):
     """A file that is missing, corrupt, truncated or not of the expected type."""
 
 
-def _read_bytes(path: PathLike) -> bytes:
+def _existing_file(path: PathLike) -> Path:
     p = Path(path)
     if p.is_dir():
         raise IsADirectoryError(f"{p}: is a folder, expected a file")
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such file")
-    return p.read_bytes()
+    return p
+
+
+def _read_bytes(path: PathLike) -> bytes:
+    return _existing_file(path).read_bytes()
 
 
 def _check_complete(raw: bytes, path: PathLike) -> None:
@@ -106,10 +111,23 @@ _JPEG_FRAME_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xC
 
 def _jpeg_size(raw: bytes) -> tuple[int, int] | None:
     """(width, height) from a JPEG's start-of-frame segment, walking the marker segments."""
+    return _walk_jpeg_header(raw)[0]
+
+
+def _walk_jpeg_header(raw: bytes) -> tuple[tuple[int, int] | None, bool]:
+    """((width, height) of the frame header or None, whether junk sat between segments), walking
+    the segments up to the first scan. Junk between segments is skipped up to the next 0xFF, as
+    libjpeg resynchronises on it."""
+    size, junk = None, False
     i = 2
     while i + 4 <= len(raw):
         if raw[i] != 0xFF:
-            return None
+            junk = True
+            following = raw.find(b"\xff", i)
+            if following < 0:
+                break
+            i = following
+            continue
         marker = raw[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
@@ -118,14 +136,14 @@ def _jpeg_size(raw: bytes) -> tuple[int, int] | None:
             i += 2
             continue
         length = int.from_bytes(raw[i + 2:i + 4], "big")
-        if marker in _JPEG_FRAME_MARKERS:
+        if marker in _JPEG_FRAME_MARKERS and size is None:
             if i + 9 > len(raw):
-                return None
-            return int.from_bytes(raw[i + 7:i + 9], "big"), int.from_bytes(raw[i + 5:i + 7], "big")
-        if marker == 0xDA or length < 2:  # image data before any frame header: corrupt
-            return None
+                break
+            size = int.from_bytes(raw[i + 7:i + 9], "big"), int.from_bytes(raw[i + 5:i + 7], "big")
+        if marker == 0xDA or length < 2:  # the image data (or a broken segment): the header ends
+            break
         i += 2 + length
-    return None
+    return size, junk
 
 
 def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
@@ -145,7 +163,7 @@ def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
     except cv2.error as e:  # OpenCV rejects some corrupt headers by raising
         raise DataFormatError(f"{path}: cannot decode image ({e.msg if hasattr(e, 'msg') else e})") from None
     if is_jpeg:
-        _check_jpeg_messages(messages, path)
+        _check_jpeg_messages(messages, path, raw)
     if is_png:
         _check_png_messages(messages, path)
     if img is None or img.size == 0:
@@ -155,6 +173,9 @@ def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
 
 # libjpeg's warnings that mean blocks were missing and the decoder filled them with grey
 _JPEG_DATA_LOST = ("premature end of data segment", "premature end of jpeg file")
+
+
+_STDERR_CAPTURE = threading.Lock()
 
 
 @contextmanager
@@ -168,19 +189,27 @@ def _decoder_messages() -> Iterator[list[str]]:
     warnings, or another thread's output) comes back as a Python warning naming the file.
     """
     messages: list[str] = []
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError):  # no usable fd 2 (a daemon): decode without listening
-        yield messages
-        return
-    with tempfile.TemporaryFile() as capture:
-        os.dup2(capture.fileno(), 2)
+    # fd 2 is the process's: two threads redirecting it at once would read each other's messages
+    # and could leave it pointing at a deleted file
+    with _STDERR_CAPTURE:
         try:
+            sys.stderr.flush()
+            capture = tempfile.TemporaryFile()
+        except (OSError, ValueError):  # no usable stderr or temporary folder: decode without listening
             yield messages
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
+            return
+        with capture:
+            try:
+                saved = os.dup(2)
+            except OSError:  # no fd 2 (a daemon)
+                yield messages
+                return
+            os.dup2(capture.fileno(), 2)
+            try:
+                yield messages
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
             capture.seek(0)
             text = capture.read()
     if text:
@@ -225,12 +254,13 @@ def _check_png_messages(messages: list[str], path: PathLike) -> None:
         warnings.warn(f"{path}: the PNG decoder said: {' | '.join(m.strip() for m in others)}", stacklevel=4)
 
 
-def _check_jpeg_messages(messages: list[str], path: PathLike) -> None:
+def _check_jpeg_messages(messages: list[str], path: PathLike, raw: bytes) -> None:
     lost = [m for m in messages if any(k in m.lower() for k in _JPEG_DATA_LOST)]
     if lost:
         raise DataFormatError(f"{path}: corrupt JPEG: the image data ends early ({lost[0].strip()}); "
                               "the decoder would fill the rest with grey")
-    corrupt = [m for m in messages if _jpeg_data_corrupt(m)]
+    header_junk = _jpeg_header_has_junk(raw)
+    corrupt = [m for m in messages if _jpeg_data_corrupt(m, header_junk)]
     if corrupt:
         raise DataFormatError(f"{path}: corrupt JPEG: {corrupt[0].strip()} (the decoded image would be wrong)")
     others = [m for m in messages if m.strip()]
@@ -240,14 +270,27 @@ def _check_jpeg_messages(messages: list[str], path: PathLike) -> None:
         warnings.warn(f"{path}: the JPEG decoder said: {' | '.join(m.strip() for m in others)}", stacklevel=4)
 
 
-def _jpeg_data_corrupt(message: str) -> bool:
+def _jpeg_data_corrupt(message: str, header_junk: bool = False) -> bool:
     """libjpeg's "Corrupt JPEG data" (a bad Huffman code, a missing restart marker, junk inside the
-    scan) and "Inconsistent progression" mean wrong pixels; junk right before the end marker
-    (0xd9) comes after every pixel and is only padding."""
+    scan) and "Inconsistent progression" mean wrong pixels. Junk right before the end marker
+    (0xd9) comes after every pixel and is only padding; junk between the header's segments (some
+    webcams and encoders write it: ``header_junk``) before a marker that is no restart marker
+    comes before any pixel."""
     text = message.lower()
     if "inconsistent progression" in text:
         return True
-    return "corrupt jpeg data" in text and not re.search(r"extraneous bytes before marker 0xd9\b", text)
+    if "corrupt jpeg data" not in text:
+        return False
+    junk = re.search(r"extraneous bytes before marker 0x([0-9a-f]{2})\b", text)
+    if junk is None:
+        return True
+    marker = int(junk.group(1), 16)
+    return not (marker == 0xD9 or (header_junk and not 0xD0 <= marker <= 0xD7))
+
+
+def _jpeg_header_has_junk(raw: bytes) -> bool:
+    """Whether bytes that belong to no segment sit between the segments before the first scan."""
+    return _walk_jpeg_header(raw)[1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -518,29 +561,54 @@ MAX_TIFF_PAGES = 1 << 16
 
 
 def _check_tiff_segments(page: object, file_size: int, path: PathLike) -> None:
-    """Every strip / tile present and inside the file, and an uncompressed one as long as its
-    samples: tifffile fills a missing ("sparse", byte count 0) segment with zeros and reshapes a
-    short one into the image's corner, without a word."""
+    """Every strip / tile present and inside the file: tifffile fills a missing ("sparse", byte
+    count 0) segment with zeros and reshapes a short one into the image's corner, without a word.
+    Uncompressed segments are judged by the samples they must hold, as readers do: a single strip
+    with a bogus count of 0, or one that runs past the end, still reads whole where its samples are
+    in the file (old writers' quirks, which libtiff repairs too)."""
     offsets = getattr(page, "dataoffsets", None)
     counts = getattr(page, "databytecounts", None)
     if page is None or offsets is None or counts is None:
         return
-    for offset, count in zip(offsets, counts):
-        if count <= 0 or offset + count > file_size:
-            raise DataFormatError(f"{path}: corrupt TIFF: a strip/tile of {count} bytes at {offset} is "
-                                  f"{'missing' if count <= 0 else 'beyond the end of the file'} ({file_size} bytes)")
+    needed = _uncompressed_segment_bytes(page, len(offsets))
+    for index, (offset, count) in enumerate(zip(offsets, counts)):
+        if needed is None:
+            if count <= 0 or offset + count > file_size:
+                raise DataFormatError(f"{path}: corrupt TIFF: a strip/tile of {count} bytes at {offset} is "
+                                      f"{'missing' if count <= 0 else 'beyond the end of the file'} "
+                                      f"({file_size} bytes)")
+            continue
+        want = needed[index]
+        if count == 0 and len(offsets) > 1:
+            raise DataFormatError(f"{path}: corrupt TIFF: strip/tile {index} is missing (byte count 0)")
+        if 0 < count < want:
+            raise DataFormatError(f"{path}: corrupt TIFF: a strip/tile of {count} bytes where {want} are needed")
+        if offset + want > file_size:
+            raise DataFormatError(f"{path}: corrupt TIFF: strip/tile {index} ends beyond the end of the file "
+                                  f"({offset} + {want} > {file_size} bytes)")
+
+
+def _uncompressed_segment_bytes(page: object, segments: int) -> list[int] | None:
+    """The bytes each strip / tile of an uncompressed page holds (None when compressed, not whole
+    bytes per sample, or laid out in a way not accounted for here)."""
+    import tifffile
+
     bits = getattr(page, "bitspersample", 0)
-    if getattr(page, "compression", None) != 1 or bits % 8:  # only uncompressed samples have a known size
-        return
+    if getattr(page, "compression", None) != 1 or not bits or bits % 8:
+        return None
     itemsize = bits // 8
     if getattr(page, "is_tiled", False):
-        chunk = int(np.prod(page.chunks)) * itemsize  # type: ignore[attr-defined]
-        short = [c for c in counts if c < chunk]
-        if short:
-            raise DataFormatError(f"{path}: corrupt TIFF: a tile of {short[0]} bytes where {chunk} are needed")
-    elif sum(counts) < page.size * itemsize:  # type: ignore[attr-defined]
-        raise DataFormatError(f"{path}: corrupt TIFF: {sum(counts)} bytes of strips for "
-                              f"{page.size * itemsize} bytes of samples")  # type: ignore[attr-defined]
+        return [int(np.prod(page.chunks)) * itemsize] * segments  # type: ignore[attr-defined]
+    height, width = int(page.imagelength), int(page.imagewidth)  # type: ignore[attr-defined]
+    spp = int(page.samplesperpixel)  # type: ignore[attr-defined]
+    separate = page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and spp > 1  # type: ignore[attr-defined]
+    planes, samples = (spp, 1) if separate else (1, spp)
+    rows_per_strip = max(1, min(int(page.rowsperstrip), height))  # type: ignore[attr-defined]
+    per_plane = -(-height // rows_per_strip)
+    if per_plane * planes != segments or getattr(page, "imagedepth", 1) != 1:
+        return None
+    rows = [min(rows_per_strip, height - k * rows_per_strip) for k in range(per_plane)] * planes
+    return [r * width * samples * itemsize for r in rows]
 
 
 def _tiff_colours(arr: np.ndarray, page: object, path: PathLike) -> np.ndarray:
@@ -602,30 +670,29 @@ def write_tiff(path: PathLike, array: np.ndarray) -> None:
 
 
 def _read_npy(path: PathLike) -> np.ndarray:
-    raw = _read_bytes(path)
+    _existing_file(path)
     try:
         arr = np.load(str(path), allow_pickle=False)
     except Exception as e:
         raise DataFormatError(f"{path}: not a readable .npy array ({type(e).__name__}: {e})") from None
     if not isinstance(arr, np.ndarray):
         raise DataFormatError(f"{path}: expected a single array, got {type(arr).__name__}")
-    _check_npy_size(raw, arr, path)
+    _check_npy_size(path, arr)
     return arr
 
 
-def _check_npy_size(raw: bytes, arr: np.ndarray, path: PathLike) -> None:
+def _check_npy_size(path: PathLike, arr: np.ndarray) -> None:
     """np.load reads the samples its header's shape asks for and ignores the rest: a damaged shape
     would come back as a smaller array built from the first values."""
-    import io as _io
-
-    with _io.BytesIO(raw) as f:
+    with open(path, "rb") as f:
         version = np.lib.format.read_magic(f)
         read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
         read_header(f)
-        data_start = f.tell()
-    if len(raw) - data_start != arr.nbytes:
+        data_bytes = os.fstat(f.fileno()).st_size - f.tell()
+    if data_bytes != arr.nbytes:
         raise DataFormatError(f"{path}: its header describes a {arr.shape} {arr.dtype} array ({arr.nbytes} bytes) but "
-                              f"the file holds {len(raw) - data_start} data bytes (a damaged header?)")
+                              f"the file holds {data_bytes} data bytes (a damaged header, or several arrays in one "
+                              "file?)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -686,10 +753,11 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
         netpbm = _netpbm_header(data, path)
         if netpbm is not None:
             _check_netpbm_size(data, netpbm, path)
-            if netpbm.maxval not in (255, 65535):
-                # OpenCV stretches some maxvals to the full range (ASCII files), keeps others: a
-                # disparity's stored integers would not come back as stored
-                raise DataFormatError(f"{path}: a disparity PGM must have maxval 255 (or 65535), got {netpbm.maxval}")
+            if netpbm.magic in (b"P2", b"P3") and netpbm.maxval not in (255, 65535):
+                # OpenCV stretches an ASCII file's samples to the full range (binary ones come back
+                # as stored): the disparity's stored integers would not
+                raise DataFormatError(f"{path}: an ASCII disparity PGM must have maxval 255 (or 65535), got "
+                                      f"{netpbm.maxval}")
         raw = _single_channel(_decode(path, cv2.IMREAD_UNCHANGED, data), path)
         if raw.dtype not in (np.uint8, np.uint16):
             raise DataFormatError(f"{path}: integer disparity PNG must be 8- or 16-bit, got {raw.dtype}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import configparser
 import json
 import re
+import warnings
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -425,7 +426,7 @@ def load_middlebury_calib(path: str | Path) -> StereoCalibration:
         lines = p.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise CalibrationError(f"{p}: not a text calibration file ({e})") from None
-    _refuse_cut_last_line(p, lines, "=", ("cam0", "cam1", "doffs", "baseline", "width", "height"))
+    _warn_cut_last_line(p, lines, "=", ("cam0", "cam1", "doffs", "baseline", "width", "height"))
     values: dict[str, str] = {}
     for line in lines:
         if "=" in line:
@@ -465,15 +466,17 @@ def load_middlebury_calib(path: str | Path) -> StereoCalibration:
                              source=str(p), matrices=mats).validated()
 
 
-def _refuse_cut_last_line(path: Path, lines: list[str], separator: str, needed: tuple[str, ...]) -> None:
-    """A text calibration that ends mid-line in a value depth needs was probably cut short: a
-    baseline of "19" for 193.001 would pass every other check. (Writers end each line.)"""
+def _warn_cut_last_line(path: Path, lines: list[str], separator: str, needed: tuple[str, ...]) -> None:
+    """A text calibration that ends without a newline in a value depth needs may have been cut
+    short (a baseline of "19" for 193.001 would pass every other check), or written by
+    ``"\n".join``: said as a warning."""
     if not lines or path.read_bytes().endswith((b"\n", b"\r")):
         return
     key = lines[-1].partition(separator)[0].strip()
     if key in needed:
-        raise CalibrationError(f"{path}: ends in the middle of its '{key}' line ({lines[-1].strip()!r}): cut short? "
-                               "(end the line with a newline if the file is complete)")
+        warnings.warn(f"{path}: ends without a newline in its '{key}' line ({lines[-1].strip()!r}): if the file was "
+                      "cut short, that value is wrong (end the line with a newline to say it is complete)",
+                      stacklevel=4)
 
 
 def _text_matrix(text: str, key: str, path: Path) -> np.ndarray:
@@ -519,10 +522,12 @@ def load_kitti_calib(path: str | Path, left: str = "P_rect_02", right: str = "P_
             numbers = [float(v) for v in rest.split()]
         except ValueError:
             continue  # other entries (e.g. calib_time) are not matrices
+        if not key.strip() or not numbers:
+            continue  # a blank line, a key without values
         if key.strip() in rows:
             raise CalibrationError(f"{p}: '{key.strip()}' is given twice")
         rows[key.strip()] = numbers
-    _refuse_cut_last_line(p, lines, ":", (left, right, "P2", "P3"))
+    _warn_cut_last_line(p, lines, ":", (left, right, "P2", "P3"))
     if left not in rows and "P2" in rows:
         left, right = "P2", "P3"
     for key in (left, right):
