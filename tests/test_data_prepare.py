@@ -504,3 +504,15 @@ def test_a_keyframe_or_sequence_found_twice_under_raw_is_refused(tmp_path):
     _stereomis_sequence(tmp_path / "mis" / "y")
     with pytest.raises(ValueError, match="sequence P2_3 is found twice under RAW"):
         stereomis_prepare(tmp_path / "mis", tmp_path / "mis_out")
+
+
+def test_a_failed_forced_rerun_keeps_the_earlier_output(tmp_path):
+    _scared_keyframe(tmp_path / "raw", with_video=True)
+    scared_prepare(tmp_path / "raw", tmp_path / "out", original_depth=False)
+    dest = _kf_out(tmp_path / "out")
+    before = sorted(p.relative_to(dest) for p in dest.rglob("*"))
+    (tmp_path / "raw" / "dataset_8" / "keyframe_2" / "data" / "scene_points.tar.gz").write_bytes(b"not an archive")
+    with pytest.raises(io.DataFormatError):
+        scared_prepare(tmp_path / "raw", tmp_path / "out", force=True)
+    assert sorted(p.relative_to(dest) for p in dest.rglob("*")) == before  # the earlier keyframe is intact
+    assert not any(p.name.startswith(".") for p in dest.parent.iterdir())

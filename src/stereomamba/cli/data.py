@@ -36,7 +36,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="also write GT depth in the raw left camera (data/depth_original/*.tiff), which "
                         "the scared-challenge protocol needs (about 2-5 MB per frame)")
     p.add_argument("--force", action="store_true",
-                   help="replace keyframe folders an earlier run left in OUT (they are deleted first)")
+                   help="replace keyframe folders an earlier run left in OUT (each once its new conversion is complete)")
 
     p = action("stereomis-prepare", "split, rectify and subsample StereoMIS videos",
                "stereomamba data stereomis-prepare /data/StereoMIS /data/stereomis --every 10")
@@ -48,7 +48,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--layout", choices=VIDEO_LAYOUTS, default="stacked",
                    help="how each video frame holds the two views (StereoMIS: left on top of right)")
     p.add_argument("--force", action="store_true",
-                   help="replace sequence folders an earlier run left in OUT (they are deleted first)")
+                   help="replace sequence folders an earlier run left in OUT (each once its new conversion is complete)")
 
     p = action("sceneflow-lists", "write the paper's SceneFlow split lists from the folders",
                "stereomamba data sceneflow-lists /data/sceneflow --out lists/")

@@ -72,31 +72,29 @@ def _project_disparity(points_rect: np.ndarray, P1: np.ndarray, P2: np.ndarray) 
 
 
 def disparity_by_gather(points: np.ndarray, rect: Rectification, max_depth_ratio: float = 1.02,
-                        max_curvature_px: float = 0.2) -> np.ndarray:
+                        max_step_px: float = 0.2, noise_factor: float = 5.0) -> np.ndarray:
     """Rectified left disparity (0 unknown) from a raw left point map, one ray per pixel.
 
     Each rectified pixel's ray meets the raw image between four raw pixels, whose points are
-    blended bilinearly: only where they lie on one smooth surface. Their depths must agree within
-    ``max_depth_ratio``, and the disparity's second differences along each raw row and column at
-    each of the four must stay within ``max_curvature_px``: a step of s px would be blended into
-    values up to s/2 off, a curvature of k px into at most k/4 off. So a pixel is a hole rather
-    than more than ~0.1 px wrong.
+    blended bilinearly: only where they lie on one surface. Their depths must agree within
+    ``max_depth_ratio``, and no edge of their quad may be a step (:func:`_quads_without_steps`):
+    a step of s px blended would give values up to s/2 off, so a pixel there is a hole instead.
     """
     m = rect.calib.matrices
     h, w = points.shape[:2]
     known = _known(points)
     pts = np.where(known[..., None], points, 0).astype(np.float64)
-    smooth = _smooth_disparity(pts, known, m, max_curvature_px)
+    one_surface = _quads_without_steps(pts, known, m, max_step_px, noise_factor)
     mx, my = rect.left_maps
     inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
     x0 = np.clip(np.floor(mx).astype(np.int64), 0, w - 2)
     y0 = np.clip(np.floor(my).astype(np.int64), 0, h - 2)
     fx, fy = (mx - x0)[..., None], (my - y0)[..., None]
     corners = [(y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)]
-    ok = inside.copy()
+    ok = inside & one_surface[y0, x0]
     zs = []
     for yy, xx in corners:
-        ok &= known[yy, xx] & smooth[yy, xx]
+        ok &= known[yy, xx]
         zs.append(pts[yy, xx, 2])
     z_stack = np.stack(zs)
     # never blend across a depth edge: the four neighbours must lie on one surface
@@ -111,17 +109,39 @@ def disparity_by_gather(points: np.ndarray, rect: Rectification, max_depth_ratio
     return np.where(ok, disp, 0).astype(np.float32)
 
 
-def _smooth_disparity(pts: np.ndarray, known: np.ndarray, m: dict[str, np.ndarray], limit: float) -> np.ndarray:
-    """Raw pixels whose points' rectified disparity has second differences within ``limit`` px
-    along the raw row and column (where the two neighbours are known; image borders pass)."""
+def _quads_without_steps(pts: np.ndarray, known: np.ndarray, m: dict[str, np.ndarray], floor_px: float,
+                         noise_factor: float) -> np.ndarray:
+    """(H-1)×(W-1): whether the quad of raw pixels (y..y+1, x..x+1) has no step on its four edges.
+
+    An edge is a step when its disparity difference disagrees, by more than the limit, with the
+    differences of both edges beside it along the same row (column): a slope or a curve changes
+    them gradually, a step in one edge only, so the quads beside a step keep their GT. The limit
+    is ``floor_px``, or ``noise_factor`` times the frame's robust spread of those disagreements
+    where the point map is noisier (structured-light GT): noise is not mistaken for steps.
+    """
     rotated = pts @ m["R1"].T
     with np.errstate(divide="ignore", invalid="ignore"):
         _, _, d = _project_disparity(rotated, m["P1"], m["P2"])
     d = np.where(known & np.isfinite(d), d, np.nan)
-    second = np.zeros(d.shape + (2,))
-    second[:, 1:-1, 0] = d[:, 2:] - 2 * d[:, 1:-1] + d[:, :-2]
-    second[1:-1, :, 1] = d[2:] - 2 * d[1:-1] + d[:-2]
-    return ~(np.abs(np.nan_to_num(second, nan=0.0)) > limit).any(-1)
+    horizontal, vertical = np.diff(d, axis=1), np.diff(d, axis=0).T  # edges along rows / columns
+    deviations = [np.diff(e, axis=1) for e in (horizontal, vertical)]
+    pooled = np.abs(np.concatenate([dev[np.isfinite(dev)] for dev in deviations]))
+    limit = max(floor_px, noise_factor * 1.4826 * float(np.median(pooled))) if pooled.size else floor_px
+    steps_h, steps_v = (_steps(e, dev, limit) for e, dev in zip((horizontal, vertical), deviations))
+    steps_v = steps_v.T  # back to (H-1)×W
+    return ~(steps_h[:-1] | steps_h[1:] | steps_v[:, :-1] | steps_v[:, 1:])
+
+
+def _steps(edges: np.ndarray, deviations: np.ndarray, limit: float) -> np.ndarray:
+    """Edges (R×(C-1) differences along rows, with their R×(C-2) successive deviations) that
+    disagree with each neighbour edge that exists; an edge with no known neighbour is no step."""
+    with np.errstate(invalid="ignore"):
+        off = np.abs(deviations) > limit
+    known = np.isfinite(deviations)
+    pad = np.zeros((edges.shape[0], 1), dtype=bool)
+    off_before, known_before = np.concatenate([pad, off], 1), np.concatenate([pad, known], 1)
+    off_after, known_after = np.concatenate([off, pad], 1), np.concatenate([known, pad], 1)
+    return (off_before | ~known_before) & (off_after | ~known_after) & (known_before | known_after)
 
 
 def disparity_by_splat(points: np.ndarray, rect: Rectification) -> np.ndarray:
@@ -279,14 +299,13 @@ def _first(indices: list[int], count: int = 5) -> str:
 
 
 def claim_output(dest: Path, force: bool, what: str) -> None:
-    """Make ``dest`` ready for a fresh conversion: an earlier run's files would mix with this
+    """Check that ``dest`` may take a fresh conversion: an earlier run's files would mix with this
     run's (stale frames beside a new stereo_calib.json), so a non-empty ``dest`` is refused
-    unless ``force``, which deletes it first."""
+    unless ``force`` (it is then replaced once the new conversion is complete)."""
     if dest.is_dir() and any(dest.iterdir()):
         if not force:
             raise FileExistsError(f"{dest}: already holds {what} from an earlier run; pass --force to "
-                                  "replace it (it is deleted first), or choose another OUT")
-        shutil.rmtree(dest)
+                                  "replace it (once the new conversion is complete), or choose another OUT")
     elif dest.exists() and not dest.is_dir():
         raise FileExistsError(f"{dest}: exists and is not a folder")
 
@@ -323,18 +342,30 @@ def _into_fresh_folder(dest: Path, force: bool, what: str, convert: Callable[[Pa
     run killed outright (SIGTERM from a scheduler, SIGKILL) leaves it hidden, where no dataset
     reads it, and the next run replaces it: nothing half-converted is ever read as a keyframe."""
     claim_output(dest, force, what)
-    staging = dest.parent / f".{dest.name}.partial"
-    if staging.exists():
-        shutil.rmtree(staging)  # an earlier run killed part-way
+    staging, previous = (dest.parent / f".{dest.name}.{suffix}" for suffix in ("partial", "old"))
+    for leftover in (staging, previous):
+        if leftover.exists():
+            shutil.rmtree(leftover)  # of an earlier run killed part-way
     try:
         result = convert(staging)
-        if dest.is_dir():
-            dest.rmdir()  # empty: claim_output refused or removed anything in it
-        staging.rename(dest)
-        return result
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
-        raise
+        raise  # an earlier run's output (--force) stays as it was
+    if dest.is_dir():
+        dest.rename(previous)  # --force: the earlier output goes only now that this one is whole
+    staging.rename(dest)
+    shutil.rmtree(previous, ignore_errors=True)
+    return result
+
+
+def _warn_leftover_staging(out: Path) -> None:
+    """Staging folders of runs killed outright (up to gigabytes each): hidden from datasets, but
+    they take space until the same keyframe or sequence is converted again."""
+    leftovers = sorted(out.rglob(".*.partial")) if out.is_dir() else []
+    if leftovers:
+        warnings.warn(f"{len(leftovers)} unfinished conversion(s) of an earlier, killed run under {out} (hidden, "
+                      f"never read as data; delete them or convert those again): "
+                      f"{', '.join(map(str, leftovers[:5]))}", stacklevel=3)
 
 
 def _convert_keyframe(src: KeyframeSource, dest: Path, alpha: float, method: str, use_video: bool,
@@ -438,6 +469,7 @@ def scared_prepare(raw: Path, out: Path, alpha: float = 0.0, method: str = "gath
     for src in tqdm(keyframes, desc="SCARED keyframes", unit="keyframe"):
         summary[f"dataset_{src.dataset}/keyframe_{src.keyframe}"] = prepare_scared_keyframe(
             src, out, alpha, method, use_video, max_frames, original_depth, force)
+    _warn_leftover_staging(out)
     return summary
 
 
@@ -484,6 +516,7 @@ def stereomis_prepare(raw: Path, out: Path, every: int = 10, alpha: float = 0.0,
             dest, force, f"sequence {ini.parent.name}",
             # called at once, inside this iteration: the loop variables are the current ones
             lambda work: _convert_sequence(video, ini, work, every, alpha, max_frames, layout))  # noqa: B023
+    _warn_leftover_staging(out)
     return summary
 
 
