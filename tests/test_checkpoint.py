@@ -97,3 +97,38 @@ def test_normalisation_and_quirk_of_loaded_weights_cannot_be_overridden(tmp_path
     for source in ({"weights": tmp_path / "m"}, {"model_name": "default"}):
         with pytest.raises(CheckpointError, match="std belong"):
             load_model_for_inference(**source, overrides={"std": (0.2, 0.2, 0.2)})
+
+
+def test_weights_come_back_in_the_dtype_they_were_saved_in_and_integer_weights_are_refused(tmp_path):
+    import copy
+
+    from safetensors.torch import load_file, save_file
+
+    torch.manual_seed(0)
+    model = sm.create_model("stereomamba-tiny").double()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1e-10)  # below float32's resolution: a cast would lose it
+    save_model(model, tmp_path / "f64")
+    loaded = load_model(tmp_path / "f64")
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
+    # a float weight stored as integers would load as truncated values
+    save_model(copy.deepcopy(model).float(), tmp_path / "int")
+    state = load_file(str(tmp_path / "int" / "weights.safetensors"))
+    key = "backbone.patch_embed.proj.weight"
+    state[key] = (state[key] * 100).to(torch.int8)
+    save_file(state, str(tmp_path / "int" / "weights.safetensors"))
+    with pytest.raises(CheckpointError, match=r"backbone.patch_embed.proj.weight: model torch.float32 vs .* torch.int8"):
+        load_model(tmp_path / "int")
+
+
+def test_images_of_another_dtype_than_the_weights_are_named(tiny):
+    left = torch.rand(1, 3, 64, 64, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"images are torch.float64 but the weights torch.float32"):
+        tiny.eval()(left, left.clone())
+    gwc = sm.create_model("gwcnet-g", max_disp=48).eval()
+    with pytest.raises(ValueError, match=r"images are torch.bfloat16 but the weights torch.float32"):
+        gwc(left.bfloat16(), left.bfloat16())
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # autocast runs float32 weights on bf16 itself
+        assert tiny(left.float(), left.float()).shape == (1, 64, 64)
+

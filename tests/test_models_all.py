@@ -156,3 +156,9 @@ def test_models_command_lists_every_model(capsys):
         assert name in out
     assert "62,506,448" in out and "30,360,704" in out
     assert "padded to x32" in out and "padded to x16" in out
+
+
+def test_the_base_ablation_keeps_the_papers_drop_path_rates():
+    base = create_model("stereomamba-base")
+    rates = [m.rate for m in base.modules() if type(m).__name__ == "DropPath"]
+    assert rates and max(rates) == pytest.approx(0.1 / 14)  # §1's second of 15 blocks, not 0.1

@@ -71,9 +71,17 @@ def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], source
         for k in set(own) & set(state)
         if tuple(own[k].shape) != tuple(state[k].shape)
     )
-    if missing or unexpected or mismatched:
+    # loading casts silently: integer (or boolean) values for a float weight are truncated weights
+    # (an integer buffer such as BatchNorm's step count stored as floats converts harmlessly)
+    wrong_type = sorted(
+        f"{k}: model {own[k].dtype} vs {source} {state[k].dtype}"
+        for k in set(own) & set(state)
+        if own[k].dtype.is_floating_point and not state[k].dtype.is_floating_point
+    )
+    if missing or unexpected or mismatched or wrong_type:
         lines = [f"{source} does not match the model ({len(own)} tensors in the model, {len(state)} in the file):"]
-        for title, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched),
+                             ("type mismatch", wrong_type)):
             if items:
                 lines.append(f"  {title} ({len(items)}): " + listed_keys(items))
         hint = _shared_prefix_hint(missing, unexpected)
@@ -198,5 +206,8 @@ def load_model(directory: str | Path, map_location: str | torch.device = "cpu",
         cfg = changed
     model = build_from_config(cfg)
     state = read_weights(directory / WEIGHTS_NAME)
+    floating = {t.dtype for t in state.values() if t.dtype.is_floating_point}
+    if len(floating) == 1 and (dtype := next(iter(floating))) != torch.float32:
+        model = model.to(dtype)  # a float64 / bfloat16 model comes back as it was saved, not cast to float32
     load_state_dict_strict(model, state, source=str(directory / WEIGHTS_NAME))
     return model.to(map_location).eval()

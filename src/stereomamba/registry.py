@@ -90,9 +90,10 @@ def build_from_config(cfg: ModelConfig) -> nn.Module:
 def create_model(name: str, pretrained: bool = False, **overrides: Any) -> nn.Module:
     """Build model ``name``; keyword ``overrides`` change fields of its :class:`ModelConfig`.
 
-    ``pretrained=True`` loads the weights bundled with the package (only entries that have them);
-    ``overrides`` may then change what the weights do not depend on (``max_disp``, ``pad_mode``),
-    and one that changes a tensor's shape fails the strict load, naming it.
+    ``pretrained=True`` loads the weights bundled with the package (only entries that have them),
+    in eval mode like every loader; ``overrides`` may then change what the weights do not depend on
+    (``max_disp``, ``pad_mode``), and one that changes a tensor's shape fails the strict load,
+    naming it. Without weights the model is freshly initialised, in train mode.
     """
     entry = get_entry(name)
     if pretrained:

@@ -130,7 +130,7 @@ class GwcNet(nn.Module):
         return volume
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
-        check_stereo_pair(left, right, type(self).__name__)
+        check_stereo_pair(left, right, type(self).__name__, next(self.parameters()).dtype)
         h, w = left.shape[-2:]
         left_p = pad_to_multiple(left, SIZE_MULTIPLE, self.pad_mode)
         right_p = pad_to_multiple(right, SIZE_MULTIPLE, self.pad_mode)

@@ -128,7 +128,7 @@ class StereoMamba(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
         from .aggregation import build_gwc_volume
 
-        check_stereo_pair(left, right, "StereoMamba")
+        check_stereo_pair(left, right, "StereoMamba", next(self.parameters()).dtype)
         h, w = left.shape[-2:]
         multiple = self.size_multiple
         left_p = pad_to_multiple(left, multiple, self.config.pad_mode)
@@ -180,7 +180,8 @@ RELEASE = ModelConfig(
 # Ablation without MFF (our definition, docs/models.md): only f[0] is used, so only the backbone up to
 # f[0] is built (stage 1 and its downsample; a zero-block last stage). The deeper stages of the paper
 # backbone would not change the output at all, so building them would only add dead parameters.
-BASE = ModelConfig(depths=(2, 0), dims=(96, 192), fusion="proj")
+# Its two blocks keep the stochastic-depth rates of §1's first two (0 and 0.1 / 14, of 15 blocks).
+BASE = ModelConfig(depths=(2, 0), dims=(96, 192), fusion="proj", drop_path_rate=0.1 / 14)
 # Small enough for CPU training: one forward+backward at 256x512, batch 1, in about a second.
 TINY = ModelConfig(
     depths=(1, 1, 2, 1), dims=(16, 32, 64, 128), d_state=1, mlp_ratio=2.0, drop_path_rate=0.0,
