@@ -8,6 +8,8 @@
 # else the PyTorch CPU index, because PyPI's plain "torch" wheel for Linux is the multi-GB CUDA build.
 set -euo pipefail
 cd "$(dirname "$0")"
+# the interpreter the README's "python -m pytest" runs, where there is one
+if [[ -z "${PYTHON:-}" ]] && command -v python >/dev/null 2>&1; then PYTHON=python; fi
 PY=${PYTHON:-python3}
 TORCH_SPEC=${STEREOMAMBA_TORCH:-torch==2.13.0}
 CPU_INDEX=https://download.pytorch.org/whl/cpu
@@ -20,7 +22,13 @@ command -v "$PY" >/dev/null 2>&1 || die "no Python interpreter '$PY' (set PYTHON
 "$PY" -m pip --version >/dev/null 2>&1 || die "$PY has no pip; run '$PY -m ensurepip --upgrade' first"
 
 extras=""
-if [[ "${1:-}" == "--dev" ]]; then extras="[dev,onnx]"; fi
+for arg in "$@"; do
+  case "$arg" in
+    --dev) extras="[dev,onnx]" ;;
+    -h|--help) sed -n '2,8p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    *) die "unknown argument '$arg' (usage: bash install.sh [--dev])" ;;
+  esac
+done
 
 # by its installed distribution, not by whether it imports: a broken CUDA build must not be replaced silently
 installed=$("$PY" -c 'import importlib.metadata as m
@@ -41,12 +49,21 @@ else
   echo "install.sh: no torch installed; installing a CPU build of $TORCH_SPEC"
   if "$PY" -m pip install --quiet --no-index --no-deps "$TORCH_SPEC" >/dev/null 2>&1; then
     "$PY" -m pip install --quiet "$TORCH_SPEC"  # the local wheel is in place; now its dependencies
-  elif ! "$PY" -m pip install --quiet "$TORCH_SPEC" --extra-index-url "$CPU_INDEX"; then
+  elif ! "$PY" -m pip install --quiet "$TORCH_SPEC" --index-url "$CPU_INDEX"; then
+    # --index-url, not --extra-index-url: with PyPI beside it, an unreachable CPU index would
+    # silently give PyPI's multi-GB CUDA build
     die "could not install a CPU build of $TORCH_SPEC (no local wheel, and $CPU_INDEX unreachable or without one for $("$PY" -V 2>&1)); install torch >= 2.5 yourself and rerun"
   fi
-  if ! "$PY" -c 'import sys, torch; sys.exit(torch.version.cuda is not None)'; then
-    echo "install.sh: warning: the torch installed is a CUDA build ($("$PY" -c 'import torch; print(torch.__version__)'))" >&2
+  if ! "$PY" -W ignore -c 'import sys, torch; sys.exit(torch.version.cuda is not None)'; then
+    echo "install.sh: warning: the torch installed is a CUDA build ($("$PY" -W ignore -c 'import torch; print(torch.__version__)'))" >&2
   fi
+  installed=$("$PY" -c 'import importlib.metadata as m; print(m.version("torch"))')
 fi
-"$PY" -m pip install --quiet -e ".${extras}"
+# the torch found or installed above stays: pinned while the package and its extras resolve, so
+# that pip fails loudly rather than swapping it (e.g. a pre-release 2.5 of an NGC container,
+# which "torch>=2.5" alone would not count as 2.5)
+constraint=$(mktemp)
+trap 'rm -f "$constraint"' EXIT
+printf 'torch==%s\n' "$installed" > "$constraint"
+"$PY" -m pip install --quiet -e ".${extras}" -c "$constraint"
 echo "install.sh: stereomamba installed ($("$PY" -c 'import stereomamba; print(stereomamba.__version__)'))"
