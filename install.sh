@@ -8,27 +8,31 @@
 # else the PyTorch CPU index, because PyPI's plain "torch" wheel for Linux is the multi-GB CUDA build.
 set -euo pipefail
 cd "$(dirname "$0")"
-# the interpreter the README's "python -m pytest" runs, where there is one
-if [[ -z "${PYTHON:-}" ]] && command -v python >/dev/null 2>&1; then PYTHON=python; fi
+# the interpreter the README's "python -m pytest" runs, where there is one new enough
+if [[ -z "${PYTHON:-}" ]] && command -v python >/dev/null 2>&1 \
+    && python -c 'import sys; sys.exit(sys.version_info < (3, 10))' 2>/dev/null; then
+  PYTHON=python
+fi
 PY=${PYTHON:-python3}
 TORCH_SPEC=${STEREOMAMBA_TORCH:-torch==2.13.0}
 CPU_INDEX=https://download.pytorch.org/whl/cpu
 
 die() { printf 'install.sh: %b\n' "$*" >&2; exit 1; }
 
-command -v "$PY" >/dev/null 2>&1 || die "no Python interpreter '$PY' (set PYTHON=/path/to/python3, version 3.10 or newer)"
-"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 10))' \
-  || die "stereomamba needs Python >= 3.10; $PY is $("$PY" -V 2>&1)"
-"$PY" -m pip --version >/dev/null 2>&1 || die "$PY has no pip; run '$PY -m ensurepip --upgrade' first"
-
 extras=""
 for arg in "$@"; do
   case "$arg" in
     --dev) extras="[dev,onnx]" ;;
-    -h|--help) sed -n '2,8p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,8p' "$(basename "$0")" | sed 's/^# \{0,1\}//'; exit 0 ;;  # cd'd to its folder above
     *) die "unknown argument '$arg' (usage: bash install.sh [--dev])" ;;
   esac
 done
+
+command -v "$PY" >/dev/null 2>&1 || die "no Python interpreter '$PY' (set PYTHON=/path/to/python3, version 3.10 or newer)"
+"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 10))' \
+  || die "stereomamba needs Python >= 3.10; $PY is $("$PY" -V 2>&1) (set PYTHON=/path/to/python3.10+)"
+"$PY" -m pip --version >/dev/null 2>&1 || die "$PY has no pip; run '$PY -m ensurepip --upgrade' first"
+
 
 # by its installed distribution, not by whether it imports: a broken CUDA build must not be replaced silently
 installed=$("$PY" -c 'import importlib.metadata as m

@@ -461,3 +461,22 @@ def test_a_frame_the_png_cannot_hold_writes_none_of_its_files(tmp_path):
     with pytest.raises(ValueError, match="frame 'b'.*exceeds.*smaller --png-scale"):
         write_frame_outputs(opts, "b", disp, np.zeros((4, 6, 3), np.float32))
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("dtype", ["bfloat16", "float16"])
+def test_weights_saved_in_half_precision_predict_from_the_cli(tmp_path, dtype):
+    import torch
+
+    from stereomamba.checkpoint import save_model
+    from stereomamba.registry import create_model
+
+    torch.manual_seed(0)
+    save_model(create_model("stereomamba-tiny").to(getattr(torch, dtype)), tmp_path / "w")
+    left, right = make_shifted_pair(64, 96, 3)
+    write_image(tmp_path / "l.png", left)
+    write_image(tmp_path / "r.png", right)
+    for run_dtype in ("float32", "bfloat16"):
+        out = tmp_path / f"out_{run_dtype}"
+        assert main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--weights", str(tmp_path / "w"),
+                     "--dtype", run_dtype, "--out", str(out)]) == 0
+        assert np.isfinite(read_pfm(out / "l_disp.pfm")).all()

@@ -122,6 +122,10 @@ class Predictor:
         self.scale = float(scale)
         self.config = cfg
         self._max_disp = float(max_disp) if max_disp is not None else None
+        # weights saved in float16 / bfloat16 / float64 run as float32 here: --dtype (autocast)
+        # chooses the precision, and the inputs are float32
+        if any(p.is_floating_point() and p.dtype != torch.float32 for p in model.parameters()):
+            model = model.float()
         self.model = model.to(self.device).eval()
         self._mean = torch.tensor(cfg.mean, device=self.device).view(1, 3, 1, 1)
         self._std = torch.tensor(cfg.std, device=self.device).view(1, 3, 1, 1)
