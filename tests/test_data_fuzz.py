@@ -44,6 +44,8 @@ def _valid_files(tmp_path_factory):
                                  + "T_0 = -4\nT_1 = 0\nT_2 = 0\n")
     (d / "kitti_calib.txt").write_text("P2: 721.5 0 609.6 44.9 0 721.5 172.9 0.2 0 0 1 0.003\n"
                                        "P3: 721.5 0 609.6 -339.5 0 721.5 172.9 2.2 0 0 1 0.003\n")
+    (d / "img.pgm").write_bytes(b"P5\n# a comment\n20 24\n1023\n" + rng.integers(0, 1024, (24, 20)).astype(">u2").tobytes())
+    (d / "disp.pgm").write_bytes(b"P5\n20 24\n255\n" + rng.integers(0, 256, (24, 20), dtype=np.uint8).tobytes())
     (d / "calib.txt").write_text("cam0=[100 0 7; 0 100 5; 0 0 1]\ncam1=[100 0 9; 0 100 5; 0 0 1]\n"
                                  "doffs=2\nbaseline=176.25\nwidth=20\nheight=24\n")
     return {p.name: p.read_bytes() for p in d.iterdir()}
@@ -58,6 +60,8 @@ READERS = {
     "img.png": lambda p: io.read_image(p),
     "img.jpg": lambda p: io.read_image(p),
     "disp.png": lambda p: io.read_disparity(p, "kitti"),
+    "img.pgm": lambda p: io.read_image(p),
+    "disp.pgm": lambda p: io.read_disparity(p, "middlebury-2003"),
     "disp.pfm": lambda p: io.read_disparity(p, "pfm"),
     "rgb.pfm": lambda p: io.read_pfm(p),
     "disp.tiff": lambda p: io.read_disparity(p, "tiff"),
@@ -125,3 +129,12 @@ def test_pfm_headers(tmp_path, header, body):
     path = tmp_path / "h.pfm"
     path.write_bytes(header.encode() + body)
     _check("rgb.pfm", path, None)
+
+
+@FUZZ
+@given(magic=st.sampled_from([b"P2", b"P3", b"P5", b"P6", b"P7"]),
+       header=st.text(alphabet="0123456789 #\nWIDTHEIGHDPMAXVLNR", max_size=60), body=st.binary(max_size=64))
+def test_netpbm_headers(tmp_path, magic, header, body):
+    path = tmp_path / "h.pgm"
+    path.write_bytes(magic + header.encode() + body)
+    _check("img.pgm", path, None)
