@@ -103,6 +103,8 @@ class Predictor:
     A model with a ``fixed_input_size`` (an exported graph) gets every pair resized to that size
     instead, so ``scale`` must stay 1. :meth:`max_disp_for` is the full-resolution disparity range
     covered (what a fixed colour range and the PNG scale should default to); ``max_disp`` fixes it.
+    The model is moved to ``device`` and put in eval mode, and weights of another floating dtype
+    are made float32 (``dtype`` picks the precision through autocast), in place as ``nn.Module.to``.
     """
 
     def __init__(self, model: nn.Module, device: str | torch.device = "cpu", dtype: str = "float32",
