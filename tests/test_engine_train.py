@@ -299,7 +299,8 @@ def test_sigterm_stops_after_the_current_step_with_a_checkpoint(tmp_path: Path, 
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err[-2000:]
-    summary = json.loads(out.strip().splitlines()[-1])
+    # strict JSON (no Infinity before a first validation)
+    summary = json.loads(out.strip().splitlines()[-1], parse_constant=lambda c: pytest.fail(f"non-JSON {c}"))
     assert summary["reason"].startswith("stopped") and 1 <= summary["step"] < 1000
     assert (run / "checkpoints" / "latest").read_text().strip() == f"step_{summary['step']:06d}"
     assert err.count("stopping after this step") <= 1  # not once more per DataLoader worker
@@ -387,3 +388,43 @@ def test_a_stopped_run_checkpoints_before_its_extra_validation_and_keeps_it_out_
     with pytest.raises(KeyboardInterrupt):
         train(tiny_config("train.time_budget_s=0.001", "train.val_at_start=false"), tmp_path / "b")
     assert (tmp_path / "b" / "checkpoints" / "latest").read_text().strip() == "step_000001"
+
+
+def test_a_run_records_the_init_weights_it_started_from(full_run: Path, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    source = tmp_path / "source"
+    shutil.copytree(full_run / "checkpoints" / "step_000004", source)
+    monkeypatch.chdir(tmp_path)
+    run = Trainer.new(tiny_config("train.init_weights=source", "schedule.max_steps=1"), tmp_path / "ft")
+    run.fit()
+    stored = load_yaml(tmp_path / "ft" / "config.yaml", ExperimentConfig)
+    # the folder as an absolute path and its weights' hash: a replay from anywhere starts from them
+    assert stored.train.init_weights == str(source.resolve()) and len(stored.train.init_weights_sha256) == 64
+    monkeypatch.chdir(REPO)
+    Trainer.new(stored, tmp_path / "replay")
+    # the source changed since (a moved 'latest' pointer, retrained weights): a replay refuses
+    other = weights(full_run / "checkpoints" / "step_000002")
+    from safetensors.torch import save_file
+
+    save_file(other, str(source / "weights.safetensors"))
+    with pytest.raises(ValueError, match=r"not the weights the run was started from"):
+        Trainer.new(stored, tmp_path / "replay2")
+    # a resume does not load them again: the original config (relative name) still resumes
+    monkeypatch.chdir(tmp_path)
+    Trainer.resume(tmp_path / "ft", ["train.stop_after_steps=1"])
+    assert load_yaml(tmp_path / "ft" / "config.yaml", ExperimentConfig).train.init_weights_sha256 == \
+        stored.train.init_weights_sha256
+    # the bundled weights by name, from any folder
+    bundled = Trainer.new(resolve_experiment({"model_name": "default", "data": TINY["data"], "train": TINY["train"],
+                                              "schedule": {"name": "constant", "max_steps": 1}},
+                                             ["train.init_weights=default"]), tmp_path / "bundled")
+    assert bundled.cfg.train.init_weights.endswith("weights/default")
+
+
+def test_the_printed_summary_is_strict_json() -> None:
+    from stereomamba.cli.train import summary_json
+
+    text = summary_json({"step": 3, "best_val_epe": math.inf, "reason": "stopped"})
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON {c}"))["best_val_epe"] == "inf"

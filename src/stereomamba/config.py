@@ -184,7 +184,8 @@ class TrainConfig:
     save_every: int = 500
     deterministic: bool = True
     on_nonfinite: str = "stop"  # "stop" or "skip"
-    init_weights: str = ""  # our checkpoint dir or converted official weights, loaded strictly
+    init_weights: str = ""  # our checkpoint dir or converted official weights, loaded strictly; "default": bundled
+    init_weights_sha256: str = ""  # recorded by a new run (with init_weights made absolute); a replay must match
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"
     time_budget_s: float = 0.0  # > 0: stop cleanly (checkpoint saved) after this much wall time
     stop_after_steps: int = 0  # > 0: stop (checkpoint saved) after this many steps in this invocation

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 from pathlib import Path
 
@@ -38,5 +39,12 @@ def run(args: argparse.Namespace) -> int:
         trainer = Trainer.new(cfg, out)
     summary = trainer.fit()
     if int(os.environ.get("RANK", "0")) == 0:
-        print(json.dumps(summary))
+        print(summary_json(summary))
     return 0
+
+
+def summary_json(summary: dict) -> str:  # type: ignore[type-arg]
+    """The run summary as strict JSON: an infinite value (no validation yet: ``best_val_epe``) as
+    the string "inf", as evaluate's summary.json writes it."""
+    return json.dumps({k: ("inf" if isinstance(v, float) and math.isinf(v) else v) for k, v in summary.items()},
+                      allow_nan=False)

@@ -32,7 +32,7 @@ schedule:
   pct_start: 0.05
 train:
   seed: 3
-  init_weights: src/stereomamba/weights/default
+  init_weights: default  # the bundled weights
   log_every: 10
   val_every: 500
   save_every: 500

@@ -30,7 +30,7 @@ schedule:
   pct_start: 0.05
 train:
   seed: 4
-  init_weights: src/stereomamba/weights/default
+  init_weights: default  # the bundled weights
   log_every: 10
   val_every: 250
   save_every: 250

@@ -76,6 +76,14 @@ def any_rank(ctx: DistContext, flag: bool) -> bool:
     return all_sum(ctx, [1.0 if flag else 0.0])[0] > 0
 
 
+def broadcast_buffers(ctx: DistContext, module: torch.nn.Module) -> None:
+    """Rank 0's buffers (BatchNorm's running statistics) on every rank: DDP only sends them at the
+    start of a forward, so after the last step each rank holds its own."""
+    if ctx.distributed:
+        for buffer in module.buffers():
+            dist.broadcast(buffer, src=0)
+
+
 def broadcast_object(ctx: DistContext, obj: Any) -> Any:
     """Rank 0's ``obj`` on every rank."""
     if not ctx.distributed:

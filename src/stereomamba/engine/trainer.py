@@ -131,14 +131,56 @@ def _check_choices(cfg: ExperimentConfig) -> None:
             raise ValueError(f"train.{name} must be >= 0 (0 = {meaning}), got {getattr(t, name)}")
 
 
-def load_init_weights(model: nn.Module, directory: str) -> None:
-    """Strictly load weights from a folder in our format (a checkpoint, or `stereomamba convert` output)."""
+def init_weights_folder(directory: str) -> Path:
+    """The folder ``train.init_weights`` names: ``default`` (the bundled weights), a folder in our
+    format, or a run's ``checkpoints/best`` / ``latest`` pointer, as an absolute path."""
     from .state import resolve_model_dir
 
+    if directory == "default":
+        from ..models.pretrained import DEFAULT_WEIGHTS_DIR
+
+        return DEFAULT_WEIGHTS_DIR
     folder = resolve_model_dir(directory)  # also a run's checkpoints/best or latest
     if not folder.is_dir():
         raise FileNotFoundError(f"train.init_weights: {folder} is not a folder; expected our format "
-                                "(weights.safetensors + config.json, e.g. from `stereomamba convert`)")
+                                "(weights.safetensors + config.json, e.g. from `stereomamba convert`), a run's "
+                                "checkpoints/best or latest, or 'default' for the bundled weights")
+    return folder.resolve()
+
+
+def pin_init_weights(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with ``train.init_weights`` as the absolute folder it names now and
+    ``train.init_weights_sha256`` as its weights' hash: what a new run records, so that a replay of
+    its config starts from these weights or refuses (a ``latest`` pointer moves on, files change).
+    A hash already given must match."""
+    if not cfg.train.init_weights:
+        return cfg
+    folder = init_weights_folder(cfg.train.init_weights)
+    digest = _sha256(folder / "weights.safetensors")
+    wanted = cfg.train.init_weights_sha256
+    if wanted and wanted != digest:
+        raise ValueError(f"train.init_weights: {folder}/weights.safetensors has sha256 {digest[:16]}..., but the "
+                         f"config asks for {wanted[:16]}...: these are not the weights the run was started from "
+                         "(set train.init_weights_sha256='' to start from them anyway)")
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init_weights=str(folder),
+                                                              init_weights_sha256=digest))
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    if not path.is_file():
+        raise FileNotFoundError(f"train.init_weights: {path} is missing")
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_init_weights(model: nn.Module, directory: str) -> None:
+    """Strictly load weights from a folder in our format (a checkpoint, or `stereomamba convert` output)."""
+    folder = init_weights_folder(directory)
     saved_cfg, _ = read_config(folder)
     own_cfg = model.config  # type: ignore[attr-defined]
     if saved_cfg.architecture != own_cfg.architecture:
@@ -161,7 +203,8 @@ class Trainer:
 
     def __init__(self, cfg: ExperimentConfig, run_dir: Path, resume_from: Path | None = None) -> None:
         _check_choices(cfg)
-        self.cfg = cfg
+        # a new run records the init weights it starts from (resolved folder and hash)
+        self.cfg = pin_init_weights(cfg) if resume_from is None else cfg
         self.run_dir = Path(run_dir)
         self.checkpoints = self.run_dir / "checkpoints"
         self.ctx = dist_utils.setup(cfg.train.device)
@@ -226,6 +269,10 @@ class Trainer:
             from ..config import apply_overrides
 
             wanted = apply_overrides(stored, overrides or [])
+        # the init weights only shaped step 0, which the checkpoint replaces: the stored record of
+        # what the run started from stays (a config naming them by a relative path or pointer is fine)
+        wanted = dataclasses.replace(wanted, train=dataclasses.replace(
+            wanted.train, init_weights=stored.train.init_weights, init_weights_sha256=stored.train.init_weights_sha256))
         changed = [k for k in config_differences(stored, wanted) if k not in SESSION_KEYS]
         if changed:
             raise ConfigError(f"--resume {run_dir}: the config differs from the stored run in "
@@ -381,6 +428,8 @@ class Trainer:
         Valid pixels have ``0 < gt < model.max_disp``. Ranks split the set and sum their results.
         """
         model = _unwrap(self.model)
+        # every rank scores its share with the model rank 0 saves (its BatchNorm statistics)
+        dist_utils.broadcast_buffers(self.ctx, model)
         model.eval()
         n = len(self.val_view)
         if self.cfg.data.val_max_pairs > 0:
