@@ -69,3 +69,25 @@ def test_two_processes_equal_one_process_with_the_same_global_batch(tmp_path: Pa
 
 def approx(value: float):  # type: ignore[no-untyped-def]
     return pytest.approx(value, rel=1e-5, abs=1e-6)
+
+
+def test_ddp_validation_scores_the_checkpoint_rank_0_saves(tmp_path: Path) -> None:
+    # without freeze_bn each rank's BatchNorm statistics follow its own half of the batch; the
+    # recorded validation must still be that of the saved model, not a mix of the two ranks'
+    config = {**CONFIG, "schedule": {"max_steps": 2},
+              "train": {**CONFIG["train"], "freeze_bn": False, "val_every": 2, "save_every": 2}}
+    cfg_path = tmp_path / "ddp.yaml"
+    cfg_path.write_text(yaml.safe_dump(config))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for key in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(key, None)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "stereomamba", "train", str(cfg_path), "--out", str(tmp_path / "ddp")]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    from stereomamba.engine import Trainer
+
+    saved = tmp_path / "ddp" / "checkpoints" / "step_000002"
+    alone = Trainer.new(resolve_experiment(config, [f"train.init_weights={saved}"]), tmp_path / "alone")
+    recorded = read_metrics(tmp_path / "ddp")[-1]["val_epe"]
+    assert recorded == pytest.approx(alone.validate()["val_epe"], rel=2e-6)
