@@ -3,6 +3,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from stereomamba.cli.main import COMMANDS, main
@@ -123,3 +124,36 @@ def test_an_interrupted_benchmark_reports_what_it_measured(tmp_path, monkeypatch
     entries = json.loads((tmp_path / "b.json").read_text())
     assert [e.get("width") for e in entries if "median_ms" in e] == [96]
     assert "| sgbm |" in capsys.readouterr().out
+
+
+def test_values_that_would_crash_a_library_are_refused_in_one_line(tmp_path, capsys):
+    from stereomamba.cli.main import main
+    from stereomamba.config import ConfigError, ModelConfig
+    from stereomamba.geometry import stereo_rectify
+    from stereomamba.geometry.calibration import StereoCalibration
+
+    # OpenCV's StereoSGBM segfaults on some of these, or asks for exabytes
+    for field, value in (("sgbm_min_disparity", -100), ("sgbm_block_size", 1001), ("sgbm_block_size", 4),
+                         ("sgbm_uniqueness_ratio", -5), ("sgbm_p2", 5)):
+        with pytest.raises(ConfigError, match=field):
+            ModelConfig(**{field: value, **({"sgbm_p1": 10} if field == "sgbm_p2" else {})})
+    assert main(["export", "--model", "default", "--size", "16x16", "-o", str(tmp_path / "x.onnx")]) == 1
+    err = capsys.readouterr().err
+    assert "at least 32 px a side" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "x.onnx").exists()
+    raw = StereoCalibration(fx=100.0, fy=100.0, cx=32.0, cy=24.0, baseline=4.0, width=64, height=48,
+                            matrices={"K1": np.eye(3) * [100, 100, 1], "D1": np.zeros(5), "K2": np.eye(3) * [100, 100, 1],
+                                      "D2": np.zeros(5), "R": np.eye(3), "T": np.array([[-4.0], [0], [0]])})
+    for alpha in (float("nan"), 5.0):
+        with pytest.raises(ValueError, match="alpha must be between 0 and 1"):
+            stereo_rectify(raw, size=(64, 48), alpha=alpha)
+
+
+def test_training_refuses_crops_below_the_networks_minimum_and_names_a_dataset_typo_first(tmp_path):
+    from stereomamba.engine import Trainer, resolve_experiment
+
+    tiny = {"model_name": "stereomamba-tiny", "schedule": {"max_steps": 1}, "train": {"progress": False}}
+    with pytest.raises(ValueError, match=r"data.crop_size=\[8, 8\]: the network needs at least 32 px"):
+        Trainer.new(resolve_experiment(tiny, ["data.crop_size=[8,8]"]), tmp_path / "a")
+    with pytest.raises(ValueError, match="unknown dataset 'synthtic'"):
+        Trainer.new(resolve_experiment(tiny, ["data.dataset=synthtic", "data.crop_size=[64,96]",
+                                              "data.val_size=[64,96]"]), tmp_path / "b")

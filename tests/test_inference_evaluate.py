@@ -368,3 +368,16 @@ def test_frames_left_out_of_a_group_mean_are_warned_about():
         _, summary = evaluate(_constant(25.0), data, EvalOptions("scared-paper"), progress=False)
     assert summary["groups"]["dataset_8/keyframe_0"]["left_out"]["epe"] == 1
     assert "left_out" not in summary["overall"]
+
+
+def test_every_model_to_compare_is_checked_before_the_first_is_evaluated(tmp_path, capsys):
+    from stereomamba.cli.main import main
+
+    (tmp_path / "pairs").mkdir()
+    assert main(["data", "synthetic", str(tmp_path / "pairs"), "--count", "1", "--size", "64x96",
+                 "--max-disp", "16"]) == 0
+    for bad in (["--model", "nosuch"], ["--weights", str(tmp_path / "pairs")]):
+        capsys.readouterr()
+        assert main(["evaluate", "--model", "sgbm", *bad, "--max-disp", "16", "--dataset", "folder", "--root",
+                     str(tmp_path / "pairs"), "--out", str(tmp_path / "ev")]) == 1
+        assert not (tmp_path / "ev").exists()  # sgbm was not evaluated first

@@ -122,6 +122,24 @@ class ModelConfig:
         if bad:
             raise ConfigError(f"model config: {', '.join(bad)} out of range (sizes >= 1, depths >= 0, "
                               "std > 0, ratios > 0, 0 <= drop_path_rate < 1)")
+        self._check_sgbm()
+
+    def _check_sgbm(self) -> None:
+        """OpenCV's StereoSGBM crashes the process (or asks for exabytes) on some values: refuse them."""
+        bad = []
+        if not (1 <= self.sgbm_block_size <= 255 and self.sgbm_block_size % 2):
+            bad.append(f"sgbm_block_size={self.sgbm_block_size} (an odd number from 1 to 255)")
+        if self.sgbm_min_disparity < 0:
+            # also no meaning here: a disparity <= 0 is this package's "no match"
+            bad.append(f"sgbm_min_disparity={self.sgbm_min_disparity} (>= 0)")
+        for name in ("sgbm_p1", "sgbm_p2", "sgbm_uniqueness_ratio", "sgbm_speckle_window_size", "sgbm_speckle_range",
+                     "sgbm_pre_filter_cap"):
+            if getattr(self, name) < 0:
+                bad.append(f"{name}={getattr(self, name)} (>= 0)")
+        if self.sgbm_p1 and self.sgbm_p2 and self.sgbm_p2 <= self.sgbm_p1:
+            bad.append(f"sgbm_p2={self.sgbm_p2} (greater than sgbm_p1={self.sgbm_p1}, as OpenCV requires)")
+        if bad:
+            raise ConfigError(f"model config: {', '.join(bad)}")
 
 
 @dataclass

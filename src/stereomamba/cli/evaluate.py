@@ -58,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--quantize-even belongs to the photometric-paper protocol only")
     if args.onnx:  # before the first model's whole evaluation, not after it
         check_onnx_flags(args)
+    _check_targets(targets)
     options = dict(parse_override(item) for item in args.dataset_option)
     dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
     summaries = {}
@@ -85,3 +86,19 @@ def run(args: argparse.Namespace) -> int:
         print(table, end="")
         print(f"wrote {out / 'comparison.md'}")
     return 0
+
+
+def _check_targets(targets: list[tuple[str, str | None, str | None, str | None]]) -> None:
+    """Every model name, weights folder and graph is there before the first one's (long)
+    evaluation, not found missing after it."""
+    from stereomamba.checkpoint import read_config
+    from stereomamba.engine.state import resolve_model_dir
+    from stereomamba.registry import get_entry
+
+    for _, model_name, weights, onnx in targets:
+        if model_name is not None:
+            get_entry(model_name)
+        if weights is not None:
+            read_config(resolve_model_dir(weights))  # also a run's checkpoints/best or latest
+        if onnx is not None and not Path(onnx).is_file():
+            raise FileNotFoundError(f"--onnx {onnx}: no such file")

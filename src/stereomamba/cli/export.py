@@ -41,6 +41,11 @@ def run(args: argparse.Namespace) -> int:
     from stereomamba.inference.predictor import load_model_for_inference
 
     height, width = parse_size(args.size)
+    from stereomamba.inference.predictor import MIN_NETWORK_SIDE
+
+    if min(height, width) < MIN_NETWORK_SIDE:
+        # a graph this small runs, but its 1/4 and 1/16 resolution maps hold little but padding
+        raise ValueError(f"--size {args.size}: the network needs at least {MIN_NETWORK_SIDE} px a side")
     if not args.output.endswith(".onnx"):
         raise ValueError(f"-o must name a .onnx file, got {args.output!r}")
     if Path(args.output).is_dir():

@@ -108,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130
-    except (ValueError, KeyError, OSError, RuntimeError) as e:  # OSError: missing, existing, unwritable files
+    except (ValueError, KeyError, OSError, RuntimeError, *_library_errors()) as e:  # OSError: files
         # user-facing errors: one clear line, no traceback (set STEREOMAMBA_DEBUG=1 for one)
         import os
 
@@ -121,3 +121,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def _library_errors() -> tuple[type[BaseException], ...]:
+    """Error types of libraries already loaded that reach users with a readable message (OpenCV's
+    cv2.error on values it cannot handle); loaded ones only, to keep the CLI's start fast."""
+    cv2 = sys.modules.get("cv2")
+    return (cv2.error,) if cv2 is not None and isinstance(getattr(cv2, "error", None), type) else ()

@@ -150,8 +150,10 @@ def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
         val = SyntheticStereo(height=d.val_size[0], width=d.val_size[1], length=d.synthetic_val_size,
                               seed=d.synthetic_val_seed, max_disp=d.synthetic_max_disp)
     else:
-        from ..data import build_dataset
+        from ..data import build_dataset, dataset_names
 
+        if d.dataset not in dataset_names():  # the name first: a typo is not a missing folder
+            raise ValueError(f"unknown dataset {d.dataset!r}; known: {', '.join(dataset_names())}")
         if not d.root:
             raise ValueError(f"data.root is empty; dataset {d.dataset!r} needs the folder that holds it")
         train = build_dataset(d.dataset, d.root, split=d.train_split, **d.dataset_options)

@@ -112,6 +112,12 @@ def _check_amp(amp: str, device: torch.device) -> None:
 
 
 def _check_choices(cfg: ExperimentConfig) -> None:
+    from ..inference.predictor import MIN_NETWORK_SIDE
+
+    for name in ("crop_size", "val_size"):
+        size = getattr(cfg.data, name)
+        if min(size) < MIN_NETWORK_SIDE:
+            raise ValueError(f"data.{name}={list(size)}: the network needs at least {MIN_NETWORK_SIDE} px a side")
     t = cfg.train
     if t.on_nonfinite not in ("stop", "skip"):
         raise ValueError(f"train.on_nonfinite must be 'stop' or 'skip', got {t.on_nonfinite!r}")

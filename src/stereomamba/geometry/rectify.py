@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -34,6 +35,8 @@ def stereo_rectify(raw: StereoCalibration, size: tuple[int, int] | None = None, 
     ``alpha`` is OpenCV's free-scaling parameter (0: only valid pixels, 1: all source pixels).
     ``zero_disparity`` aligns the principal points (doffs = 0), as the SCARED toolkit does.
     """
+    if not (math.isfinite(alpha) and (alpha == -1 or 0 <= alpha <= 1)):
+        raise ValueError(f"stereoRectify alpha must be between 0 and 1 (or -1 for OpenCV's default), got {alpha}")
     m = raw.matrices
     missing = [k for k in ("K1", "D1", "K2", "D2", "R", "T") if k not in m]
     if missing:

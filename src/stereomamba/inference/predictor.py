@@ -76,7 +76,8 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
             if any(True for _ in model.parameters()):
                 # legitimate for benchmarks (speed does not depend on the values), never silent
                 warnings.warn(f"model {model_name!r} has no bundled weights: running randomly initialised "
-                              "weights (give --weights DIR for trained ones, or --model default)", stacklevel=2)
+                              "weights (trained ones: --weights DIR where the command takes it, or --model default)",
+                              stacklevel=2)
     return model.eval()
 
 
