@@ -36,9 +36,10 @@ CONFIG = {
 }
 
 
-def test_two_processes_equal_one_process_with_the_same_global_batch(tmp_path: Path) -> None:
+def _train_on_two_processes(config: dict, tmp_path: Path) -> Path:
+    """``stereomamba train`` under torchrun with 2 CPU processes; the run folder."""
     cfg_path = tmp_path / "ddp.yaml"
-    cfg_path.write_text(yaml.safe_dump(CONFIG))
+    cfg_path.write_text(yaml.safe_dump(config))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for key in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(key, None)
@@ -46,6 +47,11 @@ def test_two_processes_equal_one_process_with_the_same_global_batch(tmp_path: Pa
            "-m", "stereomamba", "train", str(cfg_path), "--out", str(tmp_path / "ddp")]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return tmp_path / "ddp"
+
+
+def test_two_processes_equal_one_process_with_the_same_global_batch(tmp_path: Path) -> None:
+    _train_on_two_processes(CONFIG, tmp_path)
 
     train(resolve_experiment(CONFIG), tmp_path / "single")
     a = read_weights(tmp_path / "ddp" / "checkpoints" / "step_000003" / "weights.safetensors")
@@ -76,15 +82,7 @@ def test_ddp_validation_scores_the_checkpoint_rank_0_saves(tmp_path: Path) -> No
     # recorded validation must still be that of the saved model, not a mix of the two ranks'
     config = {**CONFIG, "schedule": {"max_steps": 2},
               "train": {**CONFIG["train"], "freeze_bn": False, "val_every": 2, "save_every": 2}}
-    cfg_path = tmp_path / "ddp.yaml"
-    cfg_path.write_text(yaml.safe_dump(config))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for key in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
-        env.pop(key, None)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "stereomamba", "train", str(cfg_path), "--out", str(tmp_path / "ddp")]
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    _train_on_two_processes(config, tmp_path)
     from stereomamba.engine import Trainer
 
     saved = tmp_path / "ddp" / "checkpoints" / "step_000002"
