@@ -175,7 +175,7 @@ def _decode(path: PathLike, flags: int, raw: bytes | None = None) -> np.ndarray:
 _JPEG_DATA_LOST = ("premature end of data segment", "premature end of jpeg file")
 
 
-_STDERR_CAPTURE = threading.Lock()
+_STDERR_CAPTURE = threading.RLock()  # re-entrant: a nested capture must not deadlock
 
 
 @contextmanager
