@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from stereomamba.cli.main import main
 from stereomamba.data import build_dataset
@@ -91,3 +92,11 @@ def test_synthetic_force_also_clears_a_run_interrupted_before_its_record(tmp_pat
     assert main(["data", "synthetic", str(out), "--count", "1", "--size", "32x48", "--max-disp", "12",
                  "--force"]) == 0
     assert len(build_dataset("folder", out)) == 1
+
+
+def test_a_data_action_names_itself_in_its_error_and_help_hides_empty_defaults(tmp_path, capsys):
+    assert main(["data", "synthetic", str(tmp_path / "s"), "--count", "0"]) == 1
+    assert capsys.readouterr().err.startswith("stereomamba data synthetic: error: --count")
+    with pytest.raises(SystemExit):
+        main(["data", "inspect", "--help"])
+    assert "(default: None)" not in capsys.readouterr().out

@@ -16,12 +16,20 @@ from pathlib import Path
 from ..data.video import VIDEO_LAYOUTS
 
 
+class _DefaultsShown(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults in the help, except the empty ones ("(default: None)" says nothing)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default in (None, [], False, argparse.SUPPRESS) or action.required:
+            return action.help or ""
+        return super()._get_help_string(action) or ""
+
 def configure(parser: argparse.ArgumentParser) -> None:
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
 
     def action(name: str, help_text: str, example: str) -> argparse.ArgumentParser:
         return actions.add_parser(name, help=help_text, description=help_text, epilog=f"example: {example}",
-                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                  formatter_class=_DefaultsShown)
 
     p = action("scared-prepare", "rectify raw SCARED keyframes and project their GT to disparity",
                "stereomamba data scared-prepare /data/scared_raw /data/scared --original-depth")
@@ -54,7 +62,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                "stereomamba data sceneflow-lists /data/sceneflow --out lists/")
     p.add_argument("root", type=Path, help="folder holding FlyingThings3D/, Monkaa/, Driving/")
     p.add_argument("--out", type=Path, default=None, help="where to write (default: the package's data/splits/, in a source checkout only; an installed package needs --out)")
-    p.add_argument("--pass", dest="render_pass", choices=("cleanpass", "finalpass"), default="cleanpass")
+    p.add_argument("--pass", dest="render_pass", choices=("cleanpass", "finalpass"), default="cleanpass",
+                   help="which rendering's frames the lists name (the paper: cleanpass)")
     p.add_argument("--force", action="store_true",
                    help="write the lists even where a split's count differs from the paper's (an incomplete copy)")
 

@@ -115,7 +115,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if os.environ.get("STEREOMAMBA_DEBUG"):
             raise
         msg = str(e).strip("'\"") if isinstance(e, KeyError) else str(e)
-        sys.stderr.write(f"stereomamba {args.command}: error: {msg}\n")
+        action = getattr(args, "action", None)  # e.g. "data scared-prepare"
+        where = f"{args.command} {action}" if isinstance(action, str) and action else args.command
+        sys.stderr.write(f"stereomamba {where}: error: {msg}\n")
         return 1
 
 
