@@ -234,9 +234,15 @@ def _check_tiff_messages(messages: list[str], path: PathLike) -> None:
     errors = [m.strip() for m in messages if "tiff_error" in m.lower()]
     if errors:
         raise DataFormatError(f"{path}: corrupt TIFF: libtiff reported {errors[0]}")
+    _warn_decoder_said("TIFF", messages, path)
+
+
+def _warn_decoder_said(kind: str, messages: list[str], path: PathLike) -> None:
+    """What a decoder printed that is no error (or another thread printed meanwhile), as one
+    Python warning naming the file, attributed to the reader's caller."""
     others = [m.strip() for m in messages if m.strip()]
     if others:
-        warnings.warn(f"{path}: the TIFF decoder said: {' | '.join(others)}", stacklevel=4)
+        warnings.warn(f"{path}: the {kind} decoder said: {' | '.join(others)}", stacklevel=5)
 
 
 def _check_png_messages(messages: list[str], path: PathLike) -> None:
@@ -249,9 +255,7 @@ def _check_png_messages(messages: list[str], path: PathLike) -> None:
     failed = [m for m in messages if "libpng error" in m.lower()]
     if failed:
         raise DataFormatError(f"{path}: corrupt PNG: {failed[0].strip()}")
-    others = [m for m in messages if m.strip()]
-    if others:
-        warnings.warn(f"{path}: the PNG decoder said: {' | '.join(m.strip() for m in others)}", stacklevel=4)
+    _warn_decoder_said("PNG", messages, path)
 
 
 def _check_jpeg_messages(messages: list[str], path: PathLike, raw: bytes) -> None:
@@ -259,15 +263,13 @@ def _check_jpeg_messages(messages: list[str], path: PathLike, raw: bytes) -> Non
     if lost:
         raise DataFormatError(f"{path}: corrupt JPEG: the image data ends early ({lost[0].strip()}); "
                               "the decoder would fill the rest with grey")
-    header_junk = _jpeg_header_has_junk(raw)
+    # whether junk sits between the header's segments: only asked when libjpeg complained
+    header_junk = any("corrupt jpeg data" in m.lower() for m in messages) and _walk_jpeg_header(raw)[1]
     corrupt = [m for m in messages if _jpeg_data_corrupt(m, header_junk)]
     if corrupt:
         raise DataFormatError(f"{path}: corrupt JPEG: {corrupt[0].strip()} (the decoded image would be wrong)")
-    others = [m for m in messages if m.strip()]
-    if others:
-        # e.g. "3 extraneous bytes before marker 0xd9": padding before the end marker, the image
-        # is complete; say so, and give back what another thread may have printed meanwhile
-        warnings.warn(f"{path}: the JPEG decoder said: {' | '.join(m.strip() for m in others)}", stacklevel=4)
+    # e.g. "3 extraneous bytes before marker 0xd9": padding before the end marker, the image is complete
+    _warn_decoder_said("JPEG", messages, path)
 
 
 def _jpeg_data_corrupt(message: str, header_junk: bool = False) -> bool:
@@ -288,11 +290,6 @@ def _jpeg_data_corrupt(message: str, header_junk: bool = False) -> bool:
     return not (marker == 0xD9 or (header_junk and not 0xD0 <= marker <= 0xD7))
 
 
-def _jpeg_header_has_junk(raw: bytes) -> bool:
-    """Whether bytes that belong to no segment sit between the segments before the first scan."""
-    return _walk_jpeg_header(raw)[1]
-
-
 # ---------------------------------------------------------------------------------------------
 # images
 
@@ -310,9 +307,7 @@ def read_image(path: PathLike) -> np.ndarray:
         img = _decode(path, cv2.IMREAD_UNCHANGED, raw)
         if img.ndim == 3:
             img = img[..., 2::-1] if img.shape[2] >= 3 else img  # BGR(A) -> RGB
-        netpbm = _netpbm_header(raw, path)
-        if netpbm is not None:
-            _check_netpbm_size(raw, netpbm, path)
+        netpbm = _checked_netpbm_header(raw, path)
         maxval = None if netpbm is None else netpbm.maxval
         if maxval is not None and raw[:2] in (b"P2", b"P3") and maxval < 256:
             maxval = None  # OpenCV already stretches an ASCII file's samples to 0..255
@@ -320,12 +315,6 @@ def read_image(path: PathLike) -> np.ndarray:
             # a 12-bit PGM (maxval 4095) is white at 4095, not at the 65535 of its uint16 samples
             return _to_rgb_float(img, path, scale=float(maxval))
     return _to_rgb_float(img, path)
-
-
-def _netpbm_maxval(raw: bytes, path: PathLike) -> int | None:
-    """The maxval of a PGM/PPM/PAM header, None for other files (and for bitmaps, P1/P4)."""
-    header = _netpbm_header(raw, path)
-    return None if header is None else header.maxval
 
 
 @dataclass(frozen=True)
@@ -390,16 +379,19 @@ def _pam_header(raw: bytes, path: PathLike) -> _NetpbmHeader:
     return _NetpbmHeader(b"P7", fields["WIDTH"], fields["HEIGHT"], fields["DEPTH"], fields["MAXVAL"], end + 7)
 
 
-def _check_netpbm_size(raw: bytes, header: _NetpbmHeader, path: PathLike) -> None:
-    """A binary netpbm file holds exactly one image's samples: more would be a second image (which
-    we do not read) or a header whose size was damaged, which a decoder would crop silently."""
-    if header.magic not in (b"P5", b"P6", b"P7") or header.maxval is None:
-        return
+def _checked_netpbm_header(raw: bytes, path: PathLike) -> _NetpbmHeader | None:
+    """:func:`_netpbm_header`, and a binary file must hold exactly one image's samples: more would
+    be a second image (which we do not read) or a header whose size was damaged, which a decoder
+    would crop silently."""
+    header = _netpbm_header(raw, path)
+    if header is None or header.magic not in (b"P5", b"P6", b"P7") or header.maxval is None:
+        return header
     size = header.width * header.height * header.channels * (1 if header.maxval < 256 else 2)
     extra = raw[header.data_start + size:]
     if extra.strip():  # a trailing newline is harmless
         raise DataFormatError(f"{path}: {len(extra)} bytes after the {header.width}x{header.height} image its "
                               f"header describes (a damaged size, or several images in one file, which is not read)")
+    return header
 
 
 def _to_rgb_float(img: np.ndarray, path: PathLike, scale: float | None = None) -> np.ndarray:
@@ -750,14 +742,12 @@ def read_disparity(path: PathLike, kind: str | float = "auto", factor: float = 1
     else:
         scale = _png_scale(kind, path)
         data = _read_bytes(path)
-        netpbm = _netpbm_header(data, path)
-        if netpbm is not None:
-            _check_netpbm_size(data, netpbm, path)
-            if netpbm.magic in (b"P2", b"P3") and netpbm.maxval not in (255, 65535):
-                # OpenCV stretches an ASCII file's samples to the full range (binary ones come back
-                # as stored): the disparity's stored integers would not
-                raise DataFormatError(f"{path}: an ASCII disparity PGM must have maxval 255 (or 65535), got "
-                                      f"{netpbm.maxval}")
+        netpbm = _checked_netpbm_header(data, path)
+        if netpbm is not None and netpbm.magic in (b"P2", b"P3") and netpbm.maxval not in (255, 65535):
+            # OpenCV stretches an ASCII file's samples to the full range (binary ones come back as
+            # stored): the disparity's stored integers would not
+            raise DataFormatError(f"{path}: an ASCII disparity PGM must have maxval 255 (or 65535), got "
+                                  f"{netpbm.maxval}")
         raw = _single_channel(_decode(path, cv2.IMREAD_UNCHANGED, data), path)
         if raw.dtype not in (np.uint8, np.uint16):
             raise DataFormatError(f"{path}: integer disparity PNG must be 8- or 16-bit, got {raw.dtype}")
