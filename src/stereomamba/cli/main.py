@@ -90,6 +90,13 @@ def _one_line_warnings(command: str) -> Iterator[None]:
         warnings.formatwarning = previous
 
 
+def _library_errors() -> tuple[type[BaseException], ...]:
+    """Error types of libraries already loaded that reach users with a readable message (OpenCV's
+    cv2.error on values it cannot handle); loaded ones only, to keep the CLI's start fast."""
+    cv2 = sys.modules.get("cv2")
+    return (cv2.error,) if cv2 is not None and isinstance(getattr(cv2, "error", None), type) else ()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if a in COMMANDS), None)
@@ -123,10 +130,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-
-
-def _library_errors() -> tuple[type[BaseException], ...]:
-    """Error types of libraries already loaded that reach users with a readable message (OpenCV's
-    cv2.error on values it cannot handle); loaded ones only, to keep the CLI's start fast."""
-    cv2 = sys.modules.get("cv2")
-    return (cv2.error,) if cv2 is not None and isinstance(getattr(cv2, "error", None), type) else ()

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 
@@ -46,5 +45,6 @@ def run(args: argparse.Namespace) -> int:
 def summary_json(summary: dict) -> str:  # type: ignore[type-arg]
     """The run summary as strict JSON: an infinite value (no validation yet: ``best_val_epe``) as
     the string "inf", as evaluate's summary.json writes it."""
-    return json.dumps({k: ("inf" if isinstance(v, float) and math.isinf(v) else v) for k, v in summary.items()},
-                      allow_nan=False)
+    from stereomamba.inference.evaluation import strict_json_value
+
+    return json.dumps(strict_json_value(summary), allow_nan=False)

@@ -468,8 +468,7 @@ def middlebury_layout(root: Path, split: str | None = None, nonocc: bool = False
     entries = [e for scene in _subdirs(base) if not scene.name.startswith("__MACOSX")
                if (e := middlebury_scene(scene, nonocc, factor)) is not None]
     if not entries:
-        holders = [d.name for d in sorted(p for p in base.iterdir() if p.is_dir())
-                   if any(middlebury_convention(q) for q in d.iterdir() if q.is_dir())]
+        holders = [d.name for d in _subdirs(base) if any(middlebury_convention(q) for q in _subdirs(d))]
         hint = (f"; its sub-folders {', '.join(holders)} hold scenes: pick one with --split "
                 f"{holders[0]} (or data.train_split / val_split)") if holders else ""
         raise LayoutError(f"no Middlebury / ETH3D scenes under {base}: expected folders holding im0.png + im1.png "
@@ -491,9 +490,8 @@ def eth3d_layout(root: Path, split: str | None = None, gt_root: str | Path | Non
     ``mask0nocc.png`` in the scene folder or in ``gt_root/<scene>/`` (two_view_training_gt); without
     ``gt_root``, a ``<root>_gt/`` folder beside the scenes' folder (ETH3D's own download layout,
     ``two_view_training/`` + ``two_view_training_gt/``) is used when it exists."""
-    beside = gt_folder_beside(root / split if split else root)
-    if gt_root is None and beside is not None:
-        gt_root = beside
+    if gt_root is None:
+        gt_root = gt_folder_beside(root / split if split else root)
     if gt_root is None:
         return middlebury_layout(root, split, nonocc)
     require_dir(Path(gt_root), "the ETH3D ground truth (gt_root: two_view_training_gt/<scene>/disp0GT.pfm)")
@@ -552,14 +550,12 @@ def stereomis_layout(root: Path, split: str | None = None, sequences: Iterable[s
     require_dir(base, "the prepared StereoMIS sequences")
     wanted = set(_names(sequences, "StereoMIS's sequences option")) if sequences is not None else None
     # hidden folders are not sequences (a conversion's staging folder, .ipynb_checkpoints)
-    seqs = [p for p in sorted(base.iterdir()) if p.is_dir() and not p.name.startswith(".") and (p / "left").is_dir()
-            and (wanted is None or p.name in wanted)]
+    prepared = [p for p in _subdirs(base) if (p / "left").is_dir()]
+    seqs = [p for p in prepared if wanted is None or p.name in wanted]
     absent = sorted(wanted - {p.name for p in seqs}) if wanted is not None else []
     if absent:
-        found = sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")
-                       and (p / "left").is_dir())
         raise LayoutError(f"no prepared StereoMIS sequence {', '.join(absent)} under {base} (<name>/left/, "
-                          f"<name>/right/); found: {', '.join(found) or 'none'}")
+                          f"<name>/right/); found: {', '.join(p.name for p in prepared) or 'none'}")
     if not seqs:
         raise LayoutError(f"expected prepared StereoMIS sequences <name>/left/, <name>/right/ under {base} "
                           "(run 'stereomamba data stereomis-prepare RAW OUT' first)")

@@ -248,15 +248,15 @@ def _warn_left_out(summary: dict[str, Any], overall: str) -> None:
                       "counted under each level's left_out in summary.json", stacklevel=3)
 
 
-def _json_safe(value: Any) -> Any:
+def strict_json_value(value: Any) -> Any:
     """``value`` with NaN as null and ±inf as "inf" / "-inf": strict JSON parsers refuse NaN and
     Infinity, and a perfect PSNR is not "nothing to average"."""
     if isinstance(value, float):
         return value if math.isfinite(value) else (None if math.isnan(value) else ("inf" if value > 0 else "-inf"))
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: strict_json_value(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [strict_json_value(v) for v in value]
     return value
 
 
@@ -303,7 +303,7 @@ def write_reports(out_dir: Path, rows: list[dict[str, Any]], summary: dict[str, 
             # whose numbers are not comparable
             writer.writerow({k: r.get(k, "") for k in columns} | {"protocol": summary["protocol"]})
     # NaN / inf (a metric no frame could score) become null: strict JSON parsers refuse them
-    paths["json"].write_text(json.dumps(_json_safe(summary), indent=2, allow_nan=False) + "\n")
+    paths["json"].write_text(json.dumps(strict_json_value(summary), indent=2, allow_nan=False) + "\n")
     paths["markdown"].write_text(markdown_summary(summary))
     return paths
 
