@@ -20,8 +20,9 @@ def disparity_loss(preds: Sequence[torch.Tensor] | torch.Tensor, gt: torch.Tenso
     """``sum_i w_i * SmoothL1(pred_i[mask], gt[mask])`` (mean over the mask), mask = 0 < gt < max_disp.
 
     ``preds`` is the list a model returns in train mode, or one map with ``weights=(1.0,)``; each
-    must be shaped like ``gt`` (B, H, W), and there must be one weight per map. A batch without any valid pixel gives a zero that stays connected to the
-    graph (so a training step can still call backward) instead of NaN.
+    must be shaped like ``gt`` (B, H, W), and there must be one weight per map. A batch without
+    any valid pixel gives a zero that stays connected to the graph (so a training step can still
+    call backward) instead of NaN.
     """
     if isinstance(preds, torch.Tensor):
         preds = [preds]
