@@ -78,6 +78,27 @@ def test_a_yaml_error_names_the_file_once(tmp_path):
     assert str(info.value).count("list.yaml") == 1 and "expected a mapping" in str(info.value)
 
 
+@pytest.mark.parametrize("text, where", [("model:\n  name: [oops\n", "at line 3, column 1"),
+                                         ("a: 1\n  b: 2\n", "at line 2, column 4")])
+def test_bad_yaml_is_one_line_with_its_place(tmp_path, text, where):
+    (tmp_path / "bad.yaml").write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_yaml(tmp_path / "bad.yaml")
+    assert "\n" not in str(info.value) and where in str(info.value)
+
+
+def test_a_binary_config_file_is_named(tmp_path):
+    (tmp_path / "bin.yaml").write_bytes(b"\xdb\xff\x00model: 1")
+    with pytest.raises(ConfigError, match="bin.yaml: not a YAML text file"):
+        load_yaml(tmp_path / "bin.yaml")
+
+
+def test_a_bad_override_value_is_one_line():
+    with pytest.raises(ConfigError) as info:
+        apply_overrides(ExperimentConfig(), ["model.max_disp=[1"])
+    assert "\n" not in str(info.value) and "model.max_disp=[1" in str(info.value)
+
+
 def test_apply_overrides_leaves_the_given_config_untouched():
     from stereomamba.config import ExperimentConfig, apply_overrides
 

@@ -274,7 +274,7 @@ def test_text_formats_with_a_byte_order_mark_and_inconsistent_values(tmp_path):
 
 def test_yaml_errors_say_where(tmp_path):
     (tmp_path / "c.yaml").write_text("%YAML:1.0\n---\nK1: !!opencv-matrix\n  rows: 3\n   cols: [3\n")
-    with pytest.raises(CalibrationError, match=r"c.yaml: not valid OpenCV YAML \(.* at line \d+\)"):
+    with pytest.raises(CalibrationError, match=r"c.yaml: not valid OpenCV YAML \(.* at line \d+, column \d+\)"):
         StereoCalibration.load(tmp_path / "c.yaml")
 
 

@@ -381,6 +381,18 @@ def replace(cfg: T, **changes: Any) -> T:
 # YAML and dotted overrides
 
 
+def yaml_error_text(error: BaseException) -> str:
+    """PyYAML's error as one line: the problem and its file line (PyYAML's own text spans
+    several lines with a caret drawing, which a one-line CLI error cannot carry)."""
+    problem = getattr(error, "problem", None)
+    if not problem:
+        return type(error).__name__
+    mark = getattr(error, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    context = getattr(error, "context", None)
+    return f"{problem}{where}" + (f", {context}" if context else "")
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``"model.max_disp=96"`` -> ``("model.max_disp", 96)``; the value is parsed as YAML."""
     if "=" not in text:
@@ -392,7 +404,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as e:
-        raise ConfigError(f"override {text!r}: value is not valid YAML ({e})") from None
+        raise ConfigError(f"override {text!r}: value is not valid YAML ({yaml_error_text(e)})") from None
     return key, value
 
 
@@ -426,9 +438,11 @@ def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8-sig")) or {}
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a YAML text file (not UTF-8)") from None
     except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+        raise ConfigError(f"{path}: not valid YAML ({yaml_error_text(e)})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return data

@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 import yaml
 
+from ..config import yaml_error_text
+
 MATRIX_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q")
 
 
@@ -330,11 +332,7 @@ def _read_opencv_yaml(raw: bytes, p: Path) -> tuple[dict[str, np.ndarray], dict[
         lines = ["" if line.startswith("%YAML") else line for line in text.splitlines()]
         data = yaml.load("\n".join(lines), Loader=_OpenCVYamlLoader)  # a SafeLoader subclass
     except (UnicodeDecodeError, yaml.YAMLError, RecursionError, ValueError, OverflowError) as e:
-        detail = type(e).__name__
-        mark = getattr(e, "problem_mark", None)
-        if getattr(e, "problem", None):
-            detail = f"{e.problem}" + (f" at line {mark.line + 1}" if mark is not None else "")  # type: ignore[attr-defined]
-        raise CalibrationError(f"{p}: not valid OpenCV YAML ({detail})") from None
+        raise CalibrationError(f"{p}: not valid OpenCV YAML ({yaml_error_text(e)})") from None
     if not isinstance(data, dict):
         raise CalibrationError(f"{p}: expected a mapping of OpenCV matrices")
     mats = {}
