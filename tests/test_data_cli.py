@@ -54,7 +54,7 @@ def test_synthetic_refuses_a_non_empty_folder_unless_forced_and_then_leaves_no_s
                  "--force"]) == 0
     assert sorted(p.name for p in (out / "left").iterdir()) == ["000000.png"]  # the old 000001 is gone
     assert len(build_dataset("folder", out)) == 1
-    for bad, message in ((["--max-disp", "64"], "must be below the image width 48"), (["--seed", "-1"], "--seed")):
+    for bad, message in ((["--max-disp", "64"], "must be below the image width 48"), (["--max-disp", "12", "--seed", "-1"], "seed must be an integer in 0..")):
         assert main(["data", "synthetic", str(tmp_path / "x"), "--size", "32x48", *bad]) == 1
         assert message in capsys.readouterr().err
 
@@ -72,7 +72,7 @@ def test_synthetic_force_validates_first_and_removes_only_its_own_recorded_pairs
     # bad arguments with --force: refused before anything is deleted
     assert main(["data", "synthetic", str(out), "--count", "1", "--size", "32x48", "--max-disp", "8",
                  "--min-disp", "9", "--force"]) == 1
-    assert "need 0 < --min-disp < --max-disp" in capsys.readouterr().err
+    assert "need 0 < min_disp < max_disp" in capsys.readouterr().err
     assert len(list((out / "left").iterdir())) == 2
     # a folder of the user's own (no synthetic.json): --force writes over, deletes nothing else
     mine = tmp_path / "mine"

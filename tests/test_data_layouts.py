@@ -425,9 +425,9 @@ def test_unknown_options_and_a_root_for_synthetic_data_are_refused_by_name(tmp_p
         build_dataset("synthetic", tmp_path / "mb", length=1)
     with pytest.raises(ValueError, match="has no option lenght"):
         build_dataset("synthetic", lenght=2)
-    with pytest.raises(ValueError, match="length must be an integer, got 1.5"):
+    with pytest.raises(ValueError, match="length must be an integer >= 1, got 1.5"):
         build_dataset("synthetic", length=1.5)
-    with pytest.raises(ValueError, match="max_disp must be a number, got 'abc'"):
+    with pytest.raises(ValueError, match="max_disp must be a finite number, got 'abc'"):
         build_dataset("synthetic", max_disp="abc")
 
 

@@ -98,7 +98,31 @@ def test_distribution_is_a_parameter():
     # uniform in depth 1/d: the median disparity is 2 / (1 + 1/100) ~ 1.98
     assert abs(np.median(inv) - 2 / (1 + 1 / 100)) < 0.2
     with pytest.raises(ValueError, match="distribution"):
-        SyntheticStereo(32, 32, 2, distribution="gaussian")
+        SyntheticStereo(32, 32, 2, max_disp=16.0, distribution="gaussian")
+    # and the pairs follow it: uniform in disparity vs uniform in depth (mostly far, small disparities)
+    medians = {name: np.median([np.median(make_pair(48, 96, seed, 40.0, 1.0, name, photometric=False).disparity)
+                                for seed in range(6)]) for name in ("uniform", "inverse-depth")}
+    assert medians["inverse-depth"] < 0.5 * medians["uniform"]
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"height": 4}, "height must be an integer >= 8"),
+    ({"max_disp": 64.0}, "max_disp 64 must be below the image width 64"),
+    ({"max_disp": float("inf")}, "max_disp must be a finite number"),
+    ({"min_disp": 40.0, "max_disp": 30.0}, "need 0 < min_disp < max_disp"),
+    ({"layers": (9, 3)}, "layers must be two integers 0 <= low <= high"),
+    ({"layers": (-5, -1)}, "layers must be two integers"),
+    ({"seed": -1}, r"seed must be an integer in 0\.\.4294967295"),
+    # numpy reads a seed of 2**32 as the words (0, 1): sample 0 would be seed 0's sample 1
+    ({"seed": 2**32}, "seed must be an integer in"),
+    ({"length": 0}, "length must be an integer >= 1"),
+])
+def test_parameters_are_checked_when_the_set_is_made(options, message):
+    with pytest.raises(ValueError, match=message):
+        SyntheticStereo(**({"height": 32, "width": 64, "length": 2, "max_disp": 20.0} | options))
+    if "length" not in options:  # make_pair applies the same checks
+        with pytest.raises(ValueError, match=message):
+            make_pair(**({"height": 32, "width": 64, "max_disp": 20.0} | options))
 
 
 def test_curved_layer_inverse_mapping_is_finite_and_exact_where_monotone():

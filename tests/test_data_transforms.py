@@ -35,6 +35,7 @@ def test_random_crop_keeps_alignment():
     assert len(found) == 1
     t, l = found[0]
     assert torch.equal(s["left"][:, t:t + 8, l:l + 12], c["left"])
+    assert torch.equal(s["right"][:, t:t + 8, l:l + 12], c["right"])
     assert torch.equal(s["valid"][t:t + 8, l:l + 12], c["valid"])
 
 

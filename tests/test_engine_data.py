@@ -87,17 +87,20 @@ def test_data_mix_adds_datasets_to_the_training_set_only(tmp_path) -> None:
         for side in ("left", "right"):
             write_image(tmp_path / "own" / side / f"{i}.png", np.full((40, 72, 3), 0.1 * i))
         write_pfm(tmp_path / "own" / "disparity" / f"{i}.pfm", np.full((40, 72), 5.0 + i, np.float32))
-    base = {"model_name": "stereomamba-tiny", "data": {"synthetic_train_size": 4, "synthetic_val_size": 2}}
+    base = {"model_name": "stereomamba-tiny",
+            "data": {"synthetic_train_size": 4, "synthetic_val_size": 2, "synthetic_max_disp": 40}}
     mixed = resolve_experiment(base, [f"data.mix=[{{dataset: folder, root: {tmp_path / 'own'}, split: null, repeat: 2}}, "
-                                      "{dataset: synthetic, options: {length: 3}}]"])
+                                      "{dataset: synthetic, options: {length: 3, seed: 9}}]"])
     train, val = build_datasets(mixed)
     assert len(train) == 4 + 2 * 3 + 3 and len(val) == 2
     assert float(train[4]["disparity"][0, 0]) == 5.0 and float(train[9]["disparity"][0, 0]) == 7.0
-    # the mixed-in synthetic set follows the training seed unless its options say otherwise
-    assert torch.equal(train[10]["left"], build_datasets(resolve_experiment(base))[0][0]["left"])
+    assert train[10]["name"] == "synthetic_s9_000000"
     for bad, message in (("{root: x}", "dataset required"), ("{dataset: folder, root: x, weight: 2}", "got dataset, root, weight"),
                          ("{dataset: synthetic, repeat: 0}", r"repeat must be an integer >= 1"),
-                         ("{dataset: folder}", "needs a root")):
+                         ("{dataset: folder}", "needs a root"),
+                         # by default a mixed-in synthetic set takes train.seed: the training set's scenes again
+                         ("{dataset: synthetic}", r"the training set and data.mix\[0\] .* same seed 0"),
+                         ("{dataset: synthetic, options: {seed: 1000003}}", r"data.mix\[0\] and the validation set")):
         with pytest.raises(ValueError, match=message):
             build_datasets(resolve_experiment(base, [f"data.mix=[{bad}]"]))
 
@@ -127,3 +130,43 @@ def test_an_error_in_a_loader_worker_does_not_hang_the_exit(tmp_path):
         "sys.exit(run())\n")
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1, proc.stderr[-2000:]
+
+
+def test_dataset_options_reach_the_synthetic_training_and_validation_sets() -> None:
+    from stereomamba.engine.data import build_datasets
+
+    base = {"model_name": "stereomamba-tiny",
+            "data": {"synthetic_train_size": 2, "synthetic_val_size": 2, "synthetic_max_disp": 40}}
+    near = resolve_experiment(base, ["data.dataset_options={distribution: near, min_disp: 30, photometric: false}"])
+    for part in build_datasets(near):
+        assert (part.distribution, part.min_disp, part.photometric) == ("near", 30, False)
+        assert float(part[0]["disparity"].min()) >= 30 - 0.01
+    with pytest.raises(ValueError, match="bogus"):  # a misspelt option is named, not ignored
+        build_datasets(resolve_experiment(base, ["data.dataset_options={bogus: 1}"]))
+    with pytest.raises(ValueError, match="seed of the synthetic set come from train.seed"):
+        build_datasets(resolve_experiment(base, ["data.dataset_options={seed: 3}"]))
+
+
+def test_a_synthetic_range_beyond_the_model_range_is_a_warning() -> None:
+    from stereomamba.engine.data import build_datasets
+
+    cfg = resolve_experiment({"model_name": "stereomamba-tiny", "data": {"synthetic_train_size": 2,
+                                                                         "synthetic_val_size": 2}})
+    assert cfg.model.max_disp == 64 and cfg.data.synthetic_max_disp == 96
+    with pytest.warns(UserWarning) as caught:
+        build_datasets(cfg)
+    assert [str(w.message)[:90] for w in caught] == [  # one warning for both sets
+        "synthetic disparities of the training set (up to 96 px), the validation set (up to 96 px) "]
+
+
+def test_train_view_normalises_with_the_config_statistics() -> None:
+    from stereomamba.data.synthetic import SyntheticStereo
+
+    cfg = resolve_experiment({"model_name": "stereomamba-tiny", "model": {"mean": "scared", "std": "scared"},
+                              "data": {"crop_size": [32, 64], "color_augment": False}})
+    raw = SyntheticStereo(height=48, width=80, length=1, max_disp=30)
+    sample = TrainView(raw, cfg, seed=0)[0]
+    mean = torch.tensor(cfg.model.mean).view(3, 1, 1)
+    std = torch.tensor(cfg.model.std).view(3, 1, 1)
+    assert not torch.allclose(mean, torch.zeros(3, 1, 1))
+    assert torch.allclose(sample["left"] * std + mean, sample["raw_left"], atol=1e-6)

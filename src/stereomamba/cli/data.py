@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 
@@ -177,22 +176,14 @@ def _synthetic(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..data import io
-    from ..data.synthetic import DISTRIBUTIONS, make_pair
+    from ..data.synthetic import check_parameters, make_pair
 
     if args.count < 1:
         raise ValueError(f"--count must be >= 1, got {args.count}")
-    if args.distribution not in DISTRIBUTIONS:
-        raise ValueError(f"--distribution must be one of {', '.join(DISTRIBUTIONS)}, got {args.distribution!r}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     import numpy as np
 
     h, w = parse_size(args.size)
-    if not (math.isfinite(args.min_disp) and math.isfinite(args.max_disp) and 0 < args.min_disp < args.max_disp):
-        raise ValueError(f"need 0 < --min-disp < --max-disp, got {args.min_disp:g} and {args.max_disp:g}")
-    if args.max_disp >= w:
-        # every right pixel would see past the left image's edge: nothing but occlusion
-        raise ValueError(f"--max-disp {args.max_disp:g} must be below the image width {w}")
+    check_parameters("synthetic", h, w, args.min_disp, args.max_disp, args.distribution, seed=args.seed)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out} is a file; OUT must be a folder")

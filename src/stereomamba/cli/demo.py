@@ -53,8 +53,8 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     model = load_model_for_inference(args.model)
     max_disp = float(model.config.max_disp)
-    # keep the pair's disparities inside what the model covers
-    pair = make_pair(height, width, seed=args.seed, max_disp=0.75 * max_disp)
+    # keep the pair's disparities inside what the model covers, and matchable in a narrow pair
+    pair = make_pair(height, width, seed=args.seed, max_disp=min(0.75 * max_disp, 0.5 * width))
     predictor = Predictor(model, device=args.device)
     # one untimed call at full size (the first builds kernels and grows the allocator's pools),
     # then the median of three timed ones: a single cold call reads several times slower

@@ -520,14 +520,48 @@ def _photometric(left: np.ndarray, right: np.ndarray, disp: np.ndarray, rng: np.
     return views[0], views[1]
 
 
+MAX_SEED = 2**32  # numpy splits larger seeds into 32-bit words: (2**32, i) would repeat (0, 1, i)
+
+
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def check_parameters(who: str, height: int, width: int, min_disp: float, max_disp: float,
+                     distribution: str = "mixed", layers: tuple[int, int] = (3, 9), seed: Any = None) -> None:
+    """Refuse parameters the generator cannot honour, before any pair is drawn (a DataLoader
+    would otherwise fail at its first batch). ``seed=None`` skips the seed check."""
+    for key, value in (("height", height), ("width", width)):
+        if not _is_integer(value) or value < 8:
+            raise ValueError(f"{who}: {key} must be an integer >= 8, got {value!r}")
+    for key, value in (("min_disp", min_disp), ("max_disp", max_disp)):
+        if not isinstance(value, (int, float, np.number)) or isinstance(value, bool) or not np.isfinite(value):
+            raise ValueError(f"{who}: {key} must be a finite number, got {value!r}")
+    if not 0 < min_disp < max_disp:
+        raise ValueError(f"{who}: need 0 < min_disp < max_disp, got {min_disp}, {max_disp}")
+    if max_disp >= width:
+        # every right pixel would see past the left image's edge: nothing but occlusion
+        raise ValueError(f"{who}: max_disp {max_disp:g} must be below the image width {width}")
+    if distribution not in DISTRIBUTIONS:
+        raise ValueError(f"{who}: unknown distribution {distribution!r}; expected one of {', '.join(DISTRIBUTIONS)}")
+    if (not isinstance(layers, (tuple, list)) or len(layers) != 2 or not all(map(_is_integer, layers))
+            or not 0 <= layers[0] <= layers[1]):
+        raise ValueError(f"{who}: layers must be two integers 0 <= low <= high (the range of foreground "
+                         f"patches per scene), got {layers!r}")
+    if seed is not None and (not _is_integer(seed) or not 0 <= seed < MAX_SEED):
+        raise ValueError(f"{who}: seed must be an integer in 0..{MAX_SEED - 1}, got {seed!r}")
+
+
 def make_pair(height: int, width: int, seed: int | np.random.Generator = 0, max_disp: float = 96.0,
               min_disp: float = 1.0, distribution: str = "mixed", photometric: bool = True,
               layers: tuple[int, int] = (3, 9), texture_seed: int = 0) -> SyntheticPair:
-    """Render one procedural pair (see the module docstring)."""
-    if height < 8 or width < 8:
-        raise ValueError(f"make_pair: size must be at least 8×8, got {height}×{width}")
-    if not 0 < min_disp < max_disp:
-        raise ValueError(f"make_pair: need 0 < min_disp < max_disp, got {min_disp}, {max_disp}")
+    """Render one procedural pair (see the module docstring).
+
+    Disparities lie in ``[min_disp, max_disp]`` up to a few hundredths of a pixel (the range is
+    fitted on a grid of points, and a curved patch may bulge slightly beyond it in between).
+    """
+    check_parameters("make_pair", height, width, min_disp, max_disp, distribution, layers,
+                     seed=None if isinstance(seed, np.random.Generator) else seed)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     bank = texture_bank(texture_seed)
     scene = random_scene(rng, height, width, min_disp, max_disp, distribution, layers)
@@ -551,18 +585,9 @@ class SyntheticStereo(Dataset):
     def __init__(self, height: int = 256, width: int = 512, length: int = 1000, seed: int = 0,
                  max_disp: float = 96.0, min_disp: float = 1.0, distribution: str = "mixed",
                  photometric: bool = True, layers: tuple[int, int] = (3, 9), transform: Any = None) -> None:
-        for key, value in (("height", height), ("width", width), ("length", length), ("seed", seed)):
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
-                raise ValueError(f"SyntheticStereo: {key} must be an integer, got {value!r}")
-        for key, value in (("max_disp", max_disp), ("min_disp", min_disp)):
-            if not isinstance(value, (int, float, np.number)) or isinstance(value, bool):
-                raise ValueError(f"SyntheticStereo: {key} must be a number, got {value!r}")
-        if not 0 < min_disp < max_disp:
-            raise ValueError(f"SyntheticStereo: need 0 < min_disp < max_disp, got {min_disp}, {max_disp}")
-        if length < 1:
-            raise ValueError(f"SyntheticStereo: length must be >= 1, got {length}")
-        if distribution not in DISTRIBUTIONS:
-            raise ValueError(f"SyntheticStereo: unknown distribution {distribution!r}; expected one of {DISTRIBUTIONS}")
+        if not _is_integer(length) or length < 1:
+            raise ValueError(f"SyntheticStereo: length must be an integer >= 1, got {length!r}")
+        check_parameters("SyntheticStereo", height, width, min_disp, max_disp, distribution, layers, seed=seed)
         self.height, self.width, self.length, self.seed = height, width, length, seed
         self.max_disp, self.min_disp, self.distribution = max_disp, min_disp, distribution
         self.photometric, self.layers, self.transform = photometric, layers, transform

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import signal
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
@@ -143,12 +144,7 @@ def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
     d = cfg.data
     train: Dataset
     if d.dataset == "synthetic":
-        from ..data.synthetic import SyntheticStereo
-
-        train = SyntheticStereo(height=d.crop_size[0], width=d.crop_size[1], length=d.synthetic_train_size,
-                                seed=cfg.train.seed, max_disp=d.synthetic_max_disp)
-        val = SyntheticStereo(height=d.val_size[0], width=d.val_size[1], length=d.synthetic_val_size,
-                              seed=d.synthetic_val_seed, max_disp=d.synthetic_max_disp)
+        train, val = _synthetic_sets(cfg)
     else:
         from ..data import build_dataset, dataset_names
 
@@ -158,9 +154,61 @@ def build_datasets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
             raise ValueError(f"data.root is empty; dataset {d.dataset!r} needs the folder that holds it")
         train = build_dataset(d.dataset, d.root, split=d.train_split, **d.dataset_options)
         val = build_dataset(d.dataset, d.root, split=d.val_split, **d.dataset_options)
-    if d.mix:
-        train = ConcatDataset([train] + [part for i, spec in enumerate(d.mix) for part in _mixed_in(spec, i, cfg)])
+    mixed = [_mixed_in(spec, i, cfg) for i, spec in enumerate(d.mix)]
+    _check_synthetic_sets([("the training set", train)] + [(f"data.mix[{i}]", parts[0]) for i, parts in enumerate(mixed)]
+                          + [("the validation set", val)], cfg.model.max_disp)
+    if mixed:
+        train = ConcatDataset([train] + [part for parts in mixed for part in parts])
     return train, val
+
+
+# what data.dataset_options may not set for data.dataset=synthetic: other config keys say these
+_SYNTHETIC_FROM_CONFIG = {"height": "data.crop_size", "width": "data.crop_size", "length": "data.synthetic_train_size",
+                          "seed": "train.seed", "max_disp": "data.synthetic_max_disp"}
+
+
+def _synthetic_sets(cfg: ExperimentConfig) -> tuple[Dataset, Dataset]:
+    """data.dataset=synthetic: the training and validation sets, with data.dataset_options
+    (distribution, min_disp, photometric, layers) applied to both."""
+    from ..data import build_dataset
+
+    d = cfg.data
+    taken = sorted(set(d.dataset_options) & set(_SYNTHETIC_FROM_CONFIG))
+    if taken:
+        raise ValueError(f"data.dataset_options: {', '.join(taken)} of the synthetic set come from "
+                         f"{', '.join(sorted({_SYNTHETIC_FROM_CONFIG[k] for k in taken}))}; set those instead")
+    options = dict(d.dataset_options)
+    train = build_dataset("synthetic", height=d.crop_size[0], width=d.crop_size[1], length=d.synthetic_train_size,
+                          seed=cfg.train.seed, max_disp=d.synthetic_max_disp, **options)
+    val = build_dataset("synthetic", height=d.val_size[0], width=d.val_size[1], length=d.synthetic_val_size,
+                        seed=d.synthetic_val_seed, max_disp=d.synthetic_max_disp, **options)
+    return train, val
+
+
+def _check_synthetic_sets(named: list[tuple[str, Dataset]], model_max_disp: float) -> None:
+    """The synthetic sets of a run should fit the model's range (the loss leaves out ground truth
+    at or above model.max_disp: one warning naming them) and must have seeds of their own: two
+    sets with one seed draw the same scenes (sample i is a function of (seed, i); size, range and
+    distribution only reshape them), so a mixed-in set would repeat the training set, or the
+    validation set would be trained on."""
+    from ..data.synthetic import SyntheticStereo
+
+    seen: dict[int, str] = {}
+    too_far: list[str] = []
+    for where, part in named:
+        if not isinstance(part, SyntheticStereo):
+            continue
+        if part.max_disp > model_max_disp:
+            too_far.append(f"{where} (up to {part.max_disp:g} px)")
+        first = seen.setdefault(part.seed, where)
+        if first != where:
+            raise ValueError(f"{first} and {where} are synthetic sets with the same seed {part.seed}: they would "
+                             "show the same scenes; give one of them another seed (options: {seed: N} in a "
+                             "data.mix entry, train.seed or data.synthetic_val_seed)")
+    if too_far:
+        warnings.warn(f"synthetic disparities of {', '.join(too_far)} exceed model.max_disp {model_max_disp:g}, and "
+                      "the loss leaves out what lies beyond; lower data.synthetic_max_disp (or a data.mix entry's "
+                      "max_disp) or raise model.max_disp", stacklevel=3)
 
 
 MIX_KEYS = {"dataset", "root", "split", "options", "repeat"}

@@ -127,8 +127,10 @@ def _check_choices(cfg: ExperimentConfig) -> None:
     if cfg.optim.grad_clip < 0:
         raise ValueError(f"optim.grad_clip must be >= 0 (0 = off), got {cfg.optim.grad_clip}")
     # values that would otherwise be silently read as "off" or crash deep inside a step
-    if t.seed < 0:
-        raise ValueError(f"train.seed must be >= 0, got {t.seed}")
+    from ..data.synthetic import MAX_SEED
+
+    if not 0 <= t.seed < MAX_SEED:
+        raise ValueError(f"train.seed must be in 0..{MAX_SEED - 1}, got {t.seed}")
     if cfg.data.val_batch_size < 1:
         raise ValueError(f"data.val_batch_size must be >= 1, got {cfg.data.val_batch_size}")
     for name, meaning in (("keep_checkpoints", "keep all"), ("time_budget_s", "no limit"),
