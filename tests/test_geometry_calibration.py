@@ -161,7 +161,7 @@ def test_depth_and_points_pinhole():
     d = np.array([[10.0, 0.0], [-1.0, 20.0]])
     np.testing.assert_allclose(disparity_to_depth(d, 500, 4), [[200, 0], [0, 100]])
     np.testing.assert_allclose(disparity_to_depth(d, 500, 4, doffs=10), [[100, 0], [0, 2000 / 30]], rtol=1e-6)
-    # a point at (X, Y, Z) = (3, -2, 50) seen by cameras fx=fy=400, cx=8, cy=6, B=5
+    # a point at (X, Y, Z) = (3, 2, 50) seen by cameras fx=fy=400, cx=8, cy=6, B=5
     fx, cx, cy, B, X, Y, Z = 400.0, 8.0, 6.0, 5.0, 3.0, 2.0, 50.0
     u, v, disp = cx + fx * X / Z, cy + fx * Y / Z, fx * B / Z
     img = np.zeros((64, 64))
@@ -418,3 +418,106 @@ def test_damaged_calibration_files_name_themselves(tmp_path):
     assert load_kitti_calib(tmp_path / "kitti.txt").baseline == pytest.approx((44.85728 + 339.5242) / 721.5377)
     with pytest.raises(CalibrationError, match="width must be a whole number of pixels from 1 to 32768"):
         StereoCalibration(fx=1.0, fy=1.0, cx=0.0, cy=0.0, baseline=1.0, width=10 ** 300, height=4).validated()
+
+
+def _json(tmp_path, name, mats):
+    import json
+
+    from stereomamba.geometry.calibration import matrices_to_opencv_json
+
+    (tmp_path / name).write_text(json.dumps(matrices_to_opencv_json(mats)))
+    return tmp_path / name
+
+
+def test_points_with_doffs_against_the_pinhole_model():
+    # a rig rectified without zero-disparity alignment: cx_right = cx_left + doffs
+    fx, fy, cx, cy, B, doffs = 600.0, 580.0, 30.0, 20.0, 4.0, 12.0
+    X, Y, Z = 0.7, -0.4, 60.0
+    u, v = cx + fx * X / Z, cy + fy * Y / Z
+    disp = (u - (cx + doffs + fx * (X - B) / Z))  # x_left - x_right
+    img = np.zeros((48, 64))
+    iu, iv = round(u), round(v)
+    img[iv, iu] = disp
+    shifted = dict(cx=cx + (iu - u), cy=cy + (iv - v))  # the point sits exactly on a pixel centre
+    pts, ok = disparity_to_points(img, fx=fx, fy=fy, baseline=B, doffs=doffs, **shifted)
+    np.testing.assert_allclose(pts[iv, iu], [X, Y, Z], rtol=1e-6)
+    calib = StereoCalibration(fx=fx, fy=fy, baseline=B, doffs=doffs, **shifted)
+    np.testing.assert_allclose(disparity_to_points(img, calib)[0][iv, iu], [X, Y, Z], rtol=1e-6)
+    assert calib.depth(img)[iv, iu] == pytest.approx(Z, rel=1e-6)
+    for bad in ({"baseline": 0.0}, {"fx": -500.0}, {"doffs": float("nan")}, {"baseline": float("nan")}):
+        with pytest.raises(ValueError, match="must be"):
+            disparity_to_points(img, **({"fx": fx, "cx": cx, "cy": cy, "baseline": B} | bad))
+    with pytest.raises(ValueError, match="doffs must be finite"):
+        disparity_to_depth(img, fx, B, doffs=float("nan"))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m["P2"].__setitem__((0, 0), m["P2"][0, 0] * 0.9), r"P2\[0,0\]"),
+    (lambda m: m["P2"].__setitem__((1, 2), m["P2"][1, 2] + 20), r"P2\[1,2\]"),
+    (lambda m: m["P2"].__setitem__((2, 2), 2.0), r"P2\[2,2\]"),
+    (lambda m: m.__setitem__("Q", np.diag([0.1, 0.1, 0.1, 1.0]) @ m["Q"]), "Q disagrees with P1/P2"),  # Q in cm
+    (lambda m: m["Q"].__setitem__((1, 3), m["Q"][1, 3] + 40), "Q's second row"),
+])
+def test_projections_and_q_must_describe_one_rectified_rig(tmp_path, edit, message):
+    mats = {k: v.copy() for k, v in _rectified(tmp_path).matrices.items()}
+    assert StereoCalibration.load(_json(tmp_path, "ok.json", mats)).matrices["Q"] is not None  # OpenCV's own Q
+    edit(mats)
+    with pytest.raises(CalibrationError, match=message):
+        StereoCalibration.load(_json(tmp_path, "c.json", mats))
+
+
+def test_scaled_follows_cv2_resize_pixel_centres(tmp_path):
+    calib = StereoCalibration(fx=800.0, fy=800.0, cx=319.5, cy=239.5, baseline=5.0, doffs=4.0, width=640, height=480)
+    half = calib.scaled(0.5)
+    # cv2.resize maps pixel centre x to (x + 0.5) * s - 0.5: the image centre stays the centre
+    assert (half.cx, half.cy, half.fx, half.doffs, half.width, half.height) == (159.5, 119.5, 400.0, 2.0, 320, 240)
+    # a point's depth is unchanged: its disparity halves along with fx and doffs
+    assert half.depth(np.array([[30.0]]))[0, 0] == pytest.approx(calib.depth(np.array([[60.0]]))[0, 0])
+    for factor in (0, -1, float("nan")):
+        with pytest.raises(CalibrationError, match="scale factor must be a positive number"):
+            calib.scaled(factor)
+    raw = StereoCalibration(1, 1, 0, 0, 1, matrices=_rig())
+    with pytest.raises(CalibrationError, match="raw rig's calibration .* cannot be scaled"):
+        raw.scaled(0.5)
+
+
+def test_rotations_as_written_by_people_and_reflections(tmp_path):
+    rig = _rig()
+    base = StereoCalibration.load(_json(tmp_path, "raw.json", rig))
+    rounded = dict(rig, R=np.round(rig["R"], 4))  # 4 decimals: off by ~1e-4, still a rotation
+    assert StereoCalibration.load(_json(tmp_path, "r4.json", rounded)).matrices["R"] is not None
+    vector = dict(rig, R=cv2.Rodrigues(rig["R"])[0])  # a rotation vector, as cv2.stereoRectify takes
+    np.testing.assert_allclose(StereoCalibration.load(_json(tmp_path, "rv.json", vector)).matrices["R"],
+                               base.matrices["R"], atol=1e-12)
+    mirrored = dict(rig, R=rig["R"] @ np.diag([1.0, 1.0, -1.0]))  # orthonormal, det -1
+    with pytest.raises(CalibrationError, match="R is not a rotation matrix"):
+        StereoCalibration.load(_json(tmp_path, "m.json", mirrored))
+
+
+def test_xml_files_carry_their_image_size(tmp_path):
+    rig = _rig()
+    path = tmp_path / "rig.xml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key, value in rig.items():
+        fs.write(key, value)
+    fs.write("image_size", np.array([[1280, 1024]], dtype=np.float64))
+    fs.release()
+    c = StereoCalibration.load(path)
+    assert (c.width, c.height) == (1280, 1024)
+
+
+def test_calib_txt_sizes_written_as_decimals(tmp_path):
+    (tmp_path / "calib.txt").write_text(ADIRONDACK.replace("width=2880", "width=2880.0"))
+    assert StereoCalibration.load(tmp_path / "calib.txt").width == 2880
+    (tmp_path / "calib.txt").write_text(ADIRONDACK.replace("width=2880", "width=2880.5"))
+    with pytest.raises(CalibrationError, match="calib.txt: malformed number"):
+        StereoCalibration.load(tmp_path / "calib.txt")
+
+
+def test_projections_and_q_written_with_four_decimals_are_one_rig(tmp_path):
+    rig = dict(_rig(), T=np.array([[-120.0], [0.5], [1.0]]))  # a 120 mm baseline
+    calib = stereo_rectify(StereoCalibration(1, 1, 0, 0, 1, matrices=rig), size=(1280, 1024)).calib
+    rounded = {k: np.round(v, 4) for k, v in calib.matrices.items()}
+    assert StereoCalibration.load(_json(tmp_path, "r.json", rounded)).baseline == pytest.approx(calib.baseline, rel=1e-4)
+    with pytest.raises(CalibrationError, match="Q has non-finite values"):
+        StereoCalibration.from_rectified(calib.matrices["P1"], calib.matrices["P2"], np.full((4, 4), np.nan))

@@ -69,17 +69,24 @@ class StereoCalibration:
         """The 4×4 reprojection matrix (from the file, or built from the pinhole parameters)."""
         if "Q" in self.matrices:
             return self.matrices["Q"]
-        # [x y d 1] -> [X Y Z W]: Z = fx B / (d + doffs), X = (x - cx) Z / fx, Y = (y - cy) Z / fy
-        aspect = self.fx / self.fy
-        return np.array([[1, 0, 0, -self.cx], [0, aspect, 0, -self.cy * aspect], [0, 0, 0, self.fx],
-                         [0, 0, 1.0 / self.baseline, self.doffs / self.baseline]], dtype=np.float64)
+        from .projection import reprojection_matrix
+
+        return reprojection_matrix(self.fx, self.fy, self.cx, self.cy, self.baseline, self.doffs)
 
     def scaled(self, factor: float) -> StereoCalibration:
-        """The calibration of the images resized by ``factor`` (disparities scale alike)."""
+        """The calibration of rectified images resized by ``factor`` with cv2.resize's pixel-centre
+        convention (disparities scale alike). Its matrices are left out: they describe the
+        original size."""
+        if not (isinstance(factor, (int, float, np.number)) and np.isfinite(factor) and factor > 0):
+            raise CalibrationError(f"{self.source or 'calibration'}: scale factor must be a positive number, got {factor!r}")
+        if is_unrectified(self):
+            # its K1 D1 K2 D2 R T would be dropped, and the raw rig would pass for a rectified one
+            raise CalibrationError(f"{self.source or 'calibration'}: a raw rig's calibration (K1 D1 K2 D2 R T) cannot be "
+                                   "scaled; rectify first and scale the rectified calibration")
         return replace(self, fx=self.fx * factor, fy=self.fy * factor, cx=(self.cx + 0.5) * factor - 0.5,
                        cy=(self.cy + 0.5) * factor - 0.5, doffs=self.doffs * factor,
                        width=None if self.width is None else round(self.width * factor),
-                       height=None if self.height is None else round(self.height * factor), matrices={})
+                       height=None if self.height is None else round(self.height * factor), matrices={}).validated()
 
     # -----------------------------------------------------------------------------------------
     @classmethod
@@ -98,13 +105,17 @@ class StereoCalibration:
             raise CalibrationError(f"{source}: the right camera lies left of the left one (P2[0,3] = {P2[0, 3]:g} > "
                                    f"P1[0,3] = {P1[0, 3]:g}): the views are swapped, or T is given the other way "
                                    "round; swap left and right (or negate T) before using it")
+        _check_same_rectified_camera(P1, P2, source)
         mats = {"P1": P1, "P2": P2, **{k: np.asarray(v, np.float64) for k, v in matrices.items()}}
-        if Q is not None:
-            mats["Q"] = np.asarray(Q, np.float64).reshape(4, 4)
         # validated: a NaN fx or baseline passes every comparison above
-        return cls(fx=float(fx), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
-                   baseline=float(baseline), doffs=float(P2[0, 2] - P1[0, 2]), units=units, source=source,
-                   matrices=mats).validated()
+        calib = cls(fx=float(fx), fy=float(P1[1, 1]), cx=float(P1[0, 2]), cy=float(P1[1, 2]),
+                    baseline=float(baseline), doffs=float(P2[0, 2] - P1[0, 2]), units=units, source=source,
+                    matrices=mats).validated()
+        if Q is not None:
+            Q = np.asarray(Q, np.float64).reshape(4, 4)
+            _check_q_agrees(Q, calib)  # depth maps use P1/P2, point clouds Q: they must say the same
+            calib.matrices["Q"] = Q
+        return calib
 
     @classmethod
     def load(cls, path: str | Path) -> StereoCalibration:
@@ -152,11 +163,46 @@ class StereoCalibration:
         return self
 
 
+def _check_same_rectified_camera(P1: np.ndarray, P2: np.ndarray, source: str) -> None:
+    """Rectified views share fx, fy, cy and the image plane; only cx (doffs) and the baseline
+    column may differ. Anything else is not a rectified pair, or a matrix was edited."""
+    scale = max(abs(P1[0, 0]), 1.0)
+    same = [(0, 0), (0, 1), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)]
+    off = [f"P2[{i},{j}] = {P2[i, j]:g} vs P1[{i},{j}] = {P1[i, j]:g}" for i, j in same
+           if abs(P2[i, j] - P1[i, j]) > 1e-4 * (scale if i < 2 else 1.0)]
+    if not off and (abs(P1[2, :3] - (0, 0, 1)).max() > 1e-6):
+        off = [f"P1's last row is {P1[2].tolist()}, not [0, 0, 1, *]"]
+    if off:
+        raise CalibrationError(f"{source}: P1 and P2 are not the two views of one rectified rig ({'; '.join(off)})")
+
+
+def _check_q_agrees(Q: np.ndarray, calib: StereoCalibration) -> None:
+    """Refuse a Q whose 3-D points (X and depth) differ from those of the pinhole numbers taken
+    from P1/P2 (a Q rescaled to other units, or from another rectification)."""
+    where = calib.source or "calibration"
+    if not np.isfinite(Q).all():
+        raise CalibrationError(f"{where}: Q has non-finite values")
+    if Q[1, 1] == 0 or abs(-Q[1, 3] / Q[1, 1] - calib.cy) > 0.5:
+        raise CalibrationError(f"{where}: Q's second row [{', '.join(f'{v:g}' for v in Q[1])}] does not put the "
+                               f"principal point at P1's cy = {calib.cy:g}")
+    d = max(1.0, 1.0 - calib.doffs)  # a disparity with d + doffs > 0
+    probe = np.array([[calib.cx - 100, calib.cy, d, 1], [calib.cx + 100, calib.cy, 10 * d, 1]], dtype=np.float64)
+    got, want = probe @ Q.T, probe @ calib.Q.T  # calib has no Q yet: its Q is the pinhole one
+    if np.any(np.abs(got[:, 3]) < 1e-12):
+        raise CalibrationError(f"{where}: Q maps disparities to points at infinity (its last row is {Q[3].tolist()})")
+    got_xz, want_xz = got[:, [0, 2]] / got[:, 3:], want[:, [0, 2]] / want[:, 3:]
+    # 5e-3: a P2 and Q written with 4 decimals differ by ~4e-3 at a 120 mm baseline
+    if np.abs(got_xz - want_xz).max() > 5e-3 * np.abs(want_xz).max():
+        raise CalibrationError(f"{where}: Q disagrees with P1/P2: at disparity {d:g} it gives depth {got_xz[0, 1]:g}, "
+                               f"P1/P2 give {want_xz[0, 1]:g} (fx {calib.fx:g}, baseline {calib.baseline:g}, doffs "
+                               f"{calib.doffs:g}); fix or drop Q")
+
+
 def check_image_size(size: tuple[int, int] | None, width: int, height: int, where: str, source: str = "") -> None:
     """Refuse images of another size than a calibration's ``size`` (W, H; None: unknown): focal
     length and principal point would be off by the ratio, and so would every depth."""
     if size is not None and (int(size[0]), int(size[1])) != (width, height):
-        raise CalibrationError(f"{where}: the image is {width}x{height} but the calibration {source} describes "
+        raise CalibrationError(f"{where}: the image is {width}x{height} but the calibration{' ' + source if source else ''} describes "
                                f"{size[0]}x{size[1]} images (width x height; resize the calibration or the images)")
 
 
@@ -289,7 +335,7 @@ def load_opencv_yaml(path: str | Path) -> StereoCalibration:
         raise CalibrationError(f"{p}: empty calibration file")
     if p.suffix.lower() == ".xml":
         try:
-            mats = _read_filestorage(p)
+            mats, data = _read_filestorage(p)
         except (cv2.error, SystemError) as e:  # OpenCV raises both on malformed files
             cause = e.__cause__ or e.__context__ or e  # SystemError wraps the cv2.error that says why
             lines = str(cause).strip().splitlines()
@@ -298,8 +344,7 @@ def load_opencv_yaml(path: str | Path) -> StereoCalibration:
             raise CalibrationError(f"{p}: not readable by OpenCV FileStorage ({reason})") from None
     else:
         mats, data = _read_opencv_yaml(raw, p)
-        return _with_image_size(_from_matrices(mats, p), data, p).validated()
-    return _from_matrices(mats, p).validated()
+    return _with_image_size(_from_matrices(mats, p), data, p).validated()
 
 
 class _OpenCVYamlLoader(yaml.SafeLoader):
@@ -344,11 +389,22 @@ def _read_opencv_yaml(raw: bytes, p: Path) -> tuple[dict[str, np.ndarray], dict[
     return mats, data
 
 
-def _read_filestorage(p: Path) -> dict[str, np.ndarray]:
+def _read_filestorage(p: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The matrices of an OpenCV XML file, and its image size entries as plain values."""
     fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
     try:
         if not fs.isOpened():
             raise CalibrationError(f"{p}: not readable by OpenCV FileStorage")
+        data: dict[str, Any] = {}
+        for name in ("width", "height", "image_size", "imageSize"):
+            node = fs.getNode(name)
+            if node.isSeq():
+                data[name] = [node.at(i).real() for i in range(node.size())]
+            elif node.isInt() or node.isReal():
+                data[name] = node.real()
+            elif not node.empty():  # a matrix node (or something else that is no size)
+                m = node.mat()
+                data[name] = m.ravel().tolist() if m is not None else node.string()
         mats: dict[str, np.ndarray] = {}
         for key in MATRIX_KEYS:
             for name in _ALIASES.get(key, (key,)):
@@ -359,7 +415,7 @@ def _read_filestorage(p: Path) -> dict[str, np.ndarray]:
                         raise CalibrationError(f"{p}: '{name}' is not a finite matrix")
                     mats[key] = np.asarray(m, dtype=np.float64)
                     break
-        return mats
+        return mats, data
     finally:
         fs.release()
 
@@ -370,6 +426,9 @@ _DISTORTION_TERMS = (4, 5, 8, 12, 14)  # what OpenCV's camera models take
 
 
 def _check_matrix_shapes(mats: dict[str, np.ndarray], path: Path) -> None:
+    if "R" in mats and mats["R"].size == 3 and np.isfinite(mats["R"]).all():
+        # R as a rotation vector, which OpenCV's stereoRectify takes too (cv2.Rodrigues)
+        mats["R"] = cv2.Rodrigues(mats["R"].reshape(3, 1))[0]
     for key, shape in _SHAPES.items():
         if key in mats and mats[key].shape != shape:
             raise CalibrationError(f"{path}: {key} must be {shape[0]}×{shape[1]}, got "
@@ -384,10 +443,15 @@ def _check_matrix_shapes(mats: dict[str, np.ndarray], path: Path) -> None:
             check_rotation(mats[key], f"{path}: {key}")
 
 
+ROTATION_TOLERANCE = 1e-3  # a rotation written with 4 decimals is off by about 1e-4
+
+
 def check_rotation(R: np.ndarray, where: str) -> None:
-    """Raise unless ``R`` is a proper rotation (orthonormal, determinant +1)."""
+    """Raise unless ``R`` is a proper rotation (orthonormal, determinant +1, up to the rounding of
+    a file written with a few decimals)."""
     R = np.asarray(R, dtype=np.float64)
-    if not np.isfinite(R).all() or np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or abs(np.linalg.det(R) - 1) > 1e-5:
+    if (not np.isfinite(R).all() or np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOLERANCE
+            or abs(np.linalg.det(R) - 1) > ROTATION_TOLERANCE):
         raise CalibrationError(f"{where} is not a rotation matrix (RᵀR must be I and det R = 1)")
 
 
@@ -444,8 +508,9 @@ def load_middlebury_calib(path: str | Path) -> StereoCalibration:
     try:
         baseline = float(values["baseline"])
         doffs = float(values.get("doffs", cam1[0, 2] - cam0[0, 2]))
-        width = int(values["width"]) if "width" in values else None
-        height = int(values["height"]) if "height" in values else None
+        # a size written as 2880.0 is still a whole number; 2880.5 is not
+        width = _whole_number(float(values["width"])) if "width" in values else None
+        height = _whole_number(float(values["height"])) if "height" in values else None
         extra = {k: float(values[k]) for k in ("ndisp", "vmin", "vmax") if k in values}
     except ValueError as e:
         raise CalibrationError(f"{p}: malformed number ({e})") from None

@@ -24,6 +24,23 @@ def interpolate_disparity(disp: np.ndarray, interpolate: Callable[[np.ndarray], 
     return np.where(coverage > 1 - 1e-6, values, 0.0).astype(np.float32)
 
 
+def _check_pinhole(who: str, **values: float) -> None:
+    """Focal lengths and baseline positive, every value finite (a NaN passes ``<= 0`` tests)."""
+    for key, value in values.items():
+        if not np.isfinite(value) or (key in ("fx", "fy", "baseline") and value <= 0):
+            kind = "positive" if key in ("fx", "fy", "baseline") else "finite"
+            raise ValueError(f"{who}: {key} must be {kind}, got {value}")
+
+
+def reprojection_matrix(fx: float, fy: float, cx: float, cy: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
+    """OpenCV's 4×4 Q of a rectified pair: ``[x y d 1] -> [X Y Z W]`` with Z = fx·B / (d + doffs),
+    X = (x − cx)·Z / fx and Y = (y − cy)·Z / fy (pixel centres at whole coordinates)."""
+    _check_pinhole("reprojection_matrix", fx=fx, fy=fy, cx=cx, cy=cy, baseline=baseline, doffs=doffs)
+    aspect = fx / fy
+    return np.array([[1, 0, 0, -cx], [0, aspect, 0, -cy * aspect], [0, 0, 0, fx],
+                     [0, 0, 1.0 / baseline, doffs / baseline]], dtype=np.float64)
+
+
 def disparity_to_depth(disp: np.ndarray, fx: float, baseline: float, doffs: float = 0.0,
                        dtype: type = np.float32) -> np.ndarray:
     """``depth = fx * baseline / (disp + doffs)``; 0 where the disparity is invalid (<= 0, non-finite).
@@ -36,8 +53,7 @@ def disparity_to_depth(disp: np.ndarray, fx: float, baseline: float, doffs: floa
     that a depth MAE is not rounded; outputs written to disk stay float32.
     """
     d = np.asarray(disp, dtype=np.float64)
-    if fx <= 0 or baseline <= 0:
-        raise ValueError(f"disparity_to_depth: fx and baseline must be positive, got fx={fx}, baseline={baseline}")
+    _check_pinhole("disparity_to_depth", fx=fx, baseline=baseline, doffs=doffs)
     denom = d + doffs
     ok = np.isfinite(d) & (d > 0) & (denom > 0)
     depth = np.zeros(d.shape, dtype=np.float64)
@@ -63,10 +79,8 @@ def disparity_to_points(disp: np.ndarray, calib: StereoCalibration | None = None
         else:
             if None in (fx, cx, cy, baseline):
                 raise ValueError("disparity_to_points: pass Q, a StereoCalibration, or fx, cx, cy and baseline")
-            fyv = fx if fy is None else fy
             assert fx is not None and cx is not None and cy is not None and baseline is not None
-            Q = np.array([[1, 0, 0, -cx], [0, fx / fyv, 0, -cy * fx / fyv], [0, 0, 0, fx],
-                          [0, 0, 1.0 / baseline, doffs / baseline]], dtype=np.float64)
+            Q = reprojection_matrix(fx, fx if fy is None else fy, cx, cy, baseline, doffs)
     Q = np.asarray(Q, dtype=np.float64)
     if Q.shape != (4, 4):
         raise ValueError(f"disparity_to_points: Q must be 4×4, got {Q.shape}")
