@@ -79,7 +79,8 @@ def test_a_yaml_error_names_the_file_once(tmp_path):
 
 
 @pytest.mark.parametrize("text, where", [("model:\n  name: [oops\n", "at line 3, column 1"),
-                                         ("a: 1\n  b: 2\n", "at line 2, column 4")])
+                                         ("a: 1\n  b: 2\n", "at line 2, column 4"),
+                                         ("model:\n  x: 1\x07\n", "unacceptable character #x0007")])
 def test_bad_yaml_is_one_line_with_its_place(tmp_path, text, where):
     (tmp_path / "bad.yaml").write_text(text)
     with pytest.raises(ConfigError) as info:

@@ -385,8 +385,9 @@ def yaml_error_text(error: BaseException) -> str:
     """PyYAML's error as one line: the problem and its file line (PyYAML's own text spans
     several lines with a caret drawing, which a one-line CLI error cannot carry)."""
     problem = getattr(error, "problem", None)
-    if not problem:
-        return type(error).__name__
+    if not problem:  # a ReaderError (e.g. a control character) says why in its own words
+        first = str(error).strip().splitlines()[:1]
+        return first[0] if first else type(error).__name__
     mark = getattr(error, "problem_mark", None)
     where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
     context = getattr(error, "context", None)
