@@ -322,7 +322,7 @@ def test_colour_video_of_pairs_of_different_sizes_is_an_error_and_predict_json_s
     assert summary["frames"] == 2  # both pairs were predicted; the video write failed on the second
     # without the video the same folders are fine, and the summary says the run completed
     assert main(["predict", "--left-dir", str(tmp_path / "L"), "--right-dir", str(tmp_path / "R"),
-                 "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(out)]) == 0
+                 "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(out), "--force"]) == 0
     summary = json.loads((out / "predict.json").read_text())
     assert summary["completed"] is True and summary["error"] is None and summary["frames"] == 2
 
@@ -355,7 +355,7 @@ def test_depth_png_scale_for_a_metre_calibration_keeps_millimetres(tmp_path):
     valid = depth > 0
     assert np.abs(depth16[valid] / depth_scale - depth[valid]).max() <= 0.5 / depth_scale + 1e-9
     # an explicit scale is honoured and recorded
-    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--max-disp", "32", "--device", "cpu",
+    assert main(["predict", str(lp), str(rp), "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--force",
                  "--out", str(out), "--fx", str(fx), "--baseline", str(baseline), "--depth-png-scale", "1000"]) == 0
     assert json.loads((out / "predict.json").read_text())["depth"]["png"]["scale"] == 1000.0
     depth16 = cv2.imread(str(out / "pair_L_depth16.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
@@ -480,3 +480,131 @@ def test_weights_saved_in_half_precision_predict_from_the_cli(tmp_path, dtype):
         assert main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--weights", str(tmp_path / "w"),
                      "--dtype", run_dtype, "--out", str(out)]) == 0
         assert np.isfinite(read_pfm(out / "l_disp.pfm")).all()
+
+
+def _predict(*extra, out):
+    return main(["predict", *extra, "--model", "sgbm", "--max-disp", "32", "--device", "cpu", "--out", str(out)])
+
+
+def test_an_earlier_run_in_out_is_refused_and_replaced_whole_with_force(tmp_path, capsys):
+    folder = tmp_path / "in"
+    for name in ("a", "b"):
+        for side, image in zip(("L", "R"), make_shifted_pair(H, W, SHIFT, seed=len(name))):
+            write_image(folder / side / f"{name}.png", image)
+    out = tmp_path / "o"
+    assert _predict("--left-dir", str(folder / "L"), "--right-dir", str(folder / "R"), "--fx", "500", "--baseline",
+                    "4", "--ply", out=out) == 0
+    earlier = json.loads((out / "predict.json").read_text())["files"]
+    assert {"a_disp.pfm", "b_disp16.png", "a_depth.pfm", "b.ply"} <= set(earlier)
+    (out / "notes.txt").write_text("mine")  # not predict's: never touched
+    capsys.readouterr()
+    left, right = folder / "L" / "a.png", folder / "R" / "a.png"
+    assert _predict(str(left), str(right), out=out) == 1
+    assert "holds an earlier predict run" in capsys.readouterr().err and (out / "b.ply").is_file()
+    assert _predict(str(left), str(right), "--force", out=out) == 0
+    # only this run's files are left beside predict.json (no depth or PLY of the earlier run)
+    now = json.loads((out / "predict.json").read_text())["files"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(now + ["predict.json", "notes.txt"])
+    assert set(now) == {"a_disp.pfm", "a_disp16.png", "a_color.png"}
+
+
+def test_max_frames_never_reads_the_pair_after_the_last(tmp_path):
+    folder = tmp_path / "in"
+    for name in ("a1", "a2"):
+        for side, image in zip(("L", "R"), make_shifted_pair(H, W, SHIFT)):
+            write_image(folder / side / f"{name}.png", image)
+    (folder / "L" / "a2.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    assert _predict("--left-dir", str(folder / "L"), "--right-dir", str(folder / "R"), "--max-frames", "1",
+                    out=tmp_path / "o") == 0
+
+
+def test_two_videos_with_other_lengths_or_rates_are_refused_before_any_frame(tmp_path, capsys):
+    left, right = make_shifted_pair(H, W, SHIFT)
+    _write_video(tmp_path / "l.avi", [left] * 5)
+    _write_video(tmp_path / "r.avi", [right] * 2)
+    out = tmp_path / "o"
+    assert _predict("--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"), out=out) == 1
+    assert "has 5 frames but" in capsys.readouterr().err and not (out / "frame_000000_disp.pfm").exists()
+    # within the shorter one, --max-frames makes it fine
+    assert _predict("--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"),
+                    "--max-frames", "2", out=tmp_path / "o2") == 0
+    writer = cv2.VideoWriter(str(tmp_path / "r25.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (W, H))
+    for _ in range(5):
+        writer.write(np.ascontiguousarray((right[..., ::-1] * 255).round().astype(np.uint8)))
+    writer.release()
+    capsys.readouterr()
+    assert _predict("--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r25.avi"),
+                    out=tmp_path / "o3") == 1
+    assert "runs at 5 fps but" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--doffs", "5"], "--doffs describe"),
+    (["--cx", "5", "--cy", "7"], "--cx, --cy describe"),
+    (["--depth-png-scale", "4"], "--depth-png-scale describe"),
+    (["--layout", "side-by-side"], "--layout describes a --video"),
+])
+def test_options_that_would_have_no_effect_are_refused(tmp_path, capsys, extra, message):
+    left, right = _write_pair(tmp_path)
+    assert _predict(str(left), str(right), *extra, out=tmp_path / "o") == 1
+    assert message in capsys.readouterr().err
+
+
+def test_sgbm_records_where_and_how_it_really_ran(tmp_path):
+    left, right = _write_pair(tmp_path)
+    with pytest.warns(UserWarning, match="--dtype bf16 do.es. not apply"):
+        assert _predict(str(left), str(right), "--dtype", "bf16", out=tmp_path / "o") == 0
+    summary = json.loads((tmp_path / "o" / "predict.json").read_text())
+    assert summary["dtype"] == "n/a (OpenCV, 8-bit images)" and summary["device"] == "cpu (OpenCV)"
+
+
+def test_fps_leaves_out_the_first_frame():
+    from stereomamba.cli.predict import network_fps
+
+    assert network_fps([5.0, 0.5, 0.5]) == pytest.approx(2.0)
+    assert network_fps([0.25]) == pytest.approx(4.0) and network_fps([]) == 0.0
+
+
+def test_a_depth_png_scale_too_fine_for_the_scene_says_what_it_lost(tmp_path):
+    left, right = _write_pair(tmp_path)  # disparity ~6 px: depth ~350 at fx 500, B 4.2
+    with pytest.warns(UserWarning, match=r"pixel\(s\) lie beyond 63.999 .* are 0 in its depth16.png"):
+        assert _predict(str(left), str(right), "--fx", "500", "--baseline", "4.2", "--depth-png-scale", "1024",
+                        out=tmp_path / "o") == 0
+
+
+def test_a_predict_json_without_a_file_list_is_replaced_only_with_force(tmp_path, capsys):
+    left, right = _write_pair(tmp_path)
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "predict.json").write_text(json.dumps({"completed": True, "frames": 3}))  # an older version's
+    assert _predict(str(left), str(right), out=out) == 1
+    assert "does not list its run's files" in capsys.readouterr().err
+    with pytest.warns(UserWarning, match="lists no files: only it is replaced"):
+        assert _predict(str(left), str(right), "--force", out=out) == 0
+    assert "pair_L_disp.pfm" in json.loads((out / "predict.json").read_text())["files"]
+
+
+def test_the_default_depth_png_scale_stores_every_disparity_it_promises_with_a_negative_doffs(tmp_path):
+    import warnings
+
+    from stereomamba.inference.outputs import (
+        DepthCalibration,
+        OutputOptions,
+        png_scale_for,
+        write_frame_outputs,
+    )
+
+    calib = DepthCalibration(fx=1000.0, baseline=5.0, doffs=-20.0)  # rectified without zero-disparity alignment
+    opts = OutputOptions(tmp_path, calib=calib, depth_scale=png_scale_for(calib.farthest_depth(), largest=2.0**16))
+    disp = np.full((8, 16), 20.5, np.float32)  # d + doffs = 0.5: beyond what the default promises
+    disp[:, 8:] = 21.0  # d + doffs = 1: depth 5000, which the default scale must store
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        write_frame_outputs(opts, "f", disp, np.zeros((8, 16, 3), np.float32))
+    stored = cv2.imread(str(tmp_path / "f_depth16.png"), cv2.IMREAD_UNCHANGED)
+    assert (stored[:, 8:] / opts.depth_scale == pytest.approx(5000.0, abs=0.5 / opts.depth_scale))
+
+
+def test_the_demo_pair_stays_matchable_in_narrow_images(tmp_path):
+    # the bundled model's range is 96 px: the demo's ground truth must still fit a 64 px wide pair
+    assert main(["demo", "--size", "64x64", "--out", str(tmp_path / "d")]) == 0

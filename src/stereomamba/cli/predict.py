@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import time
@@ -81,13 +82,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--left-dir", help="folder of left images (matched to --right-dir by file name)")
     parser.add_argument("--right-dir", help="folder of right images")
     parser.add_argument("--video", help="one stereo video holding both views per frame (see --layout)")
-    parser.add_argument("--layout", choices=["stacked", "side-by-side"], default="stacked",
+    parser.add_argument("--layout", choices=["stacked", "side-by-side"], default=None,
                         help="--video layout: left on top (stacked, default) or left half (side-by-side)")
     parser.add_argument("--left-video", help="left-view video (with --right-video)")
     parser.add_argument("--right-video", help="right-view video")
     parser.add_argument("--max-frames", type=int, default=None, help="stop after this many pairs/frames")
     add_model_arguments(parser)
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--force", action="store_true",
+                        help="replace the files of an earlier predict run in --out (its predict.json lists them)")
     parser.add_argument("--save-numpy", action="store_true", help="write float .npy instead of .pfm")
     parser.add_argument("--vmax", type=float, default=None,
                         help="top of the fixed colour range in px (default: the disparity range searched)")
@@ -133,6 +136,8 @@ def _source(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     if len(chosen) != 1:
         raise ValueError("give exactly one input: LEFT RIGHT, --left-dir/--right-dir, --video or "
                          f"--left-video/--right-video (got {', '.join(chosen) or 'none'})")
+    if args.layout is not None and not args.video:
+        raise ValueError(f"--layout describes a --video holding both views; it does not apply to {chosen[0]}")
     if args.left or args.right:
         if not (args.left and args.right):
             raise ValueError("a single pair needs both LEFT and RIGHT image paths")
@@ -142,10 +147,10 @@ def _source(args: argparse.Namespace):  # type: ignore[no-untyped-def]
             raise ValueError("--left-dir and --right-dir go together")
         return sources.folder_pairs(args.left_dir, args.right_dir)
     if args.video:
-        return sources.StereoVideoSource(args.video, args.layout)
+        return sources.StereoVideoSource(args.video, args.layout or "stacked")
     if not (args.left_video and args.right_video):
         raise ValueError("--left-video and --right-video go together")
-    return sources.TwoVideoSource(args.left_video, args.right_video)
+    return sources.TwoVideoSource(args.left_video, args.right_video, max_frames=args.max_frames)
 
 
 def _calibration(args: argparse.Namespace):  # type: ignore[no-untyped-def]
@@ -164,6 +169,11 @@ def _calibration(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     if args.fx is None:
         if args.ply:
             raise ValueError("--ply needs a calibration: --calib FILE or --fx F --baseline B")
+        unused = [flag for flag, given in (("--cx", args.cx is not None), ("--cy", args.cy is not None),
+                                           ("--doffs", bool(args.doffs)),
+                                           ("--depth-png-scale", args.depth_png_scale is not None)) if given]
+        if unused:
+            raise ValueError(f"{', '.join(unused)} describe(s) depth, which needs --fx F --baseline B (or --calib FILE)")
         return None
     return DepthCalibration(args.fx, args.baseline, args.cx, args.cy, args.doffs)
 
@@ -179,6 +189,7 @@ def _output_options(args: argparse.Namespace, predictor, calib, out: Path, width
     depth_scale = args.depth_png_scale
     if depth_scale is None:
         depth_scale = 1.0 if calib is None else png_scale_for(calib.farthest_depth(), largest=2.0**16)
+
     return OutputOptions(out, args.save_numpy, png_scale, vmax, args.colormap, calib, args.ply, depth_scale)
 
 
@@ -189,30 +200,32 @@ def run(args: argparse.Namespace) -> int:
     from stereomamba.inference.outputs import ColorVideoWriter, write_frame_outputs
 
     _check_output_arguments(args)
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise ValueError(f"--out {args.out} is a file; it must be a folder for the outputs")
+    out = Path(args.out)
+    earlier = _earlier_run_files(out, args.force)
     source = _source(args)
     calib = _calibration(args)
     predictor = build_predictor(args)
-    out = Path(args.out)
+    for path in earlier:  # only now that the new run can start
+        path.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    opts, video, width = None, None, None
+    opts, video, width, height = None, None, None, None
     # some video streams do not report their frame count (0): then the bar has no total
     known = len(source) or None
     total = args.max_frames if known is None else min(known, args.max_frames or known)
     expected = None if known is None else total  # what a whole input gives
     times: list[float] = []
+    files: list[str] = []
     failure: str | None = None
     bar = tqdm(total=total, desc="predict", unit="pair")
     try:
-        for index, frame in enumerate(source):
-            if args.max_frames is not None and index >= args.max_frames:
-                break
+        # islice: a pair past --max-frames is never read (a bad one there must not fail the run)
+        for frame in itertools.islice(source, args.max_frames):
             if opts is None:
-                width = frame.left.shape[1]
+                height, width = frame.left.shape[:2]
                 opts = _output_options(args, predictor, calib, out, width)
                 if args.save_video:
                     video = ColorVideoWriter(out / "disparity_color.mp4", source.fps, opts.vmax, args.colormap)
+                    files.append(video.path.name)
             if calib is not None:  # before the network runs and before any of the frame's files
                 calib.check_image(frame.left.shape[1], frame.left.shape[0], f"pair {frame.name!r}")
             start = time.perf_counter()
@@ -223,11 +236,12 @@ def run(args: argparse.Namespace) -> int:
             if predictor.device.type == "cuda":
                 torch.cuda.synchronize(predictor.device)
             times.append(time.perf_counter() - start)
-            write_frame_outputs(opts, frame.name, disp, frame.left)
+            written = write_frame_outputs(opts, frame.name, disp, frame.left)
+            files.extend(path.name for path in written.values())
             if video is not None:
                 video.add(disp)
             bar.update(1)
-            bar.set_postfix(fps=f"{len(times) / sum(times):.2f}")
+            bar.set_postfix(fps=f"{network_fps(times):.2f}")
         if not times:
             raise ValueError(f"{_input_name(args)}: no frame could be read (an empty, truncated or undecodable input)")
     except BaseException as e:
@@ -238,16 +252,53 @@ def run(args: argparse.Namespace) -> int:
         if video is not None:
             video.close()
         # also after a failure: predict.json says how far the run got and why it stopped
-        _write_summary(args, predictor, opts, out, width, times, failure, known, expected)
+        _write_summary(args, predictor, opts, out, (height, width), times, failure, known, expected, files)
     if expected is not None and len(times) < expected:
         # a truncated or damaged video decodes fewer frames than its header announces
         warnings.warn(f"the input's header announced {known} frames but only {len(times)} could be read: the "
                       "outputs stop there (a truncated or damaged file? some containers only estimate the count)",
                       stacklevel=2)
-    fps = len(times) / sum(times) if times else 0.0
-    print(f"{len(times)} pair(s) -> {out}; network time {fps:.2f} FPS on {predictor.device_name} "
-          f"({predictor.dtype_name}, I/O not included)")
+    fps = network_fps(times)
+    print(f"{len(times)} pair(s) -> {out}; network time {fps:.2f} FPS on {predictor.device_name}, precision "
+          f"{predictor.dtype_name} (I/O not included)")
     return 0
+
+
+def network_fps(times: list[float]) -> float:
+    """Frames per second of the network alone, leaving out the first frame where there are more:
+    it pays one-time costs (kernel compilation and loading, cuDNN's algorithm search)."""
+    steady = times[1:] if len(times) > 1 else times
+    return len(steady) / sum(steady) if steady and sum(steady) > 0 else 0.0
+
+
+def _earlier_run_files(out: Path, force: bool) -> list[Path]:
+    """The files of an earlier predict run in ``out`` (its predict.json lists them), which would
+    otherwise lie beside this run's under the new predict.json: refused unless ``force``, and
+    then returned for removal. Files predict did not write are never touched."""
+    record = out / "predict.json"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; it must be a folder for the outputs")
+    if not record.is_file():
+        return []
+    try:
+        data = json.loads(record.read_text())
+    except (ValueError, UnicodeDecodeError):
+        data = None
+    listed = data.get("files") if isinstance(data, dict) else None
+    if not isinstance(listed, list) or not all(isinstance(name, str) for name in listed):
+        # a damaged record, or one of a version that did not list its files: what it wrote is unknown
+        if not force:
+            raise FileExistsError(f"--out {out} holds a predict.json that does not list its run's files (damaged, or "
+                                  "from an earlier version): choose another folder, or --force to replace it (files "
+                                  "of that run would stay)")
+        warnings.warn(f"{record} lists no files: only it is replaced; outputs of that run stay in {out}", stacklevel=2)
+        return [record]
+    if listed and not force:  # a run that failed before its first file leaves nothing to mix
+        raise FileExistsError(f"--out {out} holds an earlier predict run (predict.json, {len(listed)} files): they "
+                              "would be mixed with this run's; choose another folder, or --force to replace them")
+    # names only (a listed path may not reach outside the folder), and never the folder itself
+    names = {Path(name).name for name in listed} - {"", ".", ".."}
+    return [out / name for name in sorted(names)] + [record]
 
 
 def _input_name(args: argparse.Namespace) -> str:
@@ -260,12 +311,13 @@ def _input_name(args: argparse.Namespace) -> str:
     return f"{args.left} / {args.right}"
 
 
-def _write_summary(args, predictor, opts, out: Path, width: int | None,  # type: ignore[no-untyped-def]
+def _write_summary(args, predictor, opts, out: Path, size: tuple[int | None, int | None],  # type: ignore[no-untyped-def]
                    times: list[float], failure: str | None, announced: int | None = None,
-                   expected: int | None = None) -> None:
+                   expected: int | None = None, files: list[str] | None = None) -> None:
     import torch
 
     calib = None if opts is None else opts.calib
+    height, width = size
     summary = {
         "completed": failure is None, "error": failure,
         "model": args.model, "weights": args.weights, "onnx": getattr(args, "onnx", None),
@@ -278,16 +330,26 @@ def _write_summary(args, predictor, opts, out: Path, width: int | None,  # type:
         "color": None if opts is None else {
             "vmin": 0.0, "vmax": opts.vmax, "colormap": opts.colormap, "invalid": "black"},
         "depth": None if calib is None else {
-            "fx": calib.fx, "baseline": calib.baseline, "doffs": calib.doffs,
-            "unit": calib.units or "the baseline's unit (mm for stereo_calib.json / calib.txt)",
+            "fx": calib.fx, "fy": calib.fy if calib.fy is not None else calib.fx,
+            # without one given, the image centre: the first pair's here (each pair uses its own)
+            "cx": calib.cx if calib.cx is not None else (width - 1) / 2,
+            "cy": calib.cy if calib.cy is not None else (height - 1) / 2,
+            "baseline": calib.baseline, "doffs": calib.doffs,
+            "unit": calib.units or "the baseline's unit (the calibration does not state it)",
+            "formula": "depth = fx * baseline / (disparity + doffs)",
             "png": {"scale": opts.depth_scale,
-                    "meaning": "depth = value / scale in that unit; 0 = none or beyond 65535 / scale"}},
+                    "meaning": "depth = value / scale in that unit; 0 = none or beyond 65535 / scale"},
+            "ply": None if not opts.ply else "binary little-endian; points in the left rectified camera frame "
+                   "(X right, Y down, Z forward, OpenCV's), in the depth unit; pixels without depth left out"},
         "frames": len(times),
         # what the input's header announced (None where it does not say), and the frames that
         # should have been read but could not (a truncated or damaged video)
         "frames_announced": announced,
         "frames_missing": max(expected - len(times), 0) if expected is not None and failure is None else None,
-        "network_seconds_per_frame": (sum(times) / len(times)) if times else None,
-        "fps_network_only": (len(times) / sum(times)) if times else None,
+        "network_seconds_per_frame": (1.0 / network_fps(times)) if times and network_fps(times) else None,
+        "network_seconds_first_frame": times[0] if times else None,
+        "fps_network_only": network_fps(times) if times else None,
+        "fps_note": "network only, I/O not included; both over the frames after the first where there are more",
+        "files": files or [],
     }
     (out / "predict.json").write_text(json.dumps(summary, indent=2) + "\n")

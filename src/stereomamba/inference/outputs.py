@@ -18,7 +18,8 @@ Depth, points and PLY come from :mod:`stereomamba.geometry`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -70,7 +71,8 @@ class DepthCalibration:
         check_image_size(self.size, width, height, name, self.source)
         for axis, centre, side in (("cx", self.cx, width), ("cy", self.cy, height)):
             if self.size is None and centre is not None and not -0.5 * side <= centre <= 1.5 * side:
-                raise CalibrationError(f"{name}: the calibration {self.source} puts the principal point at {axis} = "
+                given = f"the calibration {self.source}" if self.source else f"--{axis}"
+                raise CalibrationError(f"{name}: {given} puts the principal point at {axis} = "
                                        f"{centre:g}, far outside this {width}x{height} image: it describes images of "
                                        "another size (resize the calibration or the images)")
 
@@ -131,6 +133,7 @@ class OutputOptions:
     calib: DepthCalibration | None = None
     ply: bool = False
     depth_scale: float = 1.0  # N_depth16.png stores round(depth * depth_scale)
+    depth_range_warned: bool = field(default=False, compare=False)  # once per run, not per frame
 
 
 def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_rgb: np.ndarray) -> dict[str, Path]:
@@ -161,6 +164,7 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
         _write_float(written["depth"], depth.astype(np.float32), write_pfm)
         written["depth_png"] = out / f"{name}_depth16.png"
         write_png(written["depth_png"], depth_png(depth, opts.depth_scale))
+        _warn_depth_beyond_png(opts, name, depth, disp)
     if opts.ply:
         c = opts.calib
         assert c is not None  # checked above
@@ -170,6 +174,20 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
         written["ply"] = out / f"{name}.ply"
         write_ply(written["ply"], points, left_rgb)  # pixels without a point are left out
     return written
+
+
+def _warn_depth_beyond_png(opts: OutputOptions, name: str, depth: np.ndarray, disp: np.ndarray) -> None:
+    """The default depth scale stores the depth of every disparity with d + doffs of 1 px or more
+    (:meth:`DepthCalibration.farthest_depth`); a scale given larger codes some of those as 0
+    ("beyond"), which is said once, with how many."""
+    doffs = opts.calib.doffs if opts.calib is not None else 0.0
+    with np.errstate(invalid="ignore"):
+        beyond = int(((depth * opts.depth_scale > 65535) & (disp > 0) & (disp + doffs >= 1)).sum())
+    if beyond and not opts.depth_range_warned:
+        opts.depth_range_warned = True
+        warnings.warn(f"frame {name!r}: {beyond} pixel(s) lie beyond {65535 / opts.depth_scale:g} (65535 / the depth "
+                      f"PNG scale {opts.depth_scale:g}) and are 0 in its depth16.png (the float depth file keeps "
+                      "them); a smaller --depth-png-scale stores them (said once per run)", stacklevel=3)
 
 
 def _write_float(path: Path, array: np.ndarray, write_pfm) -> None:  # type: ignore[no-untyped-def]

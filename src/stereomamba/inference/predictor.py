@@ -96,6 +96,9 @@ def _resize_disparity(disp: np.ndarray, width: int, height: int) -> np.ndarray:
     return resized * np.float32(width / disp.shape[1])
 
 
+SGBM_PRECISION = "n/a (OpenCV, 8-bit images)"
+
+
 class Predictor:
     """Run ``model`` on RGB pairs (H x W x 3 float in [0, 1]); returns H x W float32 disparity.
 
@@ -118,6 +121,16 @@ class Predictor:
         self.device = device if isinstance(device, torch.device) else resolve_device(device)
         self.dtype_name = dtype
         self.dtype = resolve_dtype(dtype)
+        if cfg.architecture == "sgbm":
+            # OpenCV on the CPU with 8-bit images, whatever the tensors: say so instead of
+            # recording a precision or device that never applied
+            ignored = [f"--dtype {dtype}"] if self.dtype != torch.float32 else []
+            if self.device.type != "cpu" and device != "auto":
+                ignored.append(f"--device {device}")
+            if ignored:
+                warnings.warn(f"sgbm runs OpenCV's StereoSGBM on the CPU with 8-bit images: {' and '.join(ignored)} "
+                              "do(es) not apply to it", stacklevel=2)
+            self.dtype_name = SGBM_PRECISION
         fixed = getattr(model, "fixed_input_size", None)
         if fixed is not None and scale != 1.0:
             raise ValueError(f"--scale does not apply to a graph exported at a fixed {fixed[0]}x{fixed[1]}: every "
@@ -151,7 +164,9 @@ class Predictor:
     def device_name(self) -> str:
         """Where the network runs, as a person would say it (an ONNX graph: its runtime provider)."""
         providers = getattr(self.model, "providers", None)
-        return f"onnxruntime {providers[0]}" if providers else str(self.device)
+        if providers:
+            return f"onnxruntime {providers[0]}"
+        return "cpu (OpenCV)" if self.config.architecture == "sgbm" else str(self.device)
 
     def _check_pair(self, left: np.ndarray, right: np.ndarray) -> None:
         for name, img in (("left", left), ("right", right)):

@@ -99,11 +99,24 @@ class StereoVideoSource:
 
 
 class TwoVideoSource:
-    """A left video and a right video, frame by frame; they must have the same length."""
+    """A left video and a right video, frame by frame; they must have the same length and frame
+    rate (frame i of each must be taken at the same time). Headers that already disagree are
+    refused before any frame is read, unless only the first ``max_frames`` are wanted and both
+    have them."""
 
-    def __init__(self, left: str | Path, right: str | Path) -> None:
+    def __init__(self, left: str | Path, right: str | Path, max_frames: int | None = None) -> None:
         self.left, self.right = Path(left), Path(right)
-        (left_frames, self.fps), (right_frames, _) = video_header(self.left), video_header(self.right)
+        (left_frames, self.fps), (right_frames, right_fps) = video_header(self.left), video_header(self.right)
+        if self.fps and right_fps and abs(self.fps - right_fps) > 0.01 * max(self.fps, right_fps):
+            raise ValueError(f"{self.left} runs at {self.fps:g} fps but {self.right} at {right_fps:g} fps: their frames "
+                             "are not simultaneous (resample one of them first)")
+        # 0: a container that does not say; then only the end of the frames tells. Some containers
+        # estimate the count (from duration and rate): a frame or 1 % apart is left to that check
+        counted = left_frames and right_frames
+        apart = abs(left_frames - right_frames) > max(1, 0.01 * max(left_frames, right_frames))
+        if counted and apart and (max_frames is None or max_frames > min(left_frames, right_frames)):
+            raise ValueError(f"{self.left} has {left_frames} frames but {self.right} {right_frames}: the two videos must "
+                             "have the same number of frames (or give --max-frames within the shorter one)")
         self.frames = min(left_frames, right_frames)
 
     def __len__(self) -> int:
