@@ -61,20 +61,16 @@ def test_what_would_fail_after_long_work_is_refused_first(tmp_path, capsys):
     assert "--runs must be >= 1" in capsys.readouterr().err
     assert main(["benchmark", "--model", "sgbm", "--size", "64x96", "--json", str(tmp_path / "afile" / "x.json")]) == 1
     assert "cannot write a file there" in capsys.readouterr().err
-    # an unknown model is one failed target: the others are still measured and reported
+    # an unknown model is refused before the others are timed (and no JSON of a partial run is written)
     assert main(["benchmark", "--model", "sgbm", "--model", "nope", "--max-disp", "32", "--size", "64x96",
                  "--runs", "1", "--warmup", "0", "--json", str(tmp_path / "b.json")]) == 1
-    import json
-
-    entries = json.loads((tmp_path / "b.json").read_text())
-    assert any(e["model"] == "sgbm" and "median_ms" in e for e in entries)
-    assert any(e["model"] == "nope" and "unknown model" in e["error"] for e in entries)
+    assert "nope: unknown model" in capsys.readouterr().err and not (tmp_path / "b.json").exists()
 
 
 def test_warnings_are_one_line_naming_the_command(tmp_path):
     done = subprocess.run([sys.executable, "-m", "stereomamba", "data", "inspect", "--dataset", "synthetic",
                            "--dataset-option", "length=1", "--dataset-option", "height=64",
-                           "--dataset-option", "width=96"], capture_output=True, text=True, timeout=300)
+                           "--dataset-option", "width=96", "--dataset-option", "max_disp=40"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     import warnings
 

@@ -56,18 +56,24 @@ def run(args: argparse.Namespace) -> int:
                                                       for p in Path(args.json).parents)):
         raise ValueError(f"--json {args.json}: cannot write a file there (a folder of that name, or a file "
                          "where a folder should be)")
+    # --weights / --onnx rows are labelled by the path as given: two runs' checkpoints/best differ
     targets = [(name, dict(model_name=name)) for name in args.model]
-    targets += [(Path(w).name, dict(weights=w)) for w in args.weights]
-    targets += [(f"{Path(f).name} (onnxruntime)", dict(onnx=f)) for f in args.onnx]
+    targets += [(str(w), dict(weights=w)) for w in args.weights]
+    targets += [(str(f), dict(onnx=f)) for f in args.onnx]
     results = []
     if args.onnx and dtype != torch.float32:
         raise ValueError(f"--dtype {args.dtype} cannot change an exported graph's precision (fixed at export)")
     if args.onnx and args.max_disp is not None:
         raise ValueError("--max-disp cannot change an exported graph's disparity range (fixed at export; "
                          "`stereomamba export --max-disp` rebuilds it)")
+    # every model is loaded, and its sizes checked, before the first is timed: a typo in the last
+    # --model must not wait for minutes of timing (nor be reported among the figures)
+    loaded = [_load_target(label, source, args, device) for label, source in targets]
+    for label, model, _ in loaded:
+        _check_sizes(label, model, sizes)
     failed: list[dict[str, object]] = []
     try:
-        _measure_all(targets, sizes, args, device, dtype, results, failed)
+        _measure_all(loaded, sizes, args, dtype, results, failed)
     except KeyboardInterrupt:
         # the figures measured so far are kept: printed and written like a finished run's
         failed.append({"model": "(interrupted)", "height": 0, "width": 0, "error": "stopped with Ctrl-C"})
@@ -86,19 +92,13 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def _measure_all(targets, sizes, args, device, dtype, results, failed) -> None:  # type: ignore[no-untyped-def]
-    """Time every (target, size); failures go to ``failed`` and the others are still measured."""
+def _measure_all(loaded, sizes, args, dtype, results, failed) -> None:  # type: ignore[no-untyped-def]
+    """Time every (model, size); failures at run time (out of memory, SGBM on images narrower
+    than its range) go to ``failed`` and the others are still measured."""
     from stereomamba.inference.benchmark import time_model
 
-    for label, source in targets:
-        try:
-            label, model, run_device = _load_target(label, source, args, device)
-        except (ValueError, KeyError, RuntimeError, OSError) as e:  # one bad target must not cost the others'
-            if isinstance(e, KeyError):  # an unknown model name
-                e = ValueError(str(e).strip("'\""))
-            print(f"{label}: not measured ({e})", flush=True)
-            failed += [{"model": label, "height": h, "width": w, "error": str(e)} for h, w in sizes]
-            continue
+    while loaded:
+        label, model, run_device = loaded.pop(0)  # each model is freed once timed
         for size in sizes:
             if getattr(model, "fixed_input_size", size) != size:
                 error = f"exported at {model.fixed_input_size[0]}x{model.fixed_input_size[1]} only"
@@ -108,7 +108,7 @@ def _measure_all(targets, sizes, args, device, dtype, results, failed) -> None: 
             try:
                 result = time_model(model, label, size, run_device, dtype, args.dtype, runs=args.runs,
                                     warmup=args.warmup)
-            except (ValueError, RuntimeError) as e:  # e.g. SGBM on images narrower than its range, out of memory
+            except (ValueError, RuntimeError) as e:
                 print(f"{label} {size[0]}x{size[1]}: not measured ({e})", flush=True)
                 failed.append({"model": label, "height": size[0], "width": size[1], "error": str(e)})
                 continue
@@ -118,6 +118,18 @@ def _measure_all(targets, sizes, args, device, dtype, results, failed) -> None: 
         del model
 
 
+def _check_sizes(label: str, model, sizes: list[tuple[int, int]]) -> None:  # type: ignore[no-untyped-def]
+    """The networks' smallest input (what predict and export refuse is not timed either)."""
+    from stereomamba.inference.predictor import MIN_NETWORK_SIDE
+
+    if getattr(getattr(model, "config", None), "architecture", "") == "sgbm":
+        return
+    small = [f"{h}x{w}" for h, w in sizes if min(h, w) < MIN_NETWORK_SIDE]
+    if small:
+        raise ValueError(f"{label}: the network needs at least {MIN_NETWORK_SIDE} px a side; --size {', '.join(small)} "
+                         "is smaller")
+
+
 def _load_target(label: str, source: dict, args: argparse.Namespace, device):  # type: ignore[no-untyped-def]
     """(label, model, device to feed) for one --model / --weights / --onnx."""
     import torch
@@ -125,11 +137,13 @@ def _load_target(label: str, source: dict, args: argparse.Namespace, device):  #
     from stereomamba.inference.predictor import load_model_for_inference
 
     if "onnx" not in source:
-        return label, load_model_for_inference(max_disp=args.max_disp, **source), device
+        try:
+            return label, load_model_for_inference(max_disp=args.max_disp, **source), device
+        except KeyError as e:  # an unknown model name: KeyError's quotes off, the label on
+            raise ValueError(f"{label}: {str(e).strip(chr(39) + chr(34))}") from None
     from stereomamba.export import OnnxStereoModel, providers_for
 
     # without the arena each run allocates its own buffers, so peak memory is one forward's
     model = OnnxStereoModel(source["onnx"], providers=providers_for(args.device), threads=torch.get_num_threads(),
                             memory_arena=False)
-    label = f"{Path(source['onnx']).name} (onnxruntime {model.providers[0]})"
     return label, model, torch.device("cpu")  # the graph takes CPU arrays whichever provider runs it

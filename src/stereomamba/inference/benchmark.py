@@ -45,6 +45,7 @@ class BenchResult:
     io_included: bool = False
     tf32: str = "n/a (CPU)"
     thread_pool: str = "torch"  # torch, OpenCV (sgbm) or onnxruntime
+    max_disp: float | None = None  # the disparity range searched (time grows with it)
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -191,6 +192,32 @@ def thread_pool(model: nn.Module) -> tuple[str, int]:
     return "torch", torch.get_num_threads()
 
 
+def execution(model: nn.Module, device: torch.device, dtype_name: str) -> tuple[str, str, bool]:
+    """(device, precision, runs outside torch) as they really are for ``model``: SGBM is OpenCV on
+    the CPU whatever tensors it is given (8-bit images; autocast changes nothing), an exported
+    graph runs on its onnxruntime provider at its exported precision."""
+    pool, _ = thread_pool(model)
+    if pool == "OpenCV":
+        from .predictor import SGBM_PRECISION
+
+        return device_name(torch.device("cpu")), SGBM_PRECISION, True
+    if pool == "onnxruntime":
+        return f"onnxruntime {model.providers[0]}", "float32 (fixed at export)", True  # type: ignore[attr-defined]
+    return device_name(device), dtype_name, False
+
+
+def disparity_range(model: nn.Module) -> float | None:
+    """The disparity range a model searches (px at its input's resolution), as the table states it."""
+    cfg = getattr(model, "config", None)
+    if cfg is None or not hasattr(cfg, "max_disp"):
+        return None
+    if getattr(cfg, "architecture", "") == "sgbm":
+        from ..models.sgbm import searched_range
+
+        return float(searched_range(cfg))
+    return float(cfg.max_disp)
+
+
 def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch.device, dtype: torch.dtype,
                dtype_name: str, runs: int = 30, warmup: int = 10, progress: bool = True) -> BenchResult:
     """Benchmark one model at one size (see the module docstring for the protocol)."""
@@ -203,7 +230,9 @@ def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch
     model = model.to(device).eval()
     autocast = nullcontext() if dtype == torch.float32 else torch.autocast(device.type, dtype=dtype)
     times: list[float] = []
-    if device.type == "cuda":
+    where, precision, outside_torch = execution(model, device, dtype_name)
+    gpu_memory = device.type == "cuda" and not outside_torch  # torch's counters see only torch's tensors
+    if gpu_memory:
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
         before = torch.cuda.memory_allocated(device)
@@ -224,36 +253,53 @@ def time_model(model: nn.Module, name: str, size: tuple[int, int], device: torch
                 times.append(time.perf_counter() - start)
                 bar.update(1)
     bar.close()
-    if device.type == "cuda":
+    if gpu_memory:
         peak, kind = torch.cuda.max_memory_allocated(device) - before, "cuda max allocated"
     else:
         peak = rss.peak - rss.base
         kind = "RSS peak (VmHWM) - RSS before" if rss.exact else "RSS peak (sampled) - RSS before"
+        if outside_torch and "CUDA" in where:
+            kind += " (host only; the provider's GPU memory is not measured)"
     ms = np.array(times) * 1000.0
     q1, q3 = np.percentile(ms, [25, 75])
     pool, threads = thread_pool(model)
     return BenchResult(
-        model=name, height=h, width=w, device=device_name(device), dtype=dtype_name,
-        threads=threads, thread_pool=pool, parameters=count_parameters(model),
+        model=name, height=h, width=w, device=where, dtype=precision,
+        threads=threads, thread_pool=pool, parameters=count_parameters(model), max_disp=disparity_range(model),
         warmup=warmup, runs=runs, median_ms=float(np.median(ms)), min_ms=float(ms.min()), max_ms=float(ms.max()),
         iqr_ms=float(q3 - q1), fps=float(1000.0 / np.median(ms)), peak_memory_mb=peak / 2**20, memory_kind=kind,
-        tf32=tf32_state(device))
+        tf32=tf32_state(device) if not outside_torch else "n/a (not torch)")
 
 
 def markdown_table(results: list[BenchResult]) -> str:
-    """One row per (model, size); the header names device, dtype, threads and that I/O is excluded."""
+    """One row per (model, size). Device, dtype, TF32 and the memory measure go in the header
+    where every row shares them, else into columns of their own (SGBM and exported graphs run
+    elsewhere than torch's rows)."""
     if not results:
         return "(no results)\n"
-    first = results[0]
-    tf32 = "" if first.tf32.startswith("n/a") else f"TF32 {first.tf32}; "
-    lines = [f"Device: {first.device}; dtype {first.dtype}; {tf32}batch 1; "
-             f"device-synchronised; I/O not included; memory = {first.memory_kind}.", "",
-             "| model | parameters | input HxW | threads | warm-up + timed runs | median ms | min–max ms | IQR ms "
-             "| FPS | peak memory MB |",
-             "|---|---:|---|---|---:|---:|---:|---:|---:|---:|"]
+    shared = {key: {getattr(r, key) for r in results} for key in ("device", "dtype", "tf32", "memory_kind")}
+    uniform = {key: next(iter(values)) for key, values in shared.items() if len(values) == 1}
+    header = []
+    if "device" in uniform:
+        header.append(f"Device: {uniform['device']}")
+    if "dtype" in uniform:
+        header.append(f"dtype {uniform['dtype']}")
+    if "tf32" in uniform and not uniform["tf32"].startswith("n/a"):
+        header.append(f"TF32 {uniform['tf32']}")
+    header += ["batch 1", "device-synchronised", "I/O not included"]
+    if "memory_kind" in uniform:
+        header.append(f"memory = {uniform['memory_kind']}")
+    extra = [key for key in ("device", "dtype", "tf32", "memory_kind") if key not in uniform]
+    titles = {"device": "device", "dtype": "dtype", "tf32": "TF32", "memory_kind": "memory measure"}
+    lines = ["; ".join(header) + ".", "",
+             "| model | parameters | input HxW | max disp | " + "".join(f"{titles[k]} | " for k in extra)
+             + "threads | warm-up + timed runs | median ms | min–max ms | IQR ms | FPS | peak memory MB |",
+             "|---|---:|---|---:|" + "---|" * len(extra) + "---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         params = "n/a" if r.parameters is None else f"{r.parameters:,}"
-        lines.append(f"| {r.model} | {params} | {r.height}x{r.width} | {r.threads} ({r.thread_pool}) | "
+        max_disp = "n/a" if r.max_disp is None else f"{r.max_disp:g}"
+        cells = "".join(f"{getattr(r, k)} | " for k in extra)
+        lines.append(f"| {r.model} | {params} | {r.height}x{r.width} | {max_disp} | {cells}{r.threads} ({r.thread_pool}) | "
                      f"{r.warmup} + {r.runs} | {r.median_ms:.1f} | {r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | "
                      f"{r.fps:.3g} | {r.peak_memory_mb:.0f} |")
     short = [f"{r.model} {r.height}x{r.width}" for r in results if r.warmup < PROTOCOL_WARMUP or r.runs < PROTOCOL_RUNS]
