@@ -90,6 +90,26 @@ def test_cli_export_verifies(tmp_path, capsys):
     text = capsys.readouterr().out
     assert out.is_file() and "max |Δ disparity|" in text
     assert main(["export", "--model", "stereomamba-tiny", "--size", "32by64", "-o", str(out)]) == 1
+    # an existing graph is replaced only when asked
+    before = out.read_bytes()
+    assert main(["export", "--model", "stereomamba-tiny", "--size", "32x96", "-o", str(out)]) == 1
+    assert "--force to replace" in capsys.readouterr().err and out.read_bytes() == before
+    assert main(["export", "--model", "stereomamba-tiny", "--size", "32x96", "-o", str(out), "--force", "--no-verify"]) == 0
+    assert json.loads((tmp_path / "m.onnx.json").read_text())["width"] == 96
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx", "m.onnx.json"]  # no staging file left
+    (tmp_path / "file").write_text("x")
+    assert main(["export", "--model", "stereomamba-tiny", "--size", "32x64", "-o", str(tmp_path / "file" / "m.onnx")]) == 1
+    assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_a_graph_that_fails_the_check_is_not_left_at_the_output(tmp_path, capsys, monkeypatch):
+    import stereomamba.cli.export as export_cli
+
+    monkeypatch.setattr(export_cli, "verify", lambda *a: 0.5)
+    out = tmp_path / "bad.onnx"
+    assert main(["export", "--model", "stereomamba-tiny", "--size", "32x64", "-o", str(out)]) == 1
+    assert "disagrees with PyTorch by 0.5 px" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.slow
@@ -118,7 +138,7 @@ def test_predict_and_benchmark_run_the_onnx_file(tmp_path, tiny_onnx, capsys):
     capsys.readouterr()
     assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--runs", "2", "--warmup", "0",
                  "--threads", "1"]) == 0
-    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| tiny.onnx"))
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {path} |"))
     # the PyTorch model's parameter count, recorded at export (the graph has no torch parameters),
     # and onnxruntime's own thread count, which --threads sets
     assert f"| {sum(p.numel() for p in model.parameters()):,} |" in row and "| 1 (onnxruntime) |" in row

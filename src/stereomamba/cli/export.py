@@ -18,6 +18,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-disp", type=int, default=None, help="rebuild with another disparity range")
     parser.add_argument("--no-verify", action="store_true",
                         help="skip the onnxruntime-vs-PyTorch check on a random input")
+    parser.add_argument("--force", action="store_true", help="replace an existing -o file (and its sidecar)")
 
 
 def verify(model, path, height: int, width: int) -> float:  # type: ignore[no-untyped-def]
@@ -36,7 +37,7 @@ def verify(model, path, height: int, width: int) -> float:  # type: ignore[no-un
 
 def run(args: argparse.Namespace) -> int:
     from stereomamba.export import export_onnx
-    from stereomamba.export.onnx import check_opset, require_onnx
+    from stereomamba.export.onnx import check_opset, require_onnx, sidecar_path
     from stereomamba.inference.benchmark import parse_size
     from stereomamba.inference.predictor import load_model_for_inference
 
@@ -48,8 +49,15 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--size {args.size}: the network needs at least {MIN_NETWORK_SIDE} px a side")
     if not args.output.endswith(".onnx"):
         raise ValueError(f"-o must name a .onnx file, got {args.output!r}")
-    if Path(args.output).is_dir():
+    output = Path(args.output)
+    if output.is_dir():
         raise ValueError(f"-o {args.output} is a folder; name the .onnx file to write")
+    blocking = next((p for p in output.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise ValueError(f"-o {args.output}: {blocking} is a file, not a folder")
+    existing = [p for p in (output, sidecar_path(output)) if p.exists()]
+    if existing and not args.force:
+        raise FileExistsError(f"{', '.join(map(str, existing))} exist(s): give another -o, or --force to replace")
     # everything that can be known to fail is checked before minutes of tracing
     check_opset(args.opset)
     require_onnx()
@@ -60,13 +68,28 @@ def run(args: argparse.Namespace) -> int:
             raise RuntimeError("the check against PyTorch needs onnxruntime: pip install 'stereomamba[onnx]', "
                                "or export unchecked with --no-verify") from None
     model = load_model_for_inference(args.model, args.weights, max_disp=args.max_disp)
-    t0 = time.perf_counter()
-    path = export_onnx(model, args.output, height, width, opset=args.opset)
-    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s; "
+    # written in a hidden folder beside -o and moved there only once checked: a graph that failed
+    # the check (or a run killed half-way) never sits where predict/evaluate --onnx would load it,
+    # and two exports to one -o do not share a staging file
+    import shutil
+    import tempfile
+
+    output.parent.mkdir(parents=True, exist_ok=True)
+    staging_dir = Path(tempfile.mkdtemp(prefix=f".{output.stem}.", suffix=".partial", dir=output.parent))
+    staging = staging_dir / output.name
+    try:
+        t0 = time.perf_counter()
+        export_onnx(model, staging, height, width, opset=args.opset)
+        seconds = time.perf_counter() - t0
+        if not args.no_verify:
+            diff = verify(model, staging, height, width)
+            print(f"onnxruntime vs PyTorch: max |Δ disparity| = {diff:.2e} px")
+            if diff > 1e-2:
+                raise RuntimeError(f"exported graph disagrees with PyTorch by {diff:.3g} px (> 0.01 px); nothing written")
+        sidecar_path(staging).replace(sidecar_path(output))
+        staging.replace(output)
+    finally:
+        shutil.rmtree(staging_dir, ignore_errors=True)
+    print(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB) in {seconds:.1f} s; "
           f"input {height}x{width}, batch dynamic, opset {args.opset}")
-    if not args.no_verify:
-        diff = verify(model, path, height, width)
-        print(f"onnxruntime vs PyTorch: max |Δ disparity| = {diff:.2e} px")
-        if diff > 1e-2:
-            raise RuntimeError(f"exported graph disagrees with PyTorch by {diff:.3g} px (> 0.01 px)")
     return 0

@@ -64,7 +64,7 @@ def _scan_backend(name: str):  # type: ignore[no-untyped-def]
             os.environ[ENV_VAR] = old
 
 
-def _sidecar(path: Path) -> Path:
+def sidecar_path(path: Path) -> Path:
     return path.with_suffix(path.suffix + ".json")
 
 
@@ -107,7 +107,7 @@ def export_onnx(model: nn.Module, path: str | Path, height: int, width: int, bat
     meta = {"model": to_dict(cfg), "height": height, "width": width, "opset": opset,
             "parameters": sum(p.numel() for p in model.parameters()),
             "inputs": "left, right: normalised float32 Bx3xHxW", "output": "disparity: float32 BxHxW"}
-    _sidecar(path).write_text(json.dumps(meta, indent=2) + "\n")
+    sidecar_path(path).write_text(json.dumps(meta, indent=2) + "\n")
     return path
 
 
@@ -137,7 +137,7 @@ def providers_for(device: str) -> list[Any]:
 
 def _read_sidecar(path: Path) -> dict[str, Any]:
     """The export's ``.onnx.json``: model config, exported size and parameter count, each checked."""
-    side = _sidecar(path)
+    side = sidecar_path(path)
     if not side.is_file():
         raise FileNotFoundError(f"{side}: missing; it is written by `stereomamba export` beside the .onnx file")
     try:
@@ -192,7 +192,7 @@ class OnnxStereoModel(nn.Module):
             raise RuntimeError(f"{self.path}: onnxruntime cannot load it ({e})") from None
         graph_size = tuple(self.session.get_inputs()[0].shape[2:])
         if all(isinstance(v, int) for v in graph_size) and graph_size != (self.height, self.width):
-            raise RuntimeError(f"{_sidecar(self.path)} says {self.height}x{self.width} but the graph in "
+            raise RuntimeError(f"{sidecar_path(self.path)} says {self.height}x{self.width} but the graph in "
                                f"{self.path.name} takes {graph_size[0]}x{graph_size[1]}: the sidecar belongs to "
                                "another export")
         self.providers: list[str] = list(self.session.get_providers())
