@@ -114,6 +114,11 @@ def test_cli_convert_round_trip(tmp_path, release_state, capsys):
     assert meta["model"]["right_view_skips_conv"] is True and meta["model"]["drop_path_rate"] == 0.0
     assert meta["dropped_official_keys"] == DEAD
 
+    # a --set that changes what the authors' weights compute loads, but is said
+    with pytest.warns(UserWarning, match=r"right_view_skips_conv=False \(the layout's: True\).*will not reproduce"):
+        assert main(["convert", "--from-official", str(ckpt), "--layout", "release", "-o", str(tmp_path / "c2"),
+                     "--set", "right_view_skips_conv=false"]) == 0
+
     loaded = stereomamba.load_model(out)
     reference = stereomamba.from_official_state_dict(release_state, "release", drop_path_rate=0.0)
     ours, theirs = loaded.state_dict(), reference.state_dict()

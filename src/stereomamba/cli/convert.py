@@ -194,16 +194,38 @@ def convert(checkpoint: Path, layout: str, overrides: dict, trust: bool = False)
     """(our model with the weights loaded, registry name, dropped official keys)."""
     from stereomamba.checkpoint import CheckpointError, load_state_dict_strict
     from stereomamba.models.convert import _converter, strip_prefixes, unwrap_checkpoint
-    from stereomamba.registry import create_model
+    from stereomamba.registry import create_model, model_config
 
     try:
         state = strip_prefixes(unwrap_checkpoint(read_official(checkpoint, trust)))
         name, ours, dropped, *implied = _converter(layout)(state)
     except CheckpointError as e:  # say which file
         raise CheckpointError(f"{checkpoint}: {e}") from None
-    model = create_model(name, **{**(implied[0] if implied else {}), **overrides})
+    layout_settings = implied[0] if implied else {}
+    model = create_model(name, **{**layout_settings, **overrides})
     load_state_dict_strict(model, ours, source=f"{checkpoint} converted as '{layout}'")
+    _warn_changed_forward(model_config(name, **layout_settings), model.config, layout)
     return model, name, dropped
+
+
+# settings a converted model may change and still compute what the authors' weights were
+# trained for: stochastic depth only acts in training, the cost volume's range is a choice, and
+# the cross-attention's chunk size only splits its scan (the same output)
+_FREE_OVERRIDES = {"drop_path_rate", "max_disp", "cross_chunk_size"}
+
+
+def _warn_changed_forward(layout_config, config, layout: str) -> None:  # type: ignore[no-untyped-def]
+    """A --set that changes the forward of weights trained with the layout's settings loads
+    (the shapes fit) but no longer computes the authors' outputs: said, not refused."""
+    import dataclasses
+    import warnings
+
+    changed = [f"{f.name}={getattr(config, f.name)!r} (the layout's: {getattr(layout_config, f.name)!r})"
+               for f in dataclasses.fields(config)
+               if f.name not in _FREE_OVERRIDES and getattr(config, f.name) != getattr(layout_config, f.name)]
+    if changed:
+        warnings.warn(f"--set {'; '.join(changed)}: the weights of layout '{layout}' were trained with the layout's "
+                      "value, so this model will not reproduce the authors' outputs", stacklevel=3)
 
 
 def run(args: argparse.Namespace) -> int:

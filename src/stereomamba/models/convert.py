@@ -112,7 +112,8 @@ def _converter(layout: str):  # type: ignore[no-untyped-def]
 
 
 def from_official_state_dict(state_dict: Mapping[str, torch.Tensor], layout: str, **overrides) -> nn.Module:  # type: ignore[no-untyped-def]
-    """Our model for ``layout`` with the official weights loaded strictly; ``overrides`` go to its config."""
+    """Our model for ``layout`` with the official weights loaded strictly, in eval mode like every
+    loader here (``model.train()`` to fine-tune); ``overrides`` go to its config."""
     from ..registry import create_model
 
     state = strip_prefixes(unwrap_checkpoint(state_dict))
@@ -121,4 +122,4 @@ def from_official_state_dict(state_dict: Mapping[str, torch.Tensor], layout: str
     # switch); the caller's overrides win
     model = create_model(name, **{**(implied[0] if implied else {}), **overrides})
     load_state_dict_strict(model, ours, source=f"converted official '{layout}' state dict")
-    return model
+    return model.eval()
