@@ -38,6 +38,14 @@ def test_doctor_reports_backend(capsys, monkeypatch):
     assert main(["doctor"]) == 0
     out = capsys.readouterr().out
     assert "torch" in out and "scan_backend" in out
+    from importlib.metadata import PackageNotFoundError, version
+
+    # the optional ONNX packages, as installed here (the dev install has both)
+    for package in ("onnx", "onnxruntime"):
+        try:
+            assert f"{package:<22}{version(package)}" in out
+        except PackageNotFoundError:
+            assert f"{package:<22}not installed" in out
     if not __import__("torch").cuda.is_available():
         assert "logical cores" in out  # the CPU model, not platform.processor()'s empty string
     # a backend setting that cannot work fails doctor, so a CI step notices

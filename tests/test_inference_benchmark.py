@@ -93,7 +93,10 @@ def test_rows_that_run_elsewhere_get_their_own_columns():
     table = markdown_table(rows)
     assert table.startswith("batch 1; device-synchronised; I/O not included.")
     assert "| model | parameters | input HxW | max disp | device | dtype | TF32 | memory measure | threads |" in table
-    assert "| sgbm | 0 | 32x96 | n/a | CPU x | n/a (OpenCV, 8-bit images) | n/a (not torch) |" in table
+    assert "| sgbm | 0 | 32x96 | n/a | CPU x | n/a (OpenCV, 8-bit images) | n/a |" in table
+    # on a CPU every TF32 is n/a, whatever the reason: no column of n/a cells
+    rows[0].device, rows[0].tf32, rows[0].memory_kind = "CPU x", "n/a (CPU)", rows[1].memory_kind
+    assert "| model | parameters | input HxW | max disp | dtype | threads |" in markdown_table(rows)
 
 
 def test_tf32_switch_sets_and_reports_both_flags(no_tf32):

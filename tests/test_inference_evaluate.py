@@ -381,3 +381,21 @@ def test_every_model_to_compare_is_checked_before_the_first_is_evaluated(tmp_pat
         assert main(["evaluate", "--model", "sgbm", *bad, "--max-disp", "16", "--dataset", "folder", "--root",
                      str(tmp_path / "pairs"), "--out", str(tmp_path / "ev")]) == 1
         assert not (tmp_path / "ev").exists()  # sgbm was not evaluated first
+
+
+def test_an_earlier_evaluation_in_out_is_refused_and_replaced_with_force(tmp_path, capsys):
+    from stereomamba.cli.main import main
+
+    data = ["--device", "cpu", "--dataset", "synthetic", "--dataset-option", "height=48", "--dataset-option",
+            "width=160", "--dataset-option", "length=1", "--dataset-option", "max_disp=24"]
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", "--max-disp", "64", *data,
+                 "--out", str(out)]) == 0
+    (out / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    assert main(["evaluate", "--model", "sgbm", "--max-disp", "64", *data, "--out", str(out)]) == 1
+    assert "holds the reports of an earlier evaluation" in capsys.readouterr().err
+    assert (out / "comparison.md").is_file()
+    assert main(["evaluate", "--model", "sgbm", "--max-disp", "64", *data, "--out", str(out), "--force"]) == 0
+    # the comparison and its per-model folders are gone; one model's reports and the user's file stay
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "per_image.csv", "summary.json", "summary.md"]

@@ -608,3 +608,61 @@ def test_the_default_depth_png_scale_stores_every_disparity_it_promises_with_a_n
 def test_the_demo_pair_stays_matchable_in_narrow_images(tmp_path):
     # the bundled model's range is 96 px: the demo's ground truth must still fit a 64 px wide pair
     assert main(["demo", "--size", "64x64", "--out", str(tmp_path / "d")]) == 0
+
+
+@pytest.mark.parametrize("case, message", [
+    ("outside", "not a file predict writes"),
+    ("folder", "is a folder where the earlier run wrote a file"),
+    ("input", "is an input of this run"),
+])
+def test_force_never_removes_what_predict_did_not_write(tmp_path, capsys, case, message):
+    left, right = _write_pair(tmp_path / "in")
+    out = tmp_path / "o"
+    assert _predict(str(left), str(right), out=out) == 0
+    record = json.loads((out / "predict.json").read_text())
+    (out / "notes.txt").write_text("mine")
+    if case == "outside":
+        record["files"].append("../elsewhere/notes.txt")
+    elif case == "folder":
+        (out / "pair_L_disp16.png").unlink()
+        (out / "pair_L_disp16.png").mkdir()
+    (out / "predict.json").write_text(json.dumps(record))
+    capsys.readouterr()
+    args = (str(out / "pair_L_color.png"), str(out / "pair_L_color.png")) if case == "input" else (str(left), str(right))
+    assert _predict(*args, "--force", out=out) == 1
+    assert message in capsys.readouterr().err
+    # nothing was removed: the earlier run is whole, the user's file untouched
+    assert (out / "notes.txt").read_text() == "mine" and (out / "pair_L_disp.pfm").is_file()
+
+
+def test_a_folder_in_the_place_of_predict_json_is_refused_before_work(tmp_path, capsys):
+    left, right = _write_pair(tmp_path / "in")
+    (tmp_path / "o" / "predict.json").mkdir(parents=True)
+    assert _predict(str(left), str(right), out=tmp_path / "o") == 1
+    assert "is in the way" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["predict.json"]
+
+
+def test_the_depth_png_warning_comes_once_per_run(tmp_path):
+    import warnings
+
+    folder = tmp_path / "in"
+    for name in ("a", "b", "c"):
+        for side, image in zip(("L", "R"), make_shifted_pair(H, W, SHIFT)):
+            write_image(folder / side / f"{name}.png", image)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert _predict("--left-dir", str(folder / "L"), "--right-dir", str(folder / "R"), "--fx", "500",
+                        "--baseline", "4.2", "--depth-png-scale", "1024", out=tmp_path / "o") == 0
+    assert sum("depth16.png" in str(w.message) for w in caught) == 1
+
+
+@pytest.mark.parametrize("frames, refused_up_front", [((5, 4), False), ((5, 3), True)])
+def test_two_video_header_counts_a_frame_apart_are_left_to_the_end_check(tmp_path, capsys, frames, refused_up_front):
+    left, right = make_shifted_pair(H, W, SHIFT)
+    _write_video(tmp_path / "l.avi", [left] * frames[0])
+    _write_video(tmp_path / "r.avi", [right] * frames[1])
+    out = tmp_path / "o"
+    assert _predict("--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"), out=out) == 1
+    assert ("has 5 frames but" in capsys.readouterr().err) == refused_up_front
+    assert (out / "frame_000000_disp.pfm").exists() != refused_up_front

@@ -326,3 +326,8 @@ def test_a_damaged_zip_and_a_getattr_pickle_are_named_not_crashed_or_called_dang
     bad.write_bytes(bytes(raw))
     assert main(["convert", "--from-official", str(bad), "--layout", "paper", "-o", str(tmp_path / "o")]) == 1
     assert "damaged zip archive" in capsys.readouterr().err
+
+
+def test_official_weights_come_back_in_eval_mode(reference_io):
+    model = stereomamba.from_official_state_dict(_zeros_state(reference_io, "A"), "paper")
+    assert not model.training and not any(m.training for m in model.modules())

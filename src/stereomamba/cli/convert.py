@@ -192,20 +192,12 @@ def parse_overrides(items: list[str]) -> dict:
 
 def convert(checkpoint: Path, layout: str, overrides: dict, trust: bool = False):  # type: ignore[no-untyped-def]
     """(our model with the weights loaded, registry name, dropped official keys)."""
-    from stereomamba.checkpoint import CheckpointError, load_state_dict_strict
-    from stereomamba.models.convert import _converter, strip_prefixes, unwrap_checkpoint
-    from stereomamba.registry import create_model, model_config
+    from stereomamba.models.convert import convert_official
+    from stereomamba.registry import model_config
 
-    try:
-        state = strip_prefixes(unwrap_checkpoint(read_official(checkpoint, trust)))
-        name, ours, dropped, *implied = _converter(layout)(state)
-    except CheckpointError as e:  # say which file
-        raise CheckpointError(f"{checkpoint}: {e}") from None
-    layout_settings = implied[0] if implied else {}
-    model = create_model(name, **{**layout_settings, **overrides})
-    load_state_dict_strict(model, ours, source=f"{checkpoint} converted as '{layout}'")
-    _warn_changed_forward(model_config(name, **layout_settings), model.config, layout)
-    return model, name, dropped
+    done = convert_official(read_official(checkpoint, trust), layout, source=str(checkpoint), **overrides)
+    _warn_changed_forward(model_config(done.name, **done.layout_settings), done.model.config, layout)
+    return done.model, done.name, done.dropped
 
 
 # settings a converted model may change and still compute what the authors' weights were

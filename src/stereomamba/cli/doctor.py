@@ -36,6 +36,17 @@ def report() -> dict[str, object]:
         info["opencv"] = cv2.__version__
     except ImportError:
         info["opencv"] = "missing"
+    # optional: ONNX export needs onnx, its check and --onnx runs need onnxruntime
+    from importlib.metadata import PackageNotFoundError, version
+
+    for package, distributions in (("onnx", ("onnx",)), ("onnxruntime", ("onnxruntime", "onnxruntime-gpu"))):
+        info[package] = "not installed (export and --onnx: pip install 'stereomamba[onnx]')"
+        for name in distributions:
+            try:
+                info[package] = f"{version(name)}{'' if name == package else f' ({name})'}"
+                break
+            except PackageNotFoundError:
+                continue
     try:
         from stereomamba.ops import backend_report
 

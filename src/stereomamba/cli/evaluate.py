@@ -22,6 +22,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocol", default="disparity", choices=list(PROTOCOLS),
                         help="which evaluation protocol (docs/inference.md); default disparity")
     parser.add_argument("--out", required=True, help="output folder for per_image.csv, summary.json, summary.md")
+    parser.add_argument("--force", action="store_true",
+                        help="replace the reports of an earlier evaluate run in --out (only those files)")
     parser.add_argument("--gt-max-disp", type=float, default=192.0,
                         help="ground truth counts where 0 < gt < this (default 192)")
     parser.add_argument("--min-gt-fraction", type=float, default=0.1,
@@ -59,8 +61,14 @@ def run(args: argparse.Namespace) -> int:
     if args.onnx:  # before the first model's whole evaluation, not after it
         check_onnx_flags(args)
     _check_targets(targets)
+    earlier = _earlier_reports(out, args.force)
     options = dict(parse_override(item) for item in args.dataset_option)
     dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
+    for path in earlier:  # only now that the new evaluation can start
+        path.unlink(missing_ok=True)
+    for folder in {p.parent for p in earlier} - {out}:
+        if folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
     summaries = {}
     for label, model_name, weights, onnx in targets:
         predictor = build_predictor(args, model_name, weights, onnx)
@@ -86,6 +94,30 @@ def run(args: argparse.Namespace) -> int:
         print(table, end="")
         print(f"wrote {out / 'comparison.md'}")
     return 0
+
+
+REPORT_FILES = ("per_image.csv", "summary.json", "summary.md")
+
+
+def _earlier_reports(out: Path, force: bool) -> list[Path]:
+    """The report files of an earlier evaluate run in ``out`` (its own, or one sub-folder per
+    compared model plus comparison.md): beside this run's they would read as one evaluation, so
+    they are refused unless ``force``, then returned for removal. Other files are never touched."""
+    if not out.is_dir():
+        return []
+    folders = [out] + sorted(d for d in out.iterdir() if d.is_dir() and (d / "summary.json").is_file())
+    found = [f / name for f in folders for name in REPORT_FILES if (f / name).exists()]
+    found += [out / "comparison.md"] if (out / "comparison.md").exists() else []
+    if not found:
+        return []
+    if not force:
+        raise FileExistsError(f"--out {out} holds the reports of an earlier evaluation ({found[0].relative_to(out)}"
+                              f"{' and more' if len(found) > 1 else ''}): choose another folder, or --force to "
+                              "replace them")
+    in_the_way = [p for p in found if not p.is_file() or p.is_symlink() and not p.resolve().is_file()]
+    if in_the_way:
+        raise ValueError(f"{in_the_way[0]} is not a file: remove it or choose another folder")
+    return found
 
 
 def _check_targets(targets: list[tuple[str, str | None, str | None, str | None]]) -> None:

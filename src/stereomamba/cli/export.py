@@ -50,8 +50,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.output.endswith(".onnx"):
         raise ValueError(f"-o must name a .onnx file, got {args.output!r}")
     output = Path(args.output)
-    if output.is_dir():
-        raise ValueError(f"-o {args.output} is a folder; name the .onnx file to write")
+    for path in (output, sidecar_path(output)):
+        if path.is_dir():
+            raise ValueError(f"-o {args.output}: {path} is a folder; name a .onnx file whose place is free")
     blocking = next((p for p in output.parents if p.exists() and not p.is_dir()), None)
     if blocking is not None:
         raise ValueError(f"-o {args.output}: {blocking} is a file, not a folder")

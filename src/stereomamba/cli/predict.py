@@ -8,7 +8,7 @@ import json
 import math
 import time
 import warnings
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
 
 def add_model_arguments(parser: argparse.ArgumentParser, multiple: bool = False) -> None:
@@ -201,7 +201,9 @@ def run(args: argparse.Namespace) -> int:
 
     _check_output_arguments(args)
     out = Path(args.out)
-    earlier = _earlier_run_files(out, args.force)
+    inputs = [args.left, args.right, args.left_dir, args.right_dir, args.video, args.left_video, args.right_video,
+              args.calib]
+    earlier = _earlier_run_files(out, args.force, inputs)
     source = _source(args)
     calib = _calibration(args)
     predictor = build_predictor(args)
@@ -271,13 +273,17 @@ def network_fps(times: list[float]) -> float:
     return len(steady) / sum(steady) if steady and sum(steady) > 0 else 0.0
 
 
-def _earlier_run_files(out: Path, force: bool) -> list[Path]:
+def _earlier_run_files(out: Path, force: bool, inputs: list[str | None]) -> list[Path]:
     """The files of an earlier predict run in ``out`` (its predict.json lists them), which would
     otherwise lie beside this run's under the new predict.json: refused unless ``force``, and
-    then returned for removal. Files predict did not write are never touched."""
+    then returned for removal. Everything that would stop the removal half-way, or remove what
+    predict did not write (a listed path, a folder, this run's own inputs), is refused first."""
     record = out / "predict.json"
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; it must be a folder for the outputs")
+    blocking = next((p for p in (out, *out.parents) if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise ValueError(f"--out {out}: {blocking} is a file, not a folder for the outputs")
+    if record.exists() and not record.is_file():
+        raise ValueError(f"{record} is in the way: a folder (or other non-file) where the run's record goes")
     if not record.is_file():
         return []
     try:
@@ -296,9 +302,22 @@ def _earlier_run_files(out: Path, force: bool) -> list[Path]:
     if listed and not force:  # a run that failed before its first file leaves nothing to mix
         raise FileExistsError(f"--out {out} holds an earlier predict run (predict.json, {len(listed)} files): they "
                               "would be mixed with this run's; choose another folder, or --force to replace them")
-    # names only (a listed path may not reach outside the folder), and never the folder itself
-    names = {Path(name).name for name in listed} - {"", ".", ".."}
-    return [out / name for name in sorted(names)] + [record]
+    # predict writes plain names into --out: anything else was not written by it
+    odd = [name for name in listed if name in ("", ".", "..") or name != PurePosixPath(name).name
+           or name != PureWindowsPath(name).name]
+    if odd:
+        raise ValueError(f"{record} lists {odd[0]!r}, which is not a file predict writes (damaged?): remove the "
+                         "earlier outputs yourself or choose another folder")
+    paths = [out / name for name in sorted(set(listed))]
+    folders = [p for p in paths if p.is_dir() and not p.is_symlink()]
+    if folders:
+        raise ValueError(f"{folders[0]} is a folder where the earlier run wrote a file: remove it or choose another folder")
+    own = {Path(p).resolve() for p in inputs if p}
+    taken = [p for p in paths if p.resolve() in own]
+    if taken:
+        raise ValueError(f"{taken[0]} is an input of this run and a file of the earlier one that --force would remove: "
+                         "copy it elsewhere, or choose another --out")
+    return paths + [record]
 
 
 def _input_name(args: argparse.Namespace) -> str:

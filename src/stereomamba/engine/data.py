@@ -198,7 +198,7 @@ def _check_synthetic_sets(named: list[tuple[str, Dataset]], model_max_disp: floa
     for where, part in named:
         if not isinstance(part, SyntheticStereo):
             continue
-        if part.max_disp > model_max_disp:
+        if part.max_disp >= model_max_disp:  # the loss keeps 0 < gt < max_disp
             too_far.append(f"{where} (up to {part.max_disp:g} px)")
         first = seen.setdefault(part.seed, where)
         if first != where:
@@ -206,8 +206,8 @@ def _check_synthetic_sets(named: list[tuple[str, Dataset]], model_max_disp: floa
                              "show the same scenes; give one of them another seed (options: {seed: N} in a "
                              "data.mix entry, train.seed or data.synthetic_val_seed)")
     if too_far:
-        warnings.warn(f"synthetic disparities of {', '.join(too_far)} exceed model.max_disp {model_max_disp:g}, and "
-                      "the loss leaves out what lies beyond; lower data.synthetic_max_disp (or a data.mix entry's "
+        warnings.warn(f"synthetic disparities of {', '.join(too_far)} reach model.max_disp {model_max_disp:g}, and "
+                      "the loss leaves out what lies there and beyond; lower data.synthetic_max_disp (or a data.mix entry's "
                       "max_disp) or raise model.max_disp", stacklevel=3)
 
 

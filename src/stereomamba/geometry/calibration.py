@@ -177,25 +177,24 @@ def _check_same_rectified_camera(P1: np.ndarray, P2: np.ndarray, source: str) ->
 
 
 def _check_q_agrees(Q: np.ndarray, calib: StereoCalibration) -> None:
-    """Refuse a Q whose 3-D points (X and depth) differ from those of the pinhole numbers taken
+    """Refuse a Q whose 3-D points (X, Y and depth) differ from those of the pinhole numbers taken
     from P1/P2 (a Q rescaled to other units, or from another rectification)."""
     where = calib.source or "calibration"
     if not np.isfinite(Q).all():
         raise CalibrationError(f"{where}: Q has non-finite values")
-    if Q[1, 1] == 0 or abs(-Q[1, 3] / Q[1, 1] - calib.cy) > 0.5:
-        raise CalibrationError(f"{where}: Q's second row [{', '.join(f'{v:g}' for v in Q[1])}] does not put the "
-                               f"principal point at P1's cy = {calib.cy:g}")
     d = max(1.0, 1.0 - calib.doffs)  # a disparity with d + doffs > 0
-    probe = np.array([[calib.cx - 100, calib.cy, d, 1], [calib.cx + 100, calib.cy, 10 * d, 1]], dtype=np.float64)
+    probe = np.array([[calib.cx - 100, calib.cy - 100, d, 1], [calib.cx + 100, calib.cy + 100, 10 * d, 1]],
+                     dtype=np.float64)
     got, want = probe @ Q.T, probe @ calib.Q.T  # calib has no Q yet: its Q is the pinhole one
     if np.any(np.abs(got[:, 3]) < 1e-12):
         raise CalibrationError(f"{where}: Q maps disparities to points at infinity (its last row is {Q[3].tolist()})")
-    got_xz, want_xz = got[:, [0, 2]] / got[:, 3:], want[:, [0, 2]] / want[:, 3:]
+    got_xyz, want_xyz = got[:, :3] / got[:, 3:], want[:, :3] / want[:, 3:]
     # 5e-3: a P2 and Q written with 4 decimals differ by ~4e-3 at a 120 mm baseline
-    if np.abs(got_xz - want_xz).max() > 5e-3 * np.abs(want_xz).max():
-        raise CalibrationError(f"{where}: Q disagrees with P1/P2: at disparity {d:g} it gives depth {got_xz[0, 1]:g}, "
-                               f"P1/P2 give {want_xz[0, 1]:g} (fx {calib.fx:g}, baseline {calib.baseline:g}, doffs "
-                               f"{calib.doffs:g}); fix or drop Q")
+    if np.abs(got_xyz - want_xyz).max() > 5e-3 * np.abs(want_xyz).max():
+        raise CalibrationError(f"{where}: Q disagrees with P1/P2: at disparity {d:g} it gives the point "
+                               f"{np.round(got_xyz[0], 3).tolist()}, P1/P2 give {np.round(want_xyz[0], 3).tolist()} (fx "
+                               f"{calib.fx:g}, fy {calib.fy:g}, baseline {calib.baseline:g}, doffs {calib.doffs:g}); "
+                               "fix or drop Q")
 
 
 def check_image_size(size: tuple[int, int] | None, width: int, height: int, where: str, source: str = "") -> None:

@@ -277,7 +277,11 @@ def markdown_table(results: list[BenchResult]) -> str:
     elsewhere than torch's rows)."""
     if not results:
         return "(no results)\n"
-    shared = {key: {getattr(r, key) for r in results} for key in ("device", "dtype", "tf32", "memory_kind")}
+    def value(r: BenchResult, key: str) -> str:  # every "n/a (...)" TF32 is one: no column of n/a cells
+        v = getattr(r, key)
+        return "n/a" if key == "tf32" and v.startswith("n/a") else v
+
+    shared = {key: {value(r, key) for r in results} for key in ("device", "dtype", "tf32", "memory_kind")}
     uniform = {key: next(iter(values)) for key, values in shared.items() if len(values) == 1}
     header = []
     if "device" in uniform:
@@ -298,7 +302,7 @@ def markdown_table(results: list[BenchResult]) -> str:
     for r in results:
         params = "n/a" if r.parameters is None else f"{r.parameters:,}"
         max_disp = "n/a" if r.max_disp is None else f"{r.max_disp:g}"
-        cells = "".join(f"{getattr(r, k)} | " for k in extra)
+        cells = "".join(f"{value(r, k)} | " for k in extra)
         lines.append(f"| {r.model} | {params} | {r.height}x{r.width} | {max_disp} | {cells}{r.threads} ({r.thread_pool}) | "
                      f"{r.warmup} + {r.runs} | {r.median_ms:.1f} | {r.min_ms:.1f}–{r.max_ms:.1f} | {r.iqr_ms:.1f} | "
                      f"{r.fps:.3g} | {r.peak_memory_mb:.0f} |")

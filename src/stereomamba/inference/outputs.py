@@ -163,8 +163,9 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
         written["depth"] = out / f"{name}_depth.{'npy' if opts.save_numpy else 'pfm'}"
         _write_float(written["depth"], depth.astype(np.float32), write_pfm)
         written["depth_png"] = out / f"{name}_depth16.png"
-        write_png(written["depth_png"], depth_png(depth, opts.depth_scale))
-        _warn_depth_beyond_png(opts, name, depth, disp)
+        coded = depth_png(depth, opts.depth_scale)
+        write_png(written["depth_png"], coded)
+        _warn_depth_beyond_png(opts, name, coded, depth, disp)
     if opts.ply:
         c = opts.calib
         assert c is not None  # checked above
@@ -176,13 +177,14 @@ def write_frame_outputs(opts: OutputOptions, name: str, disp: np.ndarray, left_r
     return written
 
 
-def _warn_depth_beyond_png(opts: OutputOptions, name: str, depth: np.ndarray, disp: np.ndarray) -> None:
+def _warn_depth_beyond_png(opts: OutputOptions, name: str, coded: np.ndarray, depth: np.ndarray,
+                           disp: np.ndarray) -> None:
     """The default depth scale stores the depth of every disparity with d + doffs of 1 px or more
     (:meth:`DepthCalibration.farthest_depth`); a scale given larger codes some of those as 0
     ("beyond"), which is said once, with how many."""
     doffs = opts.calib.doffs if opts.calib is not None else 0.0
     with np.errstate(invalid="ignore"):
-        beyond = int(((depth * opts.depth_scale > 65535) & (disp > 0) & (disp + doffs >= 1)).sum())
+        beyond = int(((coded == 0) & (depth > 0) & (disp + doffs >= 1)).sum())
     if beyond and not opts.depth_range_warned:
         opts.depth_range_warned = True
         warnings.warn(f"frame {name!r}: {beyond} pixel(s) lie beyond {65535 / opts.depth_scale:g} (65535 / the depth "

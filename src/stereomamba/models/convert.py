@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -111,15 +113,40 @@ def _converter(layout: str):  # type: ignore[no-untyped-def]
     return getattr(importlib.import_module(module), func)
 
 
+@dataclass
+class Converted:
+    """An official checkpoint as our model: the registry name, the official keys that have no
+    counterpart (dead code of the authors'), and the config values the layout implies."""
+
+    model: nn.Module
+    name: str
+    dropped: list[str]
+    layout_settings: dict[str, Any]
+
+
+def convert_official(state_dict: Mapping[str, torch.Tensor], layout: str, source: str = "",
+                     **overrides: Any) -> Converted:
+    """Our model for ``layout`` with the official weights loaded strictly, in eval mode;
+    ``overrides`` go to its config (over what the layout implies). ``source`` names the file in
+    errors."""
+    from ..registry import create_model
+
+    where = source or "the official state dict"
+    try:
+        state = strip_prefixes(unwrap_checkpoint(state_dict))
+        name, ours, dropped, *implied = _converter(layout)(state)
+    except CheckpointError as e:  # say which file
+        raise CheckpointError(f"{where}: {e}") from None
+    # a converter may return a 4th element: config values its layout implies (e.g. a quirk
+    # switch); the caller's overrides win
+    layout_settings = dict(implied[0]) if implied else {}
+    model = create_model(name, **{**layout_settings, **overrides})
+    load_state_dict_strict(model, ours, source=f"{source} converted as '{layout}'" if source
+                           else f"converted official '{layout}' state dict")
+    return Converted(model.eval(), name, list(dropped), layout_settings)
+
+
 def from_official_state_dict(state_dict: Mapping[str, torch.Tensor], layout: str, **overrides) -> nn.Module:  # type: ignore[no-untyped-def]
     """Our model for ``layout`` with the official weights loaded strictly, in eval mode like every
     loader here (``model.train()`` to fine-tune); ``overrides`` go to its config."""
-    from ..registry import create_model
-
-    state = strip_prefixes(unwrap_checkpoint(state_dict))
-    name, ours, _dropped, *implied = _converter(layout)(state)
-    # a converter may return a 4th element: config values its layout implies (e.g. a quirk
-    # switch); the caller's overrides win
-    model = create_model(name, **{**(implied[0] if implied else {}), **overrides})
-    load_state_dict_strict(model, ours, source=f"converted official '{layout}' state dict")
-    return model.eval()
+    return convert_official(state_dict, layout, **overrides).model

@@ -15,6 +15,8 @@ occlusions, which belong to the background), then along its column for rows with
 
 from __future__ import annotations
 
+import warnings
+
 import cv2
 import numpy as np
 import torch
@@ -123,6 +125,12 @@ class SGBM(nn.Module):
             # OpenCV would fail with a bogus allocation error: say what is wrong instead
             raise ValueError(f"sgbm: image width {left.shape[-1]} must exceed minDisparity + numDisparities "
                              f"= {search}; lower max_disp (--max-disp where the command has it) or use wider images")
+        if 2 * search > left.shape[-1] and not getattr(self, "_border_warned", False):
+            # a range searched but not in the data costs SGBM its left border: said once per model
+            self._border_warned = True
+            warnings.warn(f"sgbm searches {search} px, so the left {search} of these {left.shape[-1]} columns get no "
+                          "disparity (its search runs past the image's left edge there); if the data's disparities "
+                          "are smaller, give sgbm their range (--max-disp N, or max_disp= in Python)", stacklevel=2)
         views_left, views_right = self._to_uint8(left), self._to_uint8(right)
         out = []
         for gl, gr in zip(views_left, views_right):
