@@ -57,6 +57,7 @@ for dtype in float32 bf16; do
 done
 
 section "5. training on CUDA"
+rm -rf /tmp/gpu_tiny /tmp/gpu_paper  # a rerun on the same warm machine starts fresh runs
 limited 90 $SM train configs/tiny-synthetic.yaml --out /tmp/gpu_tiny --set train.device=cuda \
     --set train.amp=bf16 --set schedule.max_steps=100 --set train.val_every=100 --set train.progress=false
 cp /tmp/gpu_tiny/metrics.jsonl "$OUT/train_tiny.jsonl" 2>/dev/null

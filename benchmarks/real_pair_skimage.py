@@ -65,6 +65,7 @@ def main() -> int:
     parser.add_argument("--max-disp", type=int, default=96, help="disparity range of every model (default 96)")
     parser.add_argument("--weights", action="append", default=[], help="model directories (our format) to add")
     parser.add_argument("--out", default=None, help="evaluation folder (default: a temporary one)")
+    parser.add_argument("--force", action="store_true", help="replace an earlier evaluation in --out (evaluate's)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         scene = write_motorcycle_scene(Path(tmp) / "middlebury")
@@ -75,7 +76,11 @@ def main() -> int:
             argv += ["--model", name]
         for weights in args.weights:
             argv += ["--weights", weights]
+        if args.force:
+            argv.append("--force")
         code = cli(argv)
+        if code:  # the evaluation said why; a probe printed below it would read as its result
+            return code
         density, epe, bad3 = sgbm_answered_pixels(scene, args.max_disp)
         print(f"sgbm answers on {density:.1f} % of the ground-truth pixels; there: EPE {epe:.2f} px, "
               f"Bad3 {bad3:.1f} %")

@@ -21,7 +21,9 @@ def test_synthetic_writes_folder_layout(tmp_path, capsys):
     assert np.abs(ds[1]["left"].permute(1, 2, 0).numpy() - ref.left).max() <= 0.5 / 255 + 1e-6
     assert "wrote 2 pairs" in capsys.readouterr().out
     assert main(["data", "inspect", "--dataset", "folder", "--root", str(out)]) == 0
-    assert "folder: 2 pairs" in capsys.readouterr().out
+    assert f"folder at {out}: 2 pairs" in capsys.readouterr().out
+    assert main(["data", "inspect", "--dataset", "auto", "--root", str(out)]) == 0
+    assert f"folder (recognised by 'auto') at {out}: 2 pairs" in capsys.readouterr().out
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):

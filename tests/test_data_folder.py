@@ -119,3 +119,20 @@ def test_training_reads_png_ground_truth_through_dataset_options(tmp_path):
     assert float(train[0]["disparity"][5, 5]) == 2.5 and len(val) == 1
     with pytest.raises(Exception, match="unknown config key"):
         apply_overrides(cfg, ["data.dataset_optionz.x=1"])
+
+
+def test_nonocc_scores_only_what_the_occlusion_masks_leave(tmp_path):
+    from stereomamba.cli.main import main
+    from stereomamba.data.synthetic import make_pair
+
+    out = tmp_path / "syn"
+    assert main(["data", "synthetic", str(out), "--count", "2", "--size", "32x64", "--max-disp", "12",
+                 "--seed", "3"]) == 0
+    every, visible = build_dataset("folder", out), build_dataset("folder", out, nonocc=True)
+    for i in range(2):
+        occluded = make_pair(32, 64, np.random.default_rng([3, i]), 12.0, 1.0).occluded
+        assert torch.equal(visible[i]["valid"], every[i]["valid"] & torch.from_numpy(~occluded))
+        assert occluded.any() and not visible[i]["valid"][torch.from_numpy(occluded)].any()
+    (out / "occlusion" / "000001.png").unlink()
+    with pytest.raises(LayoutError, match="nonocc=True needs its occlusion mask"):
+        build_dataset("folder", out, nonocc=True)

@@ -115,3 +115,14 @@ def test_packaged_configs_are_found_from_any_folder(tmp_path: Path, monkeypatch:
     assert load_experiment("configs/tiny-synthetic.yaml") != want  # a file that is there wins
     with pytest.raises(ConfigError, match="config file not found: no-such-config"):
         load_experiment("no-such-config")
+
+
+def test_a_bad_override_is_blamed_on_the_command_line_not_the_file(tmp_path):
+    from stereomamba.config import ConfigError
+
+    (tmp_path / "exp.yaml").write_text("model_name: stereomamba-tiny\n")
+    with pytest.raises(ConfigError, match=r"^--set schedule.max_step=3: unknown config key"):
+        load_experiment(tmp_path / "exp.yaml", ["schedule.max_step=3"])
+    (tmp_path / "bad.yaml").write_text("model_name: stereomamba-tiny\nschedule: {max_step: 3}\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: unknown config key"):
+        load_experiment(tmp_path / "bad.yaml", ["schedule.max_steps=3"])

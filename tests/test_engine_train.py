@@ -428,3 +428,11 @@ def test_the_printed_summary_is_strict_json() -> None:
 
     text = summary_json({"step": 3, "best_val_epe": math.inf, "reason": "stopped"})
     assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON {c}"))["best_val_epe"] == "inf"
+
+
+def test_resuming_a_finished_run_says_so_and_changes_nothing(full_run: Path, capsys) -> None:
+    before = {p: p.read_bytes() for p in (full_run / "version.json", full_run / "metrics.jsonl")}
+    summary = Trainer.resume(full_run).fit()
+    assert summary["reason"] == "already finished" and summary["step"] == summary["total_steps"] == 4
+    assert "already finished at step 4 of 4; nothing to do" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in before} == before  # no session recorded, no metrics appended

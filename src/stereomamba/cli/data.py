@@ -214,7 +214,8 @@ def _inspect(args: argparse.Namespace) -> int:
 
     options = dict(parse_override(item) for item in args.dataset_option)
     ds = build_dataset(args.dataset, args.root, split=args.split, **options)
-    print(f"{args.dataset}: {len(ds)} pairs")
+    # the description names the layout 'auto' recognised and where it read it
+    print(f"{getattr(ds, 'description', '') or args.dataset}: {len(ds)} pairs")
     for i in range(min(args.samples, len(ds))):
         s = ds[i]
         line = f"  {s['name']}: {tuple(s['left'].shape[1:])}"

@@ -90,7 +90,9 @@ def run(args: argparse.Namespace) -> int:
         "files": {k: str(v) for k, v in written.items()},
     }
     (out / "demo_metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"model {args.model} ({model.config.architecture}) on a {height}x{width} procedural pair (seed {args.seed})")
+    params = sum(p.numel() for p in model.parameters())
+    print(f"model {args.model} ({model.config.architecture}, {params:,} parameters) on a {height}x{width} procedural "
+          f"pair (seed {args.seed})")
     print(f"EPE {everywhere['epe']:.3f} px, Bad3 {everywhere['bad3']:.2f} % (all pixels); "
           f"EPE {visible['epe']:.3f} px, Bad3 {visible['bad3']:.2f} % (non-occluded)")
     print(f"prediction {t_pred * 1000:.0f} ms on {predictor.device} (median of 3 after a warm-up); "

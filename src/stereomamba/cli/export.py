@@ -79,10 +79,13 @@ def run(args: argparse.Namespace) -> int:
     staging_dir = Path(tempfile.mkdtemp(prefix=f".{output.stem}.", suffix=".partial", dir=output.parent))
     staging = staging_dir / output.name
     try:
+        # tracing unrolls the scans and prints nothing itself: say what the wait is
+        print(f"tracing the model at {height}x{width} and writing ONNX (tens of seconds)...", flush=True)
         t0 = time.perf_counter()
         export_onnx(model, staging, height, width, opset=args.opset)
         seconds = time.perf_counter() - t0
         if not args.no_verify:
+            print("checking the graph with onnxruntime against PyTorch...", flush=True)
             diff = verify(model, staging, height, width)
             print(f"onnxruntime vs PyTorch: max |Δ disparity| = {diff:.2e} px")
             if diff > 1e-2:

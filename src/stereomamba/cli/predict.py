@@ -6,6 +6,7 @@ import argparse
 import itertools
 import json
 import math
+import sys
 import time
 import warnings
 from pathlib import Path, PurePosixPath, PureWindowsPath
@@ -225,6 +226,11 @@ def run(args: argparse.Namespace) -> int:
             if opts is None:
                 height, width = frame.left.shape[:2]
                 opts = _output_options(args, predictor, calib, out, width)
+                fixed = getattr(predictor.model, "fixed_input_size", None)
+                if fixed is not None and tuple(fixed) != (height, width):
+                    tqdm.write(f"note: the graph was exported at {fixed[0]}x{fixed[1]}: pairs of {height}x{width} are "
+                               "resized to it and the disparity mapped back (export at this size for full detail)",
+                               file=sys.stderr)
                 if args.save_video:
                     video = ColorVideoWriter(out / "disparity_color.mp4", source.fps, opts.vmax, args.colormap)
                     files.append(video.path.name)

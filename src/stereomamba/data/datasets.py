@@ -202,11 +202,13 @@ def find_with_stem(folder: Path, stem: str, suffixes: Sequence[str]) -> Path | N
 
 
 def folder_layout(root: Path, split: str | None = None, disparity_scale: float | None = None,
-                  **_: Any) -> list[PairEntry]:
+                  nonocc: bool = False, **_: Any) -> list[PairEntry]:
     """``root[/split]/left/*``, ``right/*`` with the same names, optional ``disparity/<stem>.*``.
 
     Disparity files may be PFM, NPY or float TIFF; integer PNGs need ``disparity_scale``
-    (e.g. 256 for KITTI-style, 128 for SCARED-style files).
+    (e.g. 256 for KITTI-style, 128 for SCARED-style files). ``nonocc=True`` scores only the
+    pixels that ``occlusion/<stem>.png`` marks 0 (non-zero = occluded, as ``stereomamba data
+    synthetic`` writes it).
     """
     base = root / split if split else root
     left_dir = require_dir(base / "left", "the left images (folder layout: left/, right/, [disparity/])")
@@ -228,7 +230,13 @@ def folder_layout(root: Path, split: str | None = None, disparity_scale: float |
                 raise ValueError(f"{disp}: integer PNG disparities need their scale; pass disparity_scale "
                                  "(256 for KITTI-style, 128 for SCARED-style files)")
             kind = float(disparity_scale)
-        entries.append(PairEntry(left.stem, left, right, disp, kind, calib=calib))
+        mask = None
+        if nonocc:
+            mask = find_with_stem(base / "occlusion", left.stem, (".png",)) if (base / "occlusion").is_dir() else None
+            if mask is None:
+                raise LayoutError(f"{left}: nonocc=True needs its occlusion mask {base / 'occlusion' / left.stem}.png "
+                                  "(non-zero = occluded); drop nonocc to score every pixel with ground truth")
+        entries.append(PairEntry(left.stem, left, right, disp, kind, mask=mask, mask_keep=(0,), calib=calib))
     if not entries:
         raise LayoutError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {left_dir}")
     if without_gt:

@@ -96,12 +96,17 @@ def resolve_config_path(path: str | Path) -> Path:
 
 def load_experiment(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
     path = resolve_config_path(path)
+    data = read_yaml_mapping(path)  # names the file in its own errors
     try:
-        return resolve_experiment(read_yaml_mapping(path), overrides)
+        return resolve_experiment(data, overrides)
     except ConfigError as e:
-        if str(e).startswith(str(path)):  # read_yaml_mapping names the file already
-            raise
-        raise ConfigError(f"{path}: {e}") from None
+        error = e
+    # say whose mistake it is: the file's (alone it fails too), or else the command line's
+    try:
+        resolve_experiment(data)
+    except ConfigError:
+        raise ConfigError(f"{path}: {error}") from None
+    raise ConfigError(f"--set {' '.join(overrides or [])}: {error}") from None
 
 
 def build_model(cfg: ExperimentConfig) -> nn.Module:

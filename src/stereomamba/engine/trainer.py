@@ -224,7 +224,9 @@ class Trainer:
                 self._on_main(self._create_run_dir)
             prepared = True
             self._build(resume_from)
-            if resume_from is not None:  # only once the checkpoint has loaded: a failed resume changes nothing
+            # only once the checkpoint has loaded (a failed resume changes nothing), and not for a
+            # run that has already finished (fit has nothing to do: no session to record)
+            if resume_from is not None and self.step < self.total_steps:
                 self._on_main(lambda: self._write_session_files(resume_from))
         except BaseException:
             if prepared:
@@ -533,6 +535,14 @@ class Trainer:
         retain_freed_memory()  # each step would otherwise re-fault its activations (see stereomamba.runtime)
         t, ctx = self.cfg.train, self.ctx
         started = time.monotonic()
+        if self.step >= self.total_steps:  # a resumed run that had already finished
+            if ctx.is_main:
+                tqdm.write(f"{self.run_dir}: already finished at step {self.step} of {self.total_steps}; nothing to do",
+                           file=sys.stderr)
+            if self.log is not None:
+                self.log.close()
+            dist_utils.teardown(ctx)
+            return self._summary("already finished", started)
         start_step = self.step
         stop_requested = {"flag": False}
         previous_handlers: dict[int, Any] = {}

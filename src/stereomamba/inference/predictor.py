@@ -65,6 +65,10 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
     if weights is not None:
         directory = resolve_model_dir(weights)  # also a run's checkpoints/best or latest
         if not directory.is_dir():
+            if directory.name == "best" and (directory.parent / "latest").is_file():
+                # a run marks best at its scheduled validations only: one stopped before the first has none
+                raise FileNotFoundError(f"--weights {directory}: this run has no best checkpoint yet (best is marked at "
+                                        f"scheduled validations); use {directory.parent / 'latest'}")
             raise FileNotFoundError(f"--weights {directory}: not a directory (expected weights.safetensors + config.json)")
         model = load_model(directory, overrides=changes)  # strict, and the weights' own fields kept
     else:
