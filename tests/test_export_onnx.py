@@ -135,7 +135,7 @@ def test_predict_and_benchmark_run_the_onnx_file(tmp_path, tiny_onnx, capsys):
                  "--out", str(out), "--save-numpy"]) == 0
     disp = np.load(next(out.glob("*_disp.npy")))
     assert disp.shape == (50, 80) and np.isfinite(disp).all()
-    capsys.readouterr()
+    assert "note: the graph was exported at 64x96: pairs of 50x80 are resized" in capsys.readouterr().err
     assert main(["benchmark", "--onnx", str(path), "--size", "64x96", "--runs", "2", "--warmup", "0",
                  "--threads", "1"]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {path} |"))

@@ -80,3 +80,12 @@ def test_benchmark_cli_with_a_learned_model_and_sgbm(tmp_path):
     rows = json.loads(out.read_text())
     assert [r["model"] for r in rows] == ["stereomamba-tiny", "sgbm"]
     assert rows[0]["parameters"] > 0 and rows[1]["parameters"] == 0
+
+
+def test_a_run_without_a_best_checkpoint_points_to_latest(tmp_path):
+    from stereomamba.inference.predictor import load_model_for_inference
+
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "latest").write_text("step_000045\n")
+    with pytest.raises(FileNotFoundError, match=r"no best checkpoint yet .* use .*checkpoints/latest"):
+        load_model_for_inference(weights=tmp_path / "checkpoints" / "best")
