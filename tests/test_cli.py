@@ -41,11 +41,15 @@ def test_doctor_reports_backend(capsys, monkeypatch):
     from importlib.metadata import PackageNotFoundError, version
 
     # the optional ONNX packages, as installed here (the dev install has both)
-    for package in ("onnx", "onnxruntime"):
-        try:
-            assert f"{package:<22}{version(package)}" in out
-        except PackageNotFoundError:
-            assert f"{package:<22}not installed" in out
+    for package, distributions in (("onnx", ("onnx",)), ("onnxruntime", ("onnxruntime", "onnxruntime-gpu"))):
+        installed = []
+        for name in distributions:
+            try:
+                installed.append(version(name))
+            except PackageNotFoundError:
+                pass
+        line = next(x for x in out.splitlines() if x.startswith(f"{package} "))
+        assert (installed[0] in line) if installed else ("not installed" in line)
     if not __import__("torch").cuda.is_available():
         assert "logical cores" in out  # the CPU model, not platform.processor()'s empty string
     # a backend setting that cannot work fails doctor, so a CI step notices

@@ -126,3 +126,11 @@ def test_a_bad_override_is_blamed_on_the_command_line_not_the_file(tmp_path):
     (tmp_path / "bad.yaml").write_text("model_name: stereomamba-tiny\nschedule: {max_step: 3}\n")
     with pytest.raises(ConfigError, match=r"bad.yaml: unknown config key"):
         load_experiment(tmp_path / "bad.yaml", ["schedule.max_steps=3"])
+
+
+def test_a_bad_override_beside_a_bad_file_is_still_the_override_s(tmp_path):
+    from stereomamba.config import ConfigError
+
+    (tmp_path / "exp.yaml").write_text("model_name: nope-model\n")  # fixed by the --set below
+    with pytest.raises(ConfigError, match=r"^--set .*schedule.max_stepz"):
+        load_experiment(tmp_path / "exp.yaml", ["model_name=stereomamba-tiny", "schedule.max_stepz=1"])

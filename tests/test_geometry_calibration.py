@@ -456,7 +456,7 @@ def test_points_with_doffs_against_the_pinhole_model():
     (lambda m: m["P2"].__setitem__((1, 2), m["P2"][1, 2] + 20), r"P2\[1,2\]"),
     (lambda m: m["P2"].__setitem__((2, 2), 2.0), r"P2\[2,2\]"),
     (lambda m: m.__setitem__("Q", np.diag([0.1, 0.1, 0.1, 1.0]) @ m["Q"]), "Q disagrees with P1/P2"),  # Q in cm
-    (lambda m: m["Q"].__setitem__((1, 3), m["Q"][1, 3] + 40), "Q disagrees with P1/P2"),  # cy moved
+    (lambda m: m["Q"].__setitem__((1, 3), m["Q"][1, 3] + 2), "Q disagrees with P1/P2"),  # cy moved 2 px
     (lambda m: m["Q"].__setitem__(1, m["Q"][1] * 3), "Q disagrees with P1/P2"),  # Y tripled
 ])
 def test_projections_and_q_must_describe_one_rectified_rig(tmp_path, edit, message):

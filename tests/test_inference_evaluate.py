@@ -399,3 +399,28 @@ def test_an_earlier_evaluation_in_out_is_refused_and_replaced_with_force(tmp_pat
     assert main(["evaluate", "--model", "sgbm", "--max-disp", "64", *data, "--out", str(out), "--force"]) == 0
     # the comparison and its per-model folders are gone; one model's reports and the user's file stay
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "per_image.csv", "summary.json", "summary.md"]
+
+
+def test_evaluate_force_leaves_other_evaluations_in_sub_folders_alone(tmp_path, capsys):
+    from stereomamba.cli.main import main
+
+    data = ["--device", "cpu", "--dataset", "synthetic", "--dataset-option", "height=48", "--dataset-option",
+            "width=160", "--dataset-option", "length=1", "--dataset-option", "max_disp=24", "--max-disp", "64"]
+    eval_dir = tmp_path / "eval"
+    assert main(["evaluate", "--model", "sgbm", *data, "--out", str(eval_dir / "syn")]) == 0
+    (tmp_path / "elsewhere").mkdir()
+    assert main(["evaluate", "--model", "sgbm", *data, "--out", str(tmp_path / "elsewhere" / "run")]) == 0
+    (eval_dir / "link").symlink_to(tmp_path / "elsewhere" / "run")
+    # a comparison into eval/ beside an evaluation of its own in eval/syn: nothing to refuse or remove
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(eval_dir)]) == 0
+    assert (eval_dir / "syn" / "summary.json").is_file() and (tmp_path / "elsewhere" / "run" / "summary.json").is_file()
+    # a second comparison replaces the first one's model folders only
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(eval_dir)]) == 1
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(eval_dir),
+                 "--force"]) == 0
+    assert (eval_dir / "syn" / "summary.json").is_file() and (tmp_path / "elsewhere" / "run" / "summary.json").is_file()
+    # a model that cannot load removes nothing
+    capsys.readouterr()
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(eval_dir), "--force",
+                 "--model-set", "sgbm_block_size=4"]) == 1
+    assert (eval_dir / "comparison.md").is_file() and (eval_dir / "sgbm" / "summary.json").is_file()

@@ -82,10 +82,16 @@ def test_benchmark_cli_with_a_learned_model_and_sgbm(tmp_path):
     assert rows[0]["parameters"] > 0 and rows[1]["parameters"] == 0
 
 
-def test_a_run_without_a_best_checkpoint_points_to_latest(tmp_path):
+def test_a_run_without_a_best_checkpoint_points_to_latest(tmp_path, capsys):
     from stereomamba.inference.predictor import load_model_for_inference
 
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "latest").write_text("step_000045\n")
     with pytest.raises(FileNotFoundError, match=r"no best checkpoint yet .* use .*checkpoints/latest"):
         load_model_for_inference(weights=tmp_path / "checkpoints" / "best")
+    from stereomamba.cli.main import main
+
+    # evaluate checks its targets before the dataset loads, with the same hint
+    assert main(["evaluate", "--weights", str(tmp_path / "checkpoints" / "best"), "--dataset", "synthetic",
+                 "--out", str(tmp_path / "e")]) == 1
+    assert "no best checkpoint yet" in capsys.readouterr().err

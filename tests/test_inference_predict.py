@@ -666,3 +666,25 @@ def test_two_video_header_counts_a_frame_apart_are_left_to_the_end_check(tmp_pat
     assert _predict("--left-video", str(tmp_path / "l.avi"), "--right-video", str(tmp_path / "r.avi"), out=out) == 1
     assert ("has 5 frames but" in capsys.readouterr().err) == refused_up_front
     assert (out / "frame_000000_disp.pfm").exists() != refused_up_front
+
+
+def test_force_replaces_the_outputs_of_inputs_with_colons_in_their_names(tmp_path):
+    folder = tmp_path / "in"
+    for side, image in zip(("L", "R"), make_shifted_pair(H, W, SHIFT)):
+        write_image(folder / f"c:scan_{side}.png", image)  # an ordinary POSIX name
+    args = (str(folder / "c:scan_L.png"), str(folder / "c:scan_R.png"))
+    assert _predict(*args, out=tmp_path / "o") == 0
+    assert _predict(*args, "--force", out=tmp_path / "o") == 0
+
+
+def test_a_depth_that_rounds_into_the_png_is_not_reported_lost(tmp_path):
+    import warnings
+
+    from stereomamba.inference.outputs import DepthCalibration, OutputOptions, write_frame_outputs
+
+    calib = DepthCalibration(fx=1000.0, baseline=65.5353)  # d = 1 px: depth 65535.3, stored as 65535
+    opts = OutputOptions(tmp_path, calib=calib, depth_scale=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        write_frame_outputs(opts, "f", np.ones((4, 4), np.float32), np.zeros((4, 4, 3), np.float32))
+    assert (cv2.imread(str(tmp_path / "f_depth16.png"), cv2.IMREAD_UNCHANGED) == 65535).all()

@@ -113,3 +113,20 @@ def test_sgbm_color_matches_a_texture_that_grayscale_cannot_see():
     gray, color = gray_model(lt, rt)[0].numpy()[:, 40:], color_model(lt, rt)[0].numpy()[:, 40:]
     assert np.mean(np.abs(color - shift) < 0.5) > 0.9
     assert np.mean(np.abs(gray - shift) < 0.5) < 0.2
+
+
+def test_sgbm_says_once_when_its_range_costs_half_the_image():
+    import warnings
+
+    import stereomamba
+
+    model = stereomamba.create_model("sgbm", max_disp=64).eval()
+    wide, narrow = torch.rand(1, 3, 32, 160), torch.rand(1, 3, 32, 96)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model(wide, wide)  # 64 of 160 columns: no warning
+    with pytest.warns(UserWarning, match="the left 64 of these 96 columns get no match"):
+        model(narrow, narrow)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model(narrow, narrow)  # said once per model

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from .predict import add_model_arguments, build_predictor, check_onnx_flags
@@ -61,17 +62,15 @@ def run(args: argparse.Namespace) -> int:
     if args.onnx:  # before the first model's whole evaluation, not after it
         check_onnx_flags(args)
     _check_targets(targets)
-    earlier = _earlier_reports(out, args.force)
+    earlier = _earlier_reports(out, args.force, labels)
     options = dict(parse_override(item) for item in args.dataset_option)
     dataset = build_dataset(args.dataset, args.root, split=args.split, **options)
-    for path in earlier:  # only now that the new evaluation can start
-        path.unlink(missing_ok=True)
-    for folder in {p.parent for p in earlier} - {out}:
-        if folder.is_dir() and not any(folder.iterdir()):
-            folder.rmdir()
     summaries = {}
     for label, model_name, weights, onnx in targets:
         predictor = build_predictor(args, model_name, weights, onnx)
+        if earlier:  # only now that the dataset and the first model have loaded
+            _remove(earlier, out)
+            earlier = []
         rows, summary = evaluate(predictor, dataset, opts)
         summary.update({"dataset": args.dataset, "dataset_description": getattr(dataset, "description", None),
                         "root": None if args.root is None else str(args.root),
@@ -99,22 +98,65 @@ def run(args: argparse.Namespace) -> int:
 REPORT_FILES = ("per_image.csv", "summary.json", "summary.md")
 
 
-def _earlier_reports(out: Path, force: bool) -> list[Path]:
-    """The report files of an earlier evaluate run in ``out`` (its own, or one sub-folder per
-    compared model plus comparison.md): beside this run's they would read as one evaluation, so
-    they are refused unless ``force``, then returned for removal. Other files are never touched."""
+def _remove(reports: list[Path], out: Path) -> None:
+    for path in reports:
+        path.unlink(missing_ok=True)
+    for folder in {p.parent for p in reports} - {out}:
+        if folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
+
+
+def _compared_models(comparison: Path) -> set[str]:
+    """The model labels of a comparison.md that evaluate wrote (its table's first column)."""
+    if not comparison.is_file():
+        return set()
+    try:
+        lines = comparison.read_text().splitlines()
+    except (UnicodeDecodeError, OSError):
+        return set()
+    if not any(line.startswith("| model | frames |") for line in lines):
+        return set()  # not evaluate's table
+    rows = [line for line in lines if line.startswith("| ") and not line.startswith(("| model |", "|---"))]
+    return {row.split("|")[1].strip() for row in rows}
+
+
+def _is_evaluation_summary(path: Path) -> bool:
+    """Whether ``path`` is a summary.json that evaluate wrote (not another tool's of that name)."""
+    if not path.is_file():
+        return False
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError, OSError):
+        return False
+    return isinstance(data, dict) and {"protocol", "metrics", "overall"} <= set(data)
+
+
+def _earlier_reports(out: Path, force: bool, labels: list[str]) -> list[Path]:
+    """The report files of an earlier evaluate run in ``out`` that this one would sit beside or
+    overwrite: its reports at the top, or, for a comparison (comparison.md), its per-model
+    sub-folders, and any sub-folder this run's models will write to. They would read as one
+    evaluation, so they are refused unless ``force``, then returned for removal. Other files,
+    other evaluations in sub-folders and symlinked folders are never touched."""
     if not out.is_dir():
         return []
-    folders = [out] + sorted(d for d in out.iterdir() if d.is_dir() and (d / "summary.json").is_file())
+    folders = [out] if _is_evaluation_summary(out / "summary.json") else []
+    comparison = out / "comparison.md"
+    compared = _compared_models(comparison)
+    writes_into = set(labels) if len(labels) > 1 else set()
+    for d in sorted(out.iterdir()):
+        if d.is_dir() and not d.is_symlink() and _is_evaluation_summary(d / "summary.json") and (
+                d.name in compared or d.name in writes_into):
+            folders.append(d)
     found = [f / name for f in folders for name in REPORT_FILES if (f / name).exists()]
-    found += [out / "comparison.md"] if (out / "comparison.md").exists() else []
+    if compared or (comparison.is_file() and len(labels) > 1):
+        found.append(comparison)
     if not found:
         return []
     if not force:
         raise FileExistsError(f"--out {out} holds the reports of an earlier evaluation ({found[0].relative_to(out)}"
                               f"{' and more' if len(found) > 1 else ''}): choose another folder, or --force to "
                               "replace them")
-    in_the_way = [p for p in found if not p.is_file() or p.is_symlink() and not p.resolve().is_file()]
+    in_the_way = [p for p in found if not p.is_file()]
     if in_the_way:
         raise ValueError(f"{in_the_way[0]} is not a file: remove it or choose another folder")
     return found
@@ -124,13 +166,13 @@ def _check_targets(targets: list[tuple[str, str | None, str | None, str | None]]
     """Every model name, weights folder and graph is there before the first one's (long)
     evaluation, not found missing after it."""
     from stereomamba.checkpoint import read_config
-    from stereomamba.engine.state import resolve_model_dir
+    from stereomamba.engine.state import existing_model_dir
     from stereomamba.registry import get_entry
 
     for _, model_name, weights, onnx in targets:
         if model_name is not None:
             get_entry(model_name)
         if weights is not None:
-            read_config(resolve_model_dir(weights))  # also a run's checkpoints/best or latest
+            read_config(existing_model_dir(weights))  # also a run's checkpoints/best or latest
         if onnx is not None and not Path(onnx).is_file():
             raise FileNotFoundError(f"--onnx {onnx}: no such file")

@@ -9,7 +9,7 @@ import math
 import sys
 import time
 import warnings
-from pathlib import Path, PurePosixPath, PureWindowsPath
+from pathlib import Path
 
 
 def add_model_arguments(parser: argparse.ArgumentParser, multiple: bool = False) -> None:
@@ -309,8 +309,7 @@ def _earlier_run_files(out: Path, force: bool, inputs: list[str | None]) -> list
         raise FileExistsError(f"--out {out} holds an earlier predict run (predict.json, {len(listed)} files): they "
                               "would be mixed with this run's; choose another folder, or --force to replace them")
     # predict writes plain names into --out: anything else was not written by it
-    odd = [name for name in listed if name in ("", ".", "..") or name != PurePosixPath(name).name
-           or name != PureWindowsPath(name).name]
+    odd = [name for name in listed if name in ("", ".", "..") or name != Path(name).name]
     if odd:
         raise ValueError(f"{record} lists {odd[0]!r}, which is not a file predict writes (damaged?): remove the "
                          "earlier outputs yourself or choose another folder")

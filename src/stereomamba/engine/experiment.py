@@ -101,11 +101,13 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
         return resolve_experiment(data, overrides)
     except ConfigError as e:
         error = e
-    # say whose mistake it is: the file's (alone it fails too), or else the command line's
+    # say whose mistake it is: the file's where the file alone fails the same way, else the
+    # command line's (a file with an error of its own and a bad --set: the --set's is shown)
     try:
         resolve_experiment(data)
-    except ConfigError:
-        raise ConfigError(f"{path}: {error}") from None
+    except ConfigError as alone:
+        if str(alone) == str(error):
+            raise ConfigError(f"{path}: {error}") from None
     raise ConfigError(f"--set {' '.join(overrides or [])}: {error}") from None
 
 

@@ -69,6 +69,18 @@ def resolve_model_dir(path: str | Path) -> Path:
     return path
 
 
+def existing_model_dir(path: str | Path, flag: str = "--weights") -> Path:
+    """:func:`resolve_model_dir`, refusing what is no model folder with the reason: a run's
+    ``best`` that does not exist yet (marked at scheduled validations only) names ``latest``."""
+    directory = resolve_model_dir(path)
+    if not directory.is_dir():
+        if directory.name == "best" and (directory.parent / "latest").is_file():
+            raise FileNotFoundError(f"{flag} {directory}: this run has no best checkpoint yet (best is marked at "
+                                    f"scheduled validations); use {directory.parent / 'latest'}")
+        raise FileNotFoundError(f"{flag} {directory}: not a directory (expected weights.safetensors + config.json)")
+    return directory
+
+
 def read_pointer(checkpoints: Path, name: str) -> Path | None:
     path = checkpoints / name
     if not path.is_file():

@@ -354,11 +354,14 @@ class Trainer:
         self.step = 0
         self.best_val_epe = math.inf
         self.last_saved_step = -1
-        self.log = MetricsLog(self.run_dir, tensorboard=ctx.is_main) if ctx.is_main else None
         # each rank its own stream for in-model randomness (drop-path); rank 0 keeps the seed's stream
         _seed_everything(cfg.train.seed + 7919 * ctx.rank)
         if resume_from is not None:
             self._load(resume_from)
+        # a run resumed after it finished opens no log (fit has nothing to add, not even an events file)
+        self.log = MetricsLog(self.run_dir, tensorboard=ctx.is_main) if ctx.is_main and self.step < self.total_steps else None
+        if self.log is not None and resume_from is not None:
+            self.log.truncate_after(self.step)  # records past the checkpoint came from the lost steps
 
     def _load(self, folder: Path) -> None:
         from ..checkpoint import load_state_dict_strict
@@ -377,8 +380,6 @@ class Trainer:
         elif self.ctx.is_main:
             tqdm.write(f"note: {folder} was written by {len(rng)} processes, this run has "
                        f"{self.ctx.world_size}; RNG streams are re-seeded (weights and data order continue)", file=sys.stderr)
-        if self.log is not None:
-            self.log.truncate_after(self.step)
 
     # -- one step -----------------------------------------------------------------------------------------
 
@@ -539,8 +540,6 @@ class Trainer:
             if ctx.is_main:
                 tqdm.write(f"{self.run_dir}: already finished at step {self.step} of {self.total_steps}; nothing to do",
                            file=sys.stderr)
-            if self.log is not None:
-                self.log.close()
             dist_utils.teardown(ctx)
             return self._summary("already finished", started)
         start_step = self.step

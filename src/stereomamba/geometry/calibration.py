@@ -189,8 +189,11 @@ def _check_q_agrees(Q: np.ndarray, calib: StereoCalibration) -> None:
     if np.any(np.abs(got[:, 3]) < 1e-12):
         raise CalibrationError(f"{where}: Q maps disparities to points at infinity (its last row is {Q[3].tolist()})")
     got_xyz, want_xyz = got[:, :3] / got[:, 3:], want[:, :3] / want[:, 3:]
-    # 5e-3: a P2 and Q written with 4 decimals differ by ~4e-3 at a 120 mm baseline
-    if np.abs(got_xyz - want_xyz).max() > 5e-3 * np.abs(want_xyz).max():
+    # depth to 5e-3 (a P2 and Q written with 4 decimals differ by ~4e-3 at a 120 mm baseline);
+    # X and Y as the pixels they project to, to half a pixel (cx, cy moved by more show there)
+    z = np.abs(want_xyz[:, 2])
+    off_px = np.abs(got_xyz[:, :2] / got_xyz[:, 2:] - want_xyz[:, :2] / want_xyz[:, 2:]) * [calib.fx, calib.fy]
+    if np.abs(got_xyz[:, 2] - want_xyz[:, 2]).max() > 5e-3 * z.max() or off_px.max() > 0.5:
         raise CalibrationError(f"{where}: Q disagrees with P1/P2: at disparity {d:g} it gives the point "
                                f"{np.round(got_xyz[0], 3).tolist()}, P1/P2 give {np.round(want_xyz[0], 3).tolist()} (fx "
                                f"{calib.fx:g}, fy {calib.fy:g}, baseline {calib.baseline:g}, doffs {calib.doffs:g}); "

@@ -52,7 +52,7 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
     weights do not depend on it. ``overrides`` are further :class:`ModelConfig` fields.
     """
     from ..checkpoint import load_model
-    from ..engine.state import resolve_model_dir
+    from ..engine.state import existing_model_dir
     from ..registry import create_model, get_entry
 
     if (model_name is None) == (weights is None):
@@ -63,13 +63,7 @@ def load_model_for_inference(model_name: str | None = None, weights: str | Path 
             raise ValueError(f"--max-disp must be positive, got {max_disp}")
         changes["max_disp"] = int(max_disp)
     if weights is not None:
-        directory = resolve_model_dir(weights)  # also a run's checkpoints/best or latest
-        if not directory.is_dir():
-            if directory.name == "best" and (directory.parent / "latest").is_file():
-                # a run marks best at its scheduled validations only: one stopped before the first has none
-                raise FileNotFoundError(f"--weights {directory}: this run has no best checkpoint yet (best is marked at "
-                                        f"scheduled validations); use {directory.parent / 'latest'}")
-            raise FileNotFoundError(f"--weights {directory}: not a directory (expected weights.safetensors + config.json)")
+        directory = existing_model_dir(weights)  # also a run's checkpoints/best or latest
         model = load_model(directory, overrides=changes)  # strict, and the weights' own fields kept
     else:
         entry = get_entry(str(model_name))

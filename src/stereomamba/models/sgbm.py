@@ -128,9 +128,11 @@ class SGBM(nn.Module):
         if 2 * search > left.shape[-1] and not getattr(self, "_border_warned", False):
             # a range searched but not in the data costs SGBM its left border: said once per model
             self._border_warned = True
+            filled = " (sgbm-filled fills them from their neighbours)" if self.config.sgbm_fill != "none" else ""
             warnings.warn(f"sgbm searches {search} px, so the left {search} of these {left.shape[-1]} columns get no "
-                          "disparity (its search runs past the image's left edge there); if the data's disparities "
-                          "are smaller, give sgbm their range (--max-disp N, or max_disp= in Python)", stacklevel=2)
+                          f"match{filled}: its search runs past the image's left edge there; if the data's "
+                          "disparities are smaller, give sgbm their range (--max-disp N, or max_disp= in Python)",
+                          stacklevel=2)
         views_left, views_right = self._to_uint8(left), self._to_uint8(right)
         out = []
         for gl, gr in zip(views_left, views_right):
