@@ -93,6 +93,10 @@ def test_scared_processed(tmp_path):
     assert s["calib"]["fx"] == 1000 and s["calib"]["baseline"] == pytest.approx(4.3)
     with pytest.raises(LayoutError, match="test_data"):
         build_dataset("scared", tmp_path / "training_data")
+    # the split's own folder as the root reads the same frames
+    with pytest.warns(UserWarning, match="5,909"):
+        assert [e.name for e in build_dataset("scared", tmp_path / "test_data").entries] == [e.name for e in test.entries]
+    assert len(build_dataset("scared", tmp_path / "training_data", split="train")) == 25
 
 
 @pytest.mark.parametrize("year,names", [("kitti2015", ("image_2", "image_3", "disp_occ_0", "disp_noc_0")),

@@ -121,7 +121,7 @@ def test_init_weights_are_loaded_strictly(full_run: Path, tmp_path: Path) -> Non
     run = Trainer.new(tiny_config(f"train.init_weights={source}"), tmp_path / "ft")
     loaded = run.raw_model.state_dict()
     assert all(torch.equal(loaded[k], v) for k, v in weights(source).items())
-    with pytest.raises(CheckpointError, match="shape mismatch"):
+    with pytest.raises(CheckpointError, match=r"(?s)saved with agg_channels=\d+, the config builds another model.*shape mismatch"):
         Trainer.new(tiny_config(f"train.init_weights={source}", "model.agg_channels=4"), tmp_path / "bad")
     with pytest.raises(FileNotFoundError, match="init_weights"):
         Trainer.new(tiny_config("train.init_weights=/nonexistent/weights"), tmp_path / "bad2")
@@ -248,8 +248,9 @@ def test_tensorboard_receives_the_logged_scalars_when_installed(tmp_path: Path,
 
 
 def test_bf16_autocast_trains_on_cpu_and_fp16_is_refused_without_cuda(tmp_path: Path) -> None:
-    summary = train(tiny_config("train.amp=bf16", "schedule.max_steps=2", "train.val_at_start=false"),
-                    tmp_path / "bf16")
+    with pytest.warns(UserWarning, match="train.amp=bf16 on the CPU: each step runs several times slower"):
+        summary = train(tiny_config("train.amp=bf16", "schedule.max_steps=2", "train.val_at_start=false"),
+                        tmp_path / "bf16")
     assert summary["step"] == 2
     assert all(math.isfinite(r["loss"]) for r in read_metrics(tmp_path / "bf16"))
     if not torch.cuda.is_available():
@@ -436,3 +437,14 @@ def test_resuming_a_finished_run_says_so_and_changes_nothing(full_run: Path, cap
     assert summary["reason"] == "already finished" and summary["step"] == summary["total_steps"] == 4
     assert "already finished at step 4 of 4; nothing to do" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in before} == before  # no session recorded, no metrics appended
+
+
+def test_a_new_run_records_its_data_roots_as_absolute_paths(tmp_path: Path, monkeypatch) -> None:
+    from stereomamba.engine.trainer import pin_data_roots
+
+    monkeypatch.chdir(tmp_path)
+    cfg = tiny_config("data.root=data/pairs", "data.mix=[{dataset: folder, root: own, split: null}]")
+    pinned = pin_data_roots(cfg)
+    assert pinned.data.root == str(tmp_path / "data" / "pairs")
+    assert pinned.data.mix[0]["root"] == str(tmp_path / "own") and pinned.data.mix[0]["split"] is None
+    assert pin_data_roots(tiny_config()).data.root == ""  # synthetic: no root to pin

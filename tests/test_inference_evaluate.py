@@ -424,3 +424,11 @@ def test_evaluate_force_leaves_other_evaluations_in_sub_folders_alone(tmp_path, 
     assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(eval_dir), "--force",
                  "--model-set", "sgbm_block_size=4"]) == 1
     assert (eval_dir / "comparison.md").is_file() and (eval_dir / "sgbm" / "summary.json").is_file()
+
+
+def test_model_folders_are_labelled_apart():
+    from stereomamba.cli.evaluate import path_labels
+
+    assert path_labels(["runs/ft/checkpoints/best", "runs/ft2/checkpoints/best"]) == ["ft-best", "ft2-best"]
+    assert path_labels(["runs/ft/checkpoints/best"]) == ["ft-best"]  # a checkpoint is named with its run
+    assert path_labels(["a/scared", "b/scared", "weights/gc", "m.onnx"]) == ["a-scared", "b-scared", "gc", "m.onnx"]

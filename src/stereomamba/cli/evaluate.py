@@ -40,8 +40,10 @@ def run(args: argparse.Namespace) -> int:
     from stereomamba.data import build_dataset
     from stereomamba.inference.evaluation import EvalOptions, comparison_markdown, evaluate, write_reports
 
-    targets = [(name, name, None, None) for name in args.model] + [(Path(w).name, None, w, None) for w in args.weights]
-    targets += [(Path(f).name, None, None, f) for f in args.onnx]
+    paths = [*args.weights, *args.onnx]
+    named = dict(zip(paths, path_labels(paths)))
+    targets = [(name, name, None, None) for name in args.model] + [(named[w], None, w, None) for w in args.weights]
+    targets += [(named[f], None, None, f) for f in args.onnx]
     if not targets:
         raise ValueError("give at least one --model NAME, --weights DIR or --onnx FILE")
     labels = [t[0] for t in targets]
@@ -96,6 +98,24 @@ def run(args: argparse.Namespace) -> int:
 
 
 REPORT_FILES = ("per_image.csv", "summary.json", "summary.md")
+
+
+def path_labels(paths: list[str]) -> list[str]:
+    """Short names for model folders / graphs that tell them apart: the last part of each path,
+    with parent folders added (joined by '-') until no two are alike, and a run's
+    ``checkpoints`` folder left out, so ``runs/a/checkpoints/best`` and ``runs/b/checkpoints/best``
+    become ``a-best`` and ``b-best`` (sub-folder names of a comparison, and its table's rows)."""
+    parts = [[q for q in Path(p).resolve().parts[1:] if q != "checkpoints"] or [str(p)] for p in paths]
+    # a run's checkpoint says little without its run: best -> ft-best
+    depth = [2 if Path(p).resolve().parent.name == "checkpoints" and len(q) > 1 else 1 for p, q in zip(paths, parts)]
+    while True:
+        labels = ["-".join(q[-d:]) for q, d in zip(parts, depth)]
+        clashes = {label for label in labels if labels.count(label) > 1}
+        grow = [i for i, label in enumerate(labels) if label in clashes and depth[i] < len(parts[i])]
+        if not grow:
+            return labels
+        for i in grow:
+            depth[i] += 1
 
 
 def _remove(reports: list[Path], out: Path) -> None:

@@ -10,7 +10,7 @@ data:
   dataset: scared
   root: ""
   train_split: train
-  val_split: test
+  val_split: test  # as the authors' code: best is then chosen on the test frames (docs/training.md)
   crop_size: [384, 640]
   batch_size: 5
   val_batch_size: 1

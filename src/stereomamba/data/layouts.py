@@ -237,7 +237,9 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
     split = split or "test"
     if split not in ("train", "test"):
         raise ValueError(f"SCARED split must be 'train' or 'test', got {split!r}")
-    base = root / ("training_data" if split == "train" else "test_data")
+    folder = "training_data" if split == "train" else "test_data"
+    # the root may be the split's own folder (data/scared/test_data) as well as the one above it
+    base = root if root.name == folder and not (root / folder).is_dir() else root / folder
     require_dir(base, f"the SCARED {'training_data' if split == 'train' else 'test_data'} folder "
                 "(processed layout: test_data/dataset_8/keyframe_0/data/left_rectified/000000.png ...)")
     wanted = _dataset_numbers(datasets) if datasets is not None else (

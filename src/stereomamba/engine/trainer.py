@@ -105,6 +105,10 @@ def _check_amp(amp: str, device: torch.device) -> None:
         raise ValueError(f"train.amp must be 'none', 'bf16' or 'fp16', got {amp!r}")
     if amp == "fp16" and device.type != "cuda":
         raise ValueError("train.amp=fp16 needs CUDA; use bf16 on CPU")
+    if amp == "bf16" and device.type == "cpu":
+        # the recipes' GPU precision: on a CPU it checks bf16 paths, but each step is several times slower
+        warnings.warn("train.amp=bf16 on the CPU: each step runs several times slower than float32 here (the "
+                      "recipes' bf16 is for GPUs); --set train.amp=none to train in float32", stacklevel=2)
     if amp == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported(including_emulation=False):
         # pre-Ampere GPUs emulate bf16 slowly: fp16 with the grad scaler is their mixed precision
         raise ValueError(f"train.amp=bf16: {torch.cuda.get_device_name(device)} has no native bfloat16; "
@@ -174,6 +178,19 @@ def pin_init_weights(cfg: ExperimentConfig) -> ExperimentConfig:
                                                               init_weights_sha256=digest))
 
 
+def pin_data_roots(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with ``data.root`` and the ``data.mix`` roots as absolute paths: what a new run
+    records, so that ``stereomamba train RUN/config.yaml`` repeats it from any folder."""
+    d = cfg.data
+
+    def absolute(root: Any) -> Any:
+        return str(Path(root).expanduser().resolve()) if isinstance(root, (str, Path)) and str(root) else root
+
+    mix = tuple(dict(entry, root=absolute(entry["root"])) if isinstance(entry, dict) and "root" in entry else entry
+                for entry in d.mix)
+    return dataclasses.replace(cfg, data=dataclasses.replace(d, root=absolute(d.root), mix=mix))
+
+
 def _sha256(path: Path) -> str:
     import hashlib
 
@@ -194,13 +211,21 @@ def load_init_weights(model: nn.Module, directory: str) -> None:
     if saved_cfg.architecture != own_cfg.architecture:
         raise ValueError(f"train.init_weights: {folder} holds a {saved_cfg.architecture!r} model but the "
                          f"config trains {own_cfg.architecture!r}")
-    from ..checkpoint import load_state_dict_strict
+    from ..checkpoint import CheckpointError, load_state_dict_strict
 
-    load_state_dict_strict(model, read_weights(folder / "weights.safetensors"), source=str(folder))
-    # same tensors, but other settings (normalisation, range, padding...) change what they mean:
-    # the run keeps its own config, so say which of the weights' settings it replaces
     saved, own = asdict(saved_cfg), asdict(own_cfg)
     changed = {k: (saved[k], own[k]) for k in own if k in saved and saved[k] != own[k]}
+    try:
+        load_state_dict_strict(model, read_weights(folder / "weights.safetensors"), source=str(folder))
+    except CheckpointError as e:
+        # the settings that differ say why before the list of tensors does
+        hint = "" if not changed else (
+            f"the weights were saved with {', '.join(f'{k}={a!r}' for k, (a, _) in changed.items())}, the config "
+            "builds another model; give the weights' model (e.g. --set model_name=stereomamba-tiny for the bundled "
+            "default weights). ")
+        raise CheckpointError(f"train.init_weights: {hint}{e}") from None
+    # same tensors, but other settings (normalisation, range, padding...) change what they mean:
+    # the run keeps its own config, so say which of the weights' settings it replaces
     if changed:
         warnings.warn(f"train.init_weights: {folder} was saved with other model settings; the run uses its "
                       "own: " + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items()), stacklevel=2)
@@ -212,7 +237,7 @@ class Trainer:
     def __init__(self, cfg: ExperimentConfig, run_dir: Path, resume_from: Path | None = None) -> None:
         _check_choices(cfg)
         # a new run records the init weights it starts from (resolved folder and hash)
-        self.cfg = pin_init_weights(cfg) if resume_from is None else cfg
+        self.cfg = pin_data_roots(pin_init_weights(cfg)) if resume_from is None else cfg
         self.run_dir = Path(run_dir)
         self.checkpoints = self.run_dir / "checkpoints"
         self.ctx = dist_utils.setup(cfg.train.device)
@@ -283,7 +308,10 @@ class Trainer:
         # what the run started from stays (a config naming them by a relative path or pointer is fine)
         wanted = dataclasses.replace(wanted, train=dataclasses.replace(
             wanted.train, init_weights=stored.train.init_weights, init_weights_sha256=stored.train.init_weights_sha256))
-        changed = [k for k in config_differences(stored, wanted) if k not in SESSION_KEYS]
+        compared = stored
+        if config_path:  # roots compared as absolute paths (runs record them so; older ones resolved from here)
+            wanted, compared = pin_data_roots(wanted), pin_data_roots(stored)
+        changed = [k for k in config_differences(compared, wanted) if k not in SESSION_KEYS]
         if changed:
             raise ConfigError(f"--resume {run_dir}: the config differs from the stored run in "
                               f"{', '.join(changed)}; only {', '.join(sorted(SESSION_KEYS))} may change "

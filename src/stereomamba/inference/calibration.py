@@ -24,9 +24,10 @@ def from_stereo_calibration(calib: Any) -> DepthCalibration:
         raise ValueError(f"calibration {type(calib).__name__} has no fx/baseline")
     if is_unrectified(calib):
         raise ValueError(f"calibration {get('source') or ''} is of an unrectified rig (K1 D1 K2 D2 R T, no P1/P2): "
-                         "depth needs the rectified pair's calibration. Rectify first (stereomamba data "
-                         "scared-prepare / stereomis-prepare write a rectified stereo_calib.json) or give --fx "
-                         "and --baseline")
+                         "depth needs the rectified pair's calibration, and the images must be rectified too. "
+                         "Rectify first (stereomamba data scared-prepare / stereomis-prepare write rectified frames "
+                         "and their stereo_calib.json), then give that file, or --fx and --baseline of the "
+                         "rectified pair")
     width, height = get("width"), get("height")
     return DepthCalibration(float(fx), abs(float(baseline)), get("cx"), get("cy"), float(get("doffs", 0.0) or 0.0),
                             get("fy"), (int(width), int(height)) if width and height else None,
