@@ -91,12 +91,13 @@ def test_scared_processed(tmp_path):
     assert (s["dataset"], s["keyframe"], s["frame"]) == (8, 1, 1)
     assert float(s["disparity"][0, 0]) == 260.5  # beyond 255: the x128 encoding
     assert s["calib"]["fx"] == 1000 and s["calib"]["baseline"] == pytest.approx(4.3)
-    with pytest.raises(LayoutError, match="test_data"):
-        build_dataset("scared", tmp_path / "training_data")
     # the split's own folder as the root reads the same frames
     with pytest.warns(UserWarning, match="5,909"):
         assert [e.name for e in build_dataset("scared", tmp_path / "test_data").entries] == [e.name for e in test.entries]
     assert len(build_dataset("scared", tmp_path / "training_data", split="train")) == 25
+    assert len(build_dataset("scared", tmp_path / "training_data")) == 25  # the folder says the split
+    with pytest.warns(UserWarning, match="5,909"):
+        assert len(build_dataset("auto", tmp_path / "test_data")) == 30
 
 
 @pytest.mark.parametrize("year,names", [("kitti2015", ("image_2", "image_3", "disp_occ_0", "disp_noc_0")),

@@ -132,5 +132,13 @@ def test_a_bad_override_beside_a_bad_file_is_still_the_override_s(tmp_path):
     from stereomamba.config import ConfigError
 
     (tmp_path / "exp.yaml").write_text("model_name: nope-model\n")  # fixed by the --set below
-    with pytest.raises(ConfigError, match=r"^--set .*schedule.max_stepz"):
+    with pytest.raises(ConfigError, match=r"--set .*: unknown config key.*schedule.max_stepz"):
         load_experiment(tmp_path / "exp.yaml", ["model_name=stereomamba-tiny", "schedule.max_stepz=1"])
+
+
+def test_a_bad_file_and_a_bad_override_are_both_named(tmp_path):
+    from stereomamba.config import ConfigError
+
+    (tmp_path / "exp.yaml").write_text("model_name: stereomamba-tiny\nschedule: {max_step: 3}\n")
+    with pytest.raises(ConfigError, match=r"exp.yaml: .*schedule.max_step\b.*; --set schedule.max_stepz=1: "):
+        load_experiment(tmp_path / "exp.yaml", ["schedule.max_stepz=1"])

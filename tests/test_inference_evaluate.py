@@ -432,3 +432,32 @@ def test_model_folders_are_labelled_apart():
     assert path_labels(["runs/ft/checkpoints/best", "runs/ft2/checkpoints/best"]) == ["ft-best", "ft2-best"]
     assert path_labels(["runs/ft/checkpoints/best"]) == ["ft-best"]  # a checkpoint is named with its run
     assert path_labels(["a/scared", "b/scared", "weights/gc", "m.onnx"]) == ["a-scared", "b-scared", "gc", "m.onnx"]
+
+
+def test_evaluate_never_overwrites_another_tool_s_files_or_writes_through_links(tmp_path, capsys):
+    from stereomamba.cli.main import main
+
+    data = ["--device", "cpu", "--dataset", "synthetic", "--dataset-option", "height=48", "--dataset-option",
+            "width=160", "--dataset-option", "length=1", "--dataset-option", "max_disp=24", "--max-disp", "64"]
+    mine = tmp_path / "e1"
+    mine.mkdir()
+    (mine / "summary.json").write_text('{"other": "tool"}')
+    (mine / "summary.md").write_text("mine")
+    for force in ([], ["--force"]):
+        assert main(["evaluate", "--model", "sgbm", *data, "--out", str(mine), *force]) == 1
+        assert "is not a report of an earlier evaluation" in capsys.readouterr().err
+    assert (mine / "summary.md").read_text() == "mine"
+    (tmp_path / "real").mkdir()
+    (tmp_path / "e2").mkdir()
+    (tmp_path / "e2" / "sgbm").symlink_to(tmp_path / "real")
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(tmp_path / "e2")]) == 1
+    assert "is a link" in capsys.readouterr().err and not any((tmp_path / "real").iterdir())
+
+
+def test_a_linked_weights_folder_keeps_its_own_name(tmp_path):
+    from stereomamba.cli.evaluate import path_labels
+
+    (tmp_path / "store" / "9f3c2e1").mkdir(parents=True)
+    (tmp_path / "weights").mkdir()
+    (tmp_path / "weights" / "scared").symlink_to(tmp_path / "store" / "9f3c2e1")
+    assert path_labels([str(tmp_path / "weights" / "scared")]) == ["scared"]

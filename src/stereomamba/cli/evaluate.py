@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 from .predict import add_model_arguments, build_predictor, check_onnx_flags
@@ -105,9 +106,11 @@ def path_labels(paths: list[str]) -> list[str]:
     with parent folders added (joined by '-') until no two are alike, and a run's
     ``checkpoints`` folder left out, so ``runs/a/checkpoints/best`` and ``runs/b/checkpoints/best``
     become ``a-best`` and ``b-best`` (sub-folder names of a comparison, and its table's rows)."""
-    parts = [[q for q in Path(p).resolve().parts[1:] if q != "checkpoints"] or [str(p)] for p in paths]
+    # absolute, but links not followed: a linked weights folder keeps the name it was given
+    full = [Path(os.path.abspath(p)) for p in paths]
+    parts = [[q for q in f.parts[1:] if q != "checkpoints"] or [str(p)] for f, p in zip(full, paths)]
     # a run's checkpoint says little without its run: best -> ft-best
-    depth = [2 if Path(p).resolve().parent.name == "checkpoints" and len(q) > 1 else 1 for p, q in zip(paths, parts)]
+    depth = [2 if f.parent.name == "checkpoints" and len(q) > 1 else 1 for f, q in zip(full, parts)]
     while True:
         labels = ["-".join(q[-d:]) for q, d in zip(parts, depth)]
         clashes = {label for label in labels if labels.count(label) > 1}
@@ -170,6 +173,17 @@ def _earlier_reports(out: Path, force: bool, labels: list[str]) -> list[Path]:
     found = [f / name for f in folders for name in REPORT_FILES if (f / name).exists()]
     if compared or (comparison.is_file() and len(labels) > 1):
         found.append(comparison)
+    # what this run writes must be free or an earlier evaluation's: never another tool's file, nor a
+    # folder reached through a link (even with --force)
+    targets = [out] if len(labels) == 1 else [out / label for label in labels]
+    linked = [d for d in targets if d != out and d.is_symlink()]
+    if linked:
+        raise ValueError(f"{linked[0]} is a link: this run would write its reports through it; choose another --out")
+    writes = [d / name for d in targets for name in REPORT_FILES] + ([comparison] if len(labels) > 1 else [])
+    foreign = [p for p in writes if (p.exists() or p.is_symlink()) and p not in found]
+    if foreign:
+        raise FileExistsError(f"{foreign[0]} exists and is not a report of an earlier evaluation: this run would "
+                              "overwrite it; choose another --out")
     if not found:
         return []
     if not force:

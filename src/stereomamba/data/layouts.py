@@ -234,12 +234,13 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
     pairs; ``all_frames=True`` takes every frame). ``split="test"`` (default): every frame of
     datasets 8 and 9, each sample carrying ``dataset`` and ``keyframe``.
     """
-    split = split or "test"
+    # without a split, the split a root named after one is (training_data/), else the test set
+    split = split or ("train" if root.absolute().name == "training_data" else "test")
     if split not in ("train", "test"):
         raise ValueError(f"SCARED split must be 'train' or 'test', got {split!r}")
     folder = "training_data" if split == "train" else "test_data"
     # the root may be the split's own folder (data/scared/test_data) as well as the one above it
-    base = root if root.name == folder and not (root / folder).is_dir() else root / folder
+    base = root if root.absolute().name == folder and not (root / folder).is_dir() else root / folder
     require_dir(base, f"the SCARED {'training_data' if split == 'train' else 'test_data'} folder "
                 "(processed layout: test_data/dataset_8/keyframe_0/data/left_rectified/000000.png ...)")
     wanted = _dataset_numbers(datasets) if datasets is not None else (
@@ -612,6 +613,8 @@ def detect_layout(root: Path, split: str | None = None) -> str:
         return "kitti2012"
     if _has_dirs(root, "test_data") or _has_dirs(root, "training_data"):
         return "scared"
+    if root.absolute().name in ("test_data", "training_data") and any(root.glob("dataset*")):
+        return "scared"  # one split's own folder
     base = root / split if split else root
     if not base.is_dir():
         raise LayoutError(f"dataset root {root}: no sub-folder {split!r} for the split")

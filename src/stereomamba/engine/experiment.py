@@ -108,6 +108,8 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
     except ConfigError as alone:
         if str(alone) == str(error):
             raise ConfigError(f"{path}: {error}") from None
+        # both are wrong: say each one's
+        raise ConfigError(f"{path}: {alone}; --set {' '.join(overrides or [])}: {error}") from None
     raise ConfigError(f"--set {' '.join(overrides or [])}: {error}") from None
 
 

@@ -182,7 +182,7 @@ def _check_q_agrees(Q: np.ndarray, calib: StereoCalibration) -> None:
     where = calib.source or "calibration"
     if not np.isfinite(Q).all():
         raise CalibrationError(f"{where}: Q has non-finite values")
-    d = max(1.0, 1.0 - calib.doffs)  # a disparity with d + doffs > 0
+    d = max(1.0, 0.1 * calib.fx - calib.doffs)  # a disparity of a near point (d + doffs = fx / 10)
     probe = np.array([[calib.cx - 100, calib.cy - 100, d, 1], [calib.cx + 100, calib.cy + 100, 10 * d, 1]],
                      dtype=np.float64)
     got, want = probe @ Q.T, probe @ calib.Q.T  # calib has no Q yet: its Q is the pinhole one
