@@ -98,6 +98,12 @@ def test_scared_processed(tmp_path):
     assert len(build_dataset("scared", tmp_path / "training_data")) == 25  # the folder says the split
     with pytest.warns(UserWarning, match="5,909"):
         assert len(build_dataset("auto", tmp_path / "test_data")) == 30
+    # a folder that is only named test_data is not taken for SCARED
+    _pair(tmp_path / "other" / "test_data" / "datasetA" / "left" / "0.png",
+          tmp_path / "other" / "test_data" / "datasetA" / "right" / "0.png", 0)
+    from stereomamba.data.layouts import detect_layout
+
+    assert detect_layout(tmp_path / "other" / "test_data") != "scared"
 
 
 @pytest.mark.parametrize("year,names", [("kitti2015", ("image_2", "image_3", "disp_occ_0", "disp_noc_0")),

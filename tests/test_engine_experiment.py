@@ -132,7 +132,7 @@ def test_a_bad_override_beside_a_bad_file_is_still_the_override_s(tmp_path):
     from stereomamba.config import ConfigError
 
     (tmp_path / "exp.yaml").write_text("model_name: nope-model\n")  # fixed by the --set below
-    with pytest.raises(ConfigError, match=r"--set .*: unknown config key.*schedule.max_stepz"):
+    with pytest.raises(ConfigError, match=r"^--set .*: unknown config key.*schedule.max_stepz"):
         load_experiment(tmp_path / "exp.yaml", ["model_name=stereomamba-tiny", "schedule.max_stepz=1"])
 
 

@@ -515,10 +515,15 @@ def test_calib_txt_sizes_written_as_decimals(tmp_path):
         StereoCalibration.load(tmp_path / "calib.txt")
 
 
-def test_projections_and_q_written_with_four_decimals_are_one_rig(tmp_path):
-    rig = dict(_rig(), T=np.array([[-120.0], [0.5], [1.0]]))  # a 120 mm baseline
-    calib = stereo_rectify(StereoCalibration(1, 1, 0, 0, 1, matrices=rig), size=(1280, 1024)).calib
+@pytest.mark.parametrize("baseline, zero_disparity", [(120.0, True), (150.0, False), (300.0, False)])
+def test_projections_and_q_written_with_four_decimals_are_one_rig(tmp_path, baseline, zero_disparity):
+    rig = dict(_rig(), T=np.array([[-baseline], [0.5], [1.0]]))
+    flags = cv2.CALIB_ZERO_DISPARITY if zero_disparity else 0
+    R1, R2, P1, P2, Q, *_ = cv2.stereoRectify(rig["K1"], rig["D1"], rig["K2"], rig["D2"], (1280, 1024), rig["R"],
+                                              rig["T"], flags=flags, alpha=0)
+    calib = StereoCalibration(1, 1, 0, 0, 1, matrices=dict(rig, R1=R1, R2=R2, P1=P1, P2=P2, Q=Q))
     rounded = {k: np.round(v, 4) for k, v in calib.matrices.items()}
-    assert StereoCalibration.load(_json(tmp_path, "r.json", rounded)).baseline == pytest.approx(calib.baseline, rel=1e-4)
+    loaded = StereoCalibration.load(_json(tmp_path, "r.json", rounded))
+    assert loaded.baseline == pytest.approx(np.linalg.norm(rig["T"]), rel=1e-4)
     with pytest.raises(CalibrationError, match="Q has non-finite values"):
         StereoCalibration.from_rectified(calib.matrices["P1"], calib.matrices["P2"], np.full((4, 4), np.nan))

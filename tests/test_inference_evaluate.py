@@ -461,3 +461,21 @@ def test_a_linked_weights_folder_keeps_its_own_name(tmp_path):
     (tmp_path / "weights").mkdir()
     (tmp_path / "weights" / "scared").symlink_to(tmp_path / "store" / "9f3c2e1")
     assert path_labels([str(tmp_path / "weights" / "scared")]) == ["scared"]
+
+
+def test_a_comparison_md_or_label_file_of_someone_else_is_never_replaced(tmp_path, capsys):
+    from stereomamba.cli.main import main
+
+    data = ["--device", "cpu", "--dataset", "synthetic", "--dataset-option", "height=48", "--dataset-option",
+            "width=160", "--dataset-option", "length=1", "--dataset-option", "max_disp=24", "--max-disp", "64"]
+    (tmp_path / "c1").mkdir()
+    (tmp_path / "c1" / "comparison.md").write_text("my notes")
+    for force in ([], ["--force"]):
+        assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(tmp_path / "c1"),
+                     *force]) == 1
+        assert "is not a report of an earlier evaluation" in capsys.readouterr().err
+    assert (tmp_path / "c1" / "comparison.md").read_text() == "my notes"
+    (tmp_path / "c2").mkdir()
+    (tmp_path / "c2" / "sgbm").write_text("a file")
+    assert main(["evaluate", "--model", "sgbm", "--model", "sgbm-filled", *data, "--out", str(tmp_path / "c2")]) == 1
+    assert "is a file where this run writes a folder" in capsys.readouterr().err

@@ -171,7 +171,7 @@ def _earlier_reports(out: Path, force: bool, labels: list[str]) -> list[Path]:
                 d.name in compared or d.name in writes_into):
             folders.append(d)
     found = [f / name for f in folders for name in REPORT_FILES if (f / name).exists()]
-    if compared or (comparison.is_file() and len(labels) > 1):
+    if compared:  # evaluate's own table (another comparison.md is refused below, not replaced)
         found.append(comparison)
     # what this run writes must be free or an earlier evaluation's: never another tool's file, nor a
     # folder reached through a link (even with --force)
@@ -179,6 +179,9 @@ def _earlier_reports(out: Path, force: bool, labels: list[str]) -> list[Path]:
     linked = [d for d in targets if d != out and d.is_symlink()]
     if linked:
         raise ValueError(f"{linked[0]} is a link: this run would write its reports through it; choose another --out")
+    blocked = [d for d in targets if d.exists() and not d.is_dir()]
+    if blocked:
+        raise ValueError(f"{blocked[0]} is a file where this run writes a folder of reports; choose another --out")
     writes = [d / name for d in targets for name in REPORT_FILES] + ([comparison] if len(labels) > 1 else [])
     foreign = [p for p in writes if (p.exists() or p.is_symlink()) and p not in found]
     if foreign:

@@ -7,6 +7,7 @@ Each layout documents the tree it expects; a root that does not match raises
 from __future__ import annotations
 
 import numbers
+import os
 import re
 import warnings
 from collections.abc import Iterable
@@ -235,12 +236,12 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
     datasets 8 and 9, each sample carrying ``dataset`` and ``keyframe``.
     """
     # without a split, the split a root named after one is (training_data/), else the test set
-    split = split or ("train" if root.absolute().name == "training_data" else "test")
+    split = split or ("train" if Path(os.path.abspath(root)).name == "training_data" else "test")
     if split not in ("train", "test"):
         raise ValueError(f"SCARED split must be 'train' or 'test', got {split!r}")
     folder = "training_data" if split == "train" else "test_data"
     # the root may be the split's own folder (data/scared/test_data) as well as the one above it
-    base = root if root.absolute().name == folder and not (root / folder).is_dir() else root / folder
+    base = root if Path(os.path.abspath(root)).name == folder and not (root / folder).is_dir() else root / folder
     require_dir(base, f"the SCARED {'training_data' if split == 'train' else 'test_data'} folder "
                 "(processed layout: test_data/dataset_8/keyframe_0/data/left_rectified/000000.png ...)")
     wanted = _dataset_numbers(datasets) if datasets is not None else (
@@ -613,7 +614,7 @@ def detect_layout(root: Path, split: str | None = None) -> str:
         return "kitti2012"
     if _has_dirs(root, "test_data") or _has_dirs(root, "training_data"):
         return "scared"
-    if root.absolute().name in ("test_data", "training_data") and any(root.glob("dataset*")):
+    if Path(os.path.abspath(root)).name in ("test_data", "training_data") and _keyframe_dirs(root, r"dataset_?(\d+)"):
         return "scared"  # one split's own folder
     base = root / split if split else root
     if not base.is_dir():

@@ -101,16 +101,33 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
         return resolve_experiment(data, overrides)
     except ConfigError as e:
         error = e
-    # say whose mistake it is: the file's where the file alone fails the same way, else the
-    # command line's (a file with an error of its own and a bad --set: the --set's is shown)
+    # say whose mistake it is: the file's where it fails alone the same way; both where the file's
+    # own error survives the overrides that are fine by themselves; else the command line's
+    given = list(overrides or [])
     try:
         resolve_experiment(data)
     except ConfigError as alone:
         if str(alone) == str(error):
             raise ConfigError(f"{path}: {error}") from None
-        # both are wrong: say each one's
-        raise ConfigError(f"{path}: {alone}; --set {' '.join(overrides or [])}: {error}") from None
-    raise ConfigError(f"--set {' '.join(overrides or [])}: {error}") from None
+        if _still_fails(data, [o for o in given if _valid_alone(o)]):
+            raise ConfigError(f"{path}: {alone}; --set {' '.join(given)}: {error}") from None
+    raise ConfigError(f"--set {' '.join(given)}: {error}") from None
+
+
+def _valid_alone(override: str) -> bool:
+    try:
+        resolve_experiment({}, [override])
+        return True
+    except ConfigError:
+        return False
+
+
+def _still_fails(data: dict[str, Any], overrides: list[str]) -> bool:
+    try:
+        resolve_experiment(data, overrides)
+        return False
+    except ConfigError:
+        return True
 
 
 def build_model(cfg: ExperimentConfig) -> nn.Module:

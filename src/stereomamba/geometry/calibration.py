@@ -189,11 +189,13 @@ def _check_q_agrees(Q: np.ndarray, calib: StereoCalibration) -> None:
     if np.any(np.abs(got[:, 3]) < 1e-12):
         raise CalibrationError(f"{where}: Q maps disparities to points at infinity (its last row is {Q[3].tolist()})")
     got_xyz, want_xyz = got[:, :3] / got[:, 3:], want[:, :3] / want[:, 3:]
-    # depth to 5e-3 (a P2 and Q written with 4 decimals differ by ~4e-3 at a 120 mm baseline);
-    # X and Y as the pixels they project to, to half a pixel (cx, cy moved by more show there)
+    # depth to 5e-3, plus what writing P2 and Q with 4 decimals costs: Q's 1/B rounded is ~5e-5·B
+    # relative, magnified by d / (d + doffs); X and Y as the pixels they project to, to half a
+    # pixel (cx, cy moved by more show there). A Q in other units is off by 10x or more.
     z = np.abs(want_xyz[:, 2])
+    rounding = 6e-5 * calib.baseline * max(1.0, float(np.max(probe[:, 2] / np.abs(probe[:, 2] + calib.doffs))))
     off_px = np.abs(got_xyz[:, :2] / got_xyz[:, 2:] - want_xyz[:, :2] / want_xyz[:, 2:]) * [calib.fx, calib.fy]
-    if np.abs(got_xyz[:, 2] - want_xyz[:, 2]).max() > 5e-3 * z.max() or off_px.max() > 0.5:
+    if np.abs(got_xyz[:, 2] - want_xyz[:, 2]).max() > (5e-3 + rounding) * z.max() or off_px.max() > 0.5:
         raise CalibrationError(f"{where}: Q disagrees with P1/P2: at disparity {d:g} it gives the point "
                                f"{np.round(got_xyz[0], 3).tolist()}, P1/P2 give {np.round(want_xyz[0], 3).tolist()} (fx "
                                f"{calib.fx:g}, fy {calib.fy:g}, baseline {calib.baseline:g}, doffs {calib.doffs:g}); "
