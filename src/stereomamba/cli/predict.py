@@ -190,7 +190,6 @@ def _output_options(args: argparse.Namespace, predictor, calib, out: Path, width
     depth_scale = args.depth_png_scale
     if depth_scale is None:
         depth_scale = 1.0 if calib is None else png_scale_for(calib.farthest_depth(), largest=2.0**16)
-
     return OutputOptions(out, args.save_numpy, png_scale, vmax, args.colormap, calib, args.ply, depth_scale)
 
 
