@@ -432,6 +432,7 @@ def test_model_folders_are_labelled_apart():
     assert path_labels(["runs/ft/checkpoints/best", "runs/ft2/checkpoints/best"]) == ["ft-best", "ft2-best"]
     assert path_labels(["runs/ft/checkpoints/best"]) == ["ft-best"]  # a checkpoint is named with its run
     assert path_labels(["a/scared", "b/scared", "weights/gc", "m.onnx"]) == ["a-scared", "b-scared", "gc", "m.onnx"]
+    assert path_labels(["x/sgbm"], taken={"sgbm"}) == ["x-sgbm"]  # beside --model sgbm
 
 
 def test_evaluate_never_overwrites_another_tool_s_files_or_writes_through_links(tmp_path, capsys):

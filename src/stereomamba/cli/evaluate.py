@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from stereomamba.inference.evaluation import EvalOptions, comparison_markdown, evaluate, write_reports
 
     paths = [*args.weights, *args.onnx]
-    named = dict(zip(paths, path_labels(paths)))
+    named = dict(zip(paths, path_labels(paths, taken=set(args.model))))
     targets = [(name, name, None, None) for name in args.model] + [(named[w], None, w, None) for w in args.weights]
     targets += [(named[f], None, None, f) for f in args.onnx]
     if not targets:
@@ -101,11 +101,12 @@ def run(args: argparse.Namespace) -> int:
 REPORT_FILES = ("per_image.csv", "summary.json", "summary.md")
 
 
-def path_labels(paths: list[str]) -> list[str]:
+def path_labels(paths: list[str], taken: set[str] = frozenset()) -> list[str]:  # type: ignore[assignment]
     """Short names for model folders / graphs that tell them apart: the last part of each path,
-    with parent folders added (joined by '-') until no two are alike, and a run's
-    ``checkpoints`` folder left out, so ``runs/a/checkpoints/best`` and ``runs/b/checkpoints/best``
-    become ``a-best`` and ``b-best`` (sub-folder names of a comparison, and its table's rows)."""
+    with parent folders added (joined by '-') until no two are alike nor one of ``taken`` (the
+    registered names also compared), and a run's ``checkpoints`` folder left out, so
+    ``runs/a/checkpoints/best`` and ``runs/b/checkpoints/best`` become ``a-best`` and ``b-best``
+    (sub-folder names of a comparison, and its table's rows)."""
     # absolute, but links not followed: a linked weights folder keeps the name it was given
     full = [Path(os.path.abspath(p)) for p in paths]
     parts = [[q for q in f.parts[1:] if q != "checkpoints"] or [str(p)] for f, p in zip(full, paths)]
@@ -113,7 +114,7 @@ def path_labels(paths: list[str]) -> list[str]:
     depth = [2 if f.parent.name == "checkpoints" and len(q) > 1 else 1 for f, q in zip(full, parts)]
     while True:
         labels = ["-".join(q[-d:]) for q, d in zip(parts, depth)]
-        clashes = {label for label in labels if labels.count(label) > 1}
+        clashes = {label for label in labels if labels.count(label) > 1 or label in taken}
         grow = [i for i, label in enumerate(labels) if label in clashes and depth[i] < len(parts[i])]
         if not grow:
             return labels

@@ -295,6 +295,10 @@ def write_reports(out_dir: Path, rows: list[dict[str, Any]], summary: dict[str, 
                                                         "valid_fraction")
                                             if any(k in r for r in rows)], "seconds", "skipped", "protocol"]
     paths = {"csv": out_dir / "per_image.csv", "json": out_dir / "summary.json", "markdown": out_dir / "summary.md"}
+    # summary.json first: it is what marks the folder as an evaluation's (evaluate --force), also
+    # after a run stopped between the files
+    # NaN / inf (a metric no frame could score) become null: strict JSON parsers refuse them
+    paths["json"].write_text(json.dumps(strict_json_value(summary), indent=2, allow_nan=False) + "\n")
     with paths["csv"].open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
@@ -302,8 +306,6 @@ def write_reports(out_dir: Path, rows: list[dict[str, Any]], summary: dict[str, 
             # every row names its protocol: photometric and photometric-paper share column names
             # whose numbers are not comparable
             writer.writerow({k: r.get(k, "") for k in columns} | {"protocol": summary["protocol"]})
-    # NaN / inf (a metric no frame could score) become null: strict JSON parsers refuse them
-    paths["json"].write_text(json.dumps(strict_json_value(summary), indent=2, allow_nan=False) + "\n")
     paths["markdown"].write_text(markdown_summary(summary))
     return paths
 
