@@ -235,13 +235,14 @@ def scared_layout(root: Path, split: str | None = None, datasets: Iterable[int] 
     pairs; ``all_frames=True`` takes every frame). ``split="test"`` (default): every frame of
     datasets 8 and 9, each sample carrying ``dataset`` and ``keyframe``.
     """
+    named = Path(os.path.abspath(root)).name  # abspath: also for '.' and '..', without following links
     # without a split, the split a root named after one is (training_data/), else the test set
-    split = split or ("train" if Path(os.path.abspath(root)).name == "training_data" else "test")
+    split = split or ("train" if named == "training_data" else "test")
     if split not in ("train", "test"):
         raise ValueError(f"SCARED split must be 'train' or 'test', got {split!r}")
     folder = "training_data" if split == "train" else "test_data"
     # the root may be the split's own folder (data/scared/test_data) as well as the one above it
-    base = root if Path(os.path.abspath(root)).name == folder and not (root / folder).is_dir() else root / folder
+    base = root if named == folder and not (root / folder).is_dir() else root / folder
     require_dir(base, f"the SCARED {'training_data' if split == 'train' else 'test_data'} folder "
                 "(processed layout: test_data/dataset_8/keyframe_0/data/left_rectified/000000.png ...)")
     wanted = _dataset_numbers(datasets) if datasets is not None else (

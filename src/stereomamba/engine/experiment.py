@@ -109,25 +109,18 @@ def load_experiment(path: str | Path, overrides: list[str] | None = None) -> Exp
     except ConfigError as alone:
         if str(alone) == str(error):
             raise ConfigError(f"{path}: {error}") from None
-        if _still_fails(data, [o for o in given if _valid_alone(o)]):
+        if not _resolves(data, [o for o in given if _resolves({}, [o])]):
             raise ConfigError(f"{path}: {alone}; --set {' '.join(given)}: {error}") from None
     raise ConfigError(f"--set {' '.join(given)}: {error}") from None
 
 
-def _valid_alone(override: str) -> bool:
-    try:
-        resolve_experiment({}, [override])
-        return True
-    except ConfigError:
-        return False
-
-
-def _still_fails(data: dict[str, Any], overrides: list[str]) -> bool:
+def _resolves(data: dict[str, Any], overrides: list[str]) -> bool:
+    """Whether ``data`` with ``overrides`` makes a valid config."""
     try:
         resolve_experiment(data, overrides)
-        return False
-    except ConfigError:
         return True
+    except ConfigError:
+        return False
 
 
 def build_model(cfg: ExperimentConfig) -> nn.Module:
